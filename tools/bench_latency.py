@@ -7,26 +7,39 @@ load during the benchmark affects every model alike. Every model is compared wit
 baseline of its scale (``yoloz_s`` with ``yolov5_s``), which is added to the run when it was
 not asked for.
 
+With ``--reference``, the upstream YOLOv5 v7.0 implementation (the ``yolov5`` package from
+PyPI, which yoloz does not depend on; its v7.0 detection models are the v6 architecture) is built
+from its own model YAML for every ``yolov5_<scale>`` in the run, fused with its own ``fuse()``,
+and timed in the same rounds, so the ``yolov5_<scale>`` rows also show their ratio to the
+reference measured on the same machine at the same moment.
+
 Example::
 
     python tools/bench_latency.py yolov5_n yolov5_s yoloz_n yoloz_s --img-size 640 --threads 2
+    python tools/bench_latency.py yolov5_s --reference --runs 100
+    python tools/bench_latency.py study --runs 30   # every study_* variant against yolov5_s
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import sys
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from torch import nn
 
 import yoloz
+from yoloz.models.builder import build_model_from_config
 from yoloz.models.summary import count_gflops, count_parameters
 
 
@@ -42,12 +55,16 @@ class LatencyRow:
     min_ms: float
     baseline: str
     ratio: float
+    reference_ratio: float = float("nan")
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "presets", nargs="+", help=f"presets, from: {', '.join(yoloz.list_models())}"
+        "presets",
+        nargs="+",
+        help=f"presets ({', '.join(yoloz.list_models())}), experiment overlays (study_fpn, ...) "
+        "or `study` for every study_* experiment",
     )
     parser.add_argument("--img-size", type=int, default=640, help="square input size (pixels)")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
@@ -60,6 +77,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         action="store_true",
         help="run models and input in channels-last memory format (faster convolutions on CPU)",
     )
+    parser.add_argument(
+        "--reference",
+        action="store_true",
+        help="also time the upstream YOLOv5 v7.0 models (needs `pip install yolov5`) for every "
+        "yolov5_<scale> in the run",
+    )
     parser.add_argument("--json", dest="json_path", help="also write the rows to this JSON file")
     args = parser.parse_args(argv)
     if args.img_size % 32 or args.img_size <= 0:
@@ -69,31 +92,105 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def baseline_of(preset: str) -> str:
-    """Returns the YOLOv5 preset of the same scale (``yoloz_s`` -> ``yolov5_s``)."""
-    return f"yolov5_{preset.rsplit('_', 1)[-1]}"
+STUDY = "study"
 
 
-def with_baselines(presets: Sequence[str]) -> list[str]:
-    """Returns the presets plus any missing same-scale baselines, baselines first."""
+def experiment_names() -> list[str]:
+    """Returns the experiment overlays in ``conf/experiment/`` (e.g. ``study_fpn``)."""
+    folder = resources.files("yoloz.conf") / "experiment"
+    return sorted(
+        item.name[: -len(".yaml")] for item in folder.iterdir() if item.name.endswith(".yaml")
+    )
+
+
+def expand_study(names: Sequence[str]) -> list[str]:
+    """Replaces the word ``study`` by every ``study_*`` experiment, in the README's order."""
+    expanded: list[str] = []
+    for name in names:
+        expanded += (
+            [e for e in experiment_names() if e.startswith("study_")] if name == STUDY else [name]
+        )
+    return expanded
+
+
+@functools.cache
+def experiment_model_config(experiment: str) -> dict:
+    """Composes ``experiment=<name>`` with the training config; returns its model config."""
+    from yoloz.cli.train import compose_config  # noqa: PLC0415  (Hydra only when asked for)
+
+    cfg = compose_config([f"experiment={experiment}"], output_dir=".")
+    return OmegaConf.to_container(cfg.model, resolve=True)
+
+
+def baseline_of(name: str) -> str:
+    """Returns the YOLOv5 preset of the same scale (``yoloz_s`` -> ``yolov5_s``).
+
+    An experiment's baseline is the YOLOv5 preset of the scale of the model it overrides
+    (``study_fpn`` -> ``yolov5_s``).
+    """
+    if name in experiment_names():
+        name = str(experiment_model_config(name)["name"])
+    return f"yolov5_{name.rsplit('_', 1)[-1]}"
+
+
+def with_baselines(names: Sequence[str]) -> list[str]:
+    """Returns the names plus any missing same-scale baselines, baselines first."""
     known = yoloz.list_models()
     ordered: list[str] = []
-    for preset in presets:
-        baseline = baseline_of(preset)
+    for name in names:
+        baseline = baseline_of(name)
         # An unknown preset is kept: build_model then fails with the list of presets.
-        for name in (baseline, preset) if baseline in known else (preset,):
-            if name not in ordered:
-                ordered.append(name)
+        for item in (baseline, name) if baseline in known else (name,):
+            if item not in ordered:
+                ordered.append(item)
     return ordered
 
 
+def build(name: str, num_classes: int) -> nn.Module:
+    """Builds a preset (``yoloz_s``) or the model of an experiment overlay (``study_fpn``)."""
+    if name in experiment_names():
+        return build_model_from_config(experiment_model_config(name), num_classes)
+    return yoloz.build_model(name, num_classes=num_classes)
+
+
 def prepare(
-    preset: str, num_classes: int, device: torch.device, memory_format: torch.memory_format
+    name: str, num_classes: int, device: torch.device, memory_format: torch.memory_format
 ) -> tuple[nn.Module, int]:
-    """Builds a preset; returns the fused eval model and its (unfused) parameter count."""
-    model = yoloz.build_model(preset, num_classes=num_classes)
+    """Builds a model; returns it fused in eval mode, and its (unfused) parameter count."""
+    model = build(name, num_classes)
     params = count_parameters(model)
     return model.to(device).eval().fuse().to(memory_format=memory_format), params
+
+
+REFERENCE_PREFIX = "reference "
+
+
+def reference_name(preset: str) -> str:
+    """Returns the row name of the upstream model timed beside ``preset``."""
+    return REFERENCE_PREFIX + preset
+
+
+def prepare_reference(
+    preset: str, num_classes: int, device: torch.device, memory_format: torch.memory_format
+) -> tuple[nn.Module, int]:
+    """Builds the upstream YOLOv5 model of a ``yolov5_<scale>`` preset, fused, in eval mode.
+
+    Raises:
+        SystemExit: when the ``yolov5`` package is not installed.
+    """
+    try:
+        import yolov5  # noqa: PLC0415  (optional, only for this comparison)
+        from yolov5.models.yolo import Model  # noqa: PLC0415
+    except ImportError as error:
+        raise SystemExit(
+            f"--reference needs the upstream implementation: pip install yolov5 ({error})"
+        ) from error
+    scale = preset.rsplit("_", 1)[-1]
+    config = Path(yolov5.__file__).parent / "models" / f"yolov5{scale}.yaml"
+    model = Model(str(config), ch=3, nc=num_classes)
+    params = count_parameters(model)
+    model = model.to(device).eval().fuse().to(memory_format=memory_format)
+    return model, params
 
 
 @torch.inference_mode()
@@ -139,7 +236,7 @@ def benchmark(args: argparse.Namespace) -> list[LatencyRow]:
     """Runs the benchmark described by the parsed arguments."""
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    names = with_baselines(args.presets)
+    names = with_baselines(expand_study(args.presets))
     memory_format = torch.channels_last if args.channels_last else torch.contiguous_format
     models: dict[str, nn.Module] = {}
     params: dict[str, int] = {}
@@ -147,6 +244,14 @@ def benchmark(args: argparse.Namespace) -> list[LatencyRow]:
     for name in names:
         models[name], params[name] = prepare(name, args.num_classes, device, memory_format)
         gflops[name] = count_gflops(models[name], args.img_size)
+    if args.reference:
+        for name in [name for name in names if name.startswith("yolov5_")]:
+            ref = reference_name(name)
+            models[ref], params[ref] = prepare_reference(
+                name, args.num_classes, device, memory_format
+            )
+            gflops[ref] = count_gflops(models[ref], args.img_size)
+        torch.set_num_threads(args.threads)  # the upstream package changes thread settings
     image = torch.rand(1, 3, args.img_size, args.img_size, device=device)
     image = image.contiguous(memory_format=memory_format)
     args.matmul_gflops = matmul_gflops(device)
@@ -164,8 +269,11 @@ def benchmark(args: argparse.Namespace) -> list[LatencyRow]:
             ratio=medians[name] / medians[baseline_of(name)]
             if baseline_of(name) in medians
             else float("nan"),
+            reference_ratio=medians[name] / medians[reference_name(name)]
+            if reference_name(name) in medians
+            else float("nan"),
         )
-        for name in names
+        for name in models
     ]
 
 
@@ -177,17 +285,23 @@ def format_table(rows: Sequence[LatencyRow], args: argparse.Namespace) -> str:
         f"device {args.device}, {args.warmup} warm-up + {args.runs} timed runs per model, "
         f"torch {torch.__version__}; 2048^3 fp32 matmul {args.matmul_gflops:.0f} GFLOP/s"
     )
-    lines = [
-        header,
-        "",
-        "| model | params | GFLOPs | median ms | p90 ms | min ms | ratio to baseline (median) |",
-        "|---|---:|---:|---:|---:|---:|---|",
-    ]
+    columns = (
+        "| model | params | GFLOPs | median ms | p90 ms | min ms | ratio to baseline (median) |"
+    )
+    rule = "|---|---:|---:|---:|---:|---:|---|"
+    if args.reference:
+        columns += " ratio to reference (median) |"
+        rule += "---:|"
+    lines = [header, "", columns, rule]
     for row in rows:
-        lines.append(
+        line = (
             f"| {row.model} | {row.params:,} | {row.gflops:.1f} | {row.median_ms:.1f} | "
             f"{row.p90_ms:.1f} | {row.min_ms:.1f} | {row.ratio:.2f} x {row.baseline} |"
         )
+        if args.reference:
+            has_reference = row.reference_ratio == row.reference_ratio  # not NaN
+            line += f" {row.reference_ratio:.3f} |" if has_reference else " |"
+        lines.append(line)
     return "\n".join(lines)
 
 

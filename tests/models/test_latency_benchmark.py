@@ -46,3 +46,32 @@ def test_small_run_prints_a_table_and_writes_json(bench, tmp_path, capsys):
 def test_bad_image_size_is_rejected(bench):
     with pytest.raises(SystemExit):
         bench.parse_args(["yolov5_n", "--img-size", "100"])
+
+
+def test_experiments_are_compared_with_the_preset_they_override(bench):
+    assert bench.baseline_of("study_fpn") == "yolov5_s"
+    assert bench.baseline_of("study_yoloz_s") == "yolov5_s"
+    expanded = bench.expand_study(["study"])
+    assert "study_xs_exclusive" in expanded and "quickstart_cpu" not in expanded
+    assert bench.with_baselines(["study_bifpn"]) == ["yolov5_s", "study_bifpn"]
+
+
+def test_experiment_model_is_the_overlay_s_model(bench):
+    model = bench.build("study_xs_exclusive", num_classes=4)
+    assert [int(s) for s in model.strides] == [4, 8, 16]
+
+
+def test_reference_without_the_upstream_package_says_how_to_get_it(bench, monkeypatch):
+    monkeypatch.setitem(sys.modules, "yolov5", None)  # import yolov5 now raises ImportError
+    with pytest.raises(SystemExit, match="pip install yolov5"):
+        bench.prepare_reference(
+            "yolov5_n", 80, bench.torch.device("cpu"), bench.torch.contiguous_format
+        )
+
+
+def test_reference_rows_are_timed_beside_the_baseline(bench, capsys):
+    pytest.importorskip("yolov5.models.yolo")
+    argv = ["yolov5_n", "--reference", "--img-size", "64", "--warmup", "0", "--runs", "2"]
+    assert bench.main(argv) == 0
+    table = capsys.readouterr().out
+    assert "| reference yolov5_n | 1,872,157 |" in table

@@ -38,6 +38,7 @@ latency:
   num_images: 100
   warmup: 10
   half: true  # fp16 on a GPU (ignored on the CPU)
+  channels_last: false  # channels-last memory format (faster CPU convolutions)
 
 plots: true
 

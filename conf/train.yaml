@@ -33,10 +33,12 @@ workers: ${yoloz.on_gpu:8,2}
 # resume: a last.ckpt path, or "last" for the newest run under paths.runs_dir.
 resume: null
 # Evaluate best.ckpt on the test split after fit and write results.json (with the batch-1
-# latency over `latency_images` test images after `latency_warmup` untimed ones).
+# latency over `latency_images` test images after `latency_warmup` untimed ones, in the
+# channels-last memory format when `latency_channels_last`).
 test_after_fit: true
 latency_images: 100
 latency_warmup: 10
+latency_channels_last: false
 # last.ckpt is also written every this many optimiser steps (mid-epoch crash safety).
 ckpt_every_n_steps: 50
 

@@ -23,12 +23,15 @@ Example::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import functools
+import io
 import json
+import logging
 import statistics
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
@@ -187,10 +190,22 @@ def prepare_reference(
         ) from error
     scale = preset.rsplit("_", 1)[-1]
     config = Path(yolov5.__file__).parent / "models" / f"yolov5{scale}.yaml"
-    model = Model(str(config), ch=3, nc=num_classes)
-    params = count_parameters(model)
-    model = model.to(device).eval().fuse().to(memory_format=memory_format)
+    with quiet_upstream_logs():
+        model = Model(str(config), ch=3, nc=num_classes)
+        params = count_parameters(model)
+        model = model.to(device).eval().fuse().to(memory_format=memory_format)
     return model, params
+
+
+@contextlib.contextmanager
+def quiet_upstream_logs() -> Iterator[None]:
+    """Hides the layer tables and summaries the upstream package logs while it builds models."""
+    logging.disable(logging.INFO)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        logging.disable(logging.NOTSET)
 
 
 @torch.inference_mode()

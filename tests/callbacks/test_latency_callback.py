@@ -65,3 +65,27 @@ def test_rejects_bad_arguments():
         LatencyCallback(when="middle")
     with pytest.raises(ValueError, match="num_images"):
         LatencyCallback(num_images=0)
+
+
+def test_channels_last_times_a_channels_last_copy():
+    yoloz = pytest.importorskip("yoloz")
+    model = yoloz.build_model("yolov5_n", num_classes=2)
+    callback = LatencyCallback(num_images=2, warmup=0, channels_last=True, log=False)
+    timed = callback._prepare(model, torch.device("cpu"), half=False)
+    weights = [m.weight for m in timed.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert all(w.is_contiguous(memory_format=torch.channels_last) for w in weights)
+    image = torch.randint(0, 256, (3, 64, 64), dtype=torch.uint8)
+    with torch.no_grad():
+        expected = model.eval()(image.float().div(255).unsqueeze(0))
+        got = timed(
+            image.float().div(255).unsqueeze(0).contiguous(memory_format=torch.channels_last)
+        )
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-3)
+    res = callback.measure(model, iter([image] * 3), "cpu")
+    assert res["memory_format"] == "channels_last"
+    assert (
+        LatencyCallback(num_images=1, warmup=0, log=False).measure(model, iter([image] * 2), "cpu")[
+            "memory_format"
+        ]
+        == "contiguous"
+    )

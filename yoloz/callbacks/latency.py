@@ -32,7 +32,8 @@ class LatencyCallback(L.Callback):
     is cycled when it has fewer). Each phase is timed with ``time.perf_counter`` and, on a
     GPU, ``torch.cuda.synchronize`` before every reading:
 
-    - preprocess: uint8 ``[3, H, W]`` to the device, to float (or half), ``/ 255``, add batch;
+    - preprocess: uint8 ``[3, H, W]`` to the device, to float (or half), ``/ 255``, add batch
+      (and, with ``channels_last``, to that memory format);
     - inference: the model's forward pass to decoded ``[1, N, 5 + nc]``;
     - nms: :func:`yoloz.ops.non_max_suppression` (evaluation settings by default);
     - total: the sum of the three.
@@ -49,6 +50,9 @@ class LatencyCallback(L.Callback):
         use_ema: time the EMA model when the module has one.
         half: fp16 on CUDA devices (ignored on the CPU).
         fuse: fold BatchNorm first (the study's deployed form).
+        channels_last: run model and input in channels-last memory format (on the 2-core CPU
+            about 1.1x faster for yolov5_s and 1.3x for yoloz_s; off by default, as YOLOv5
+            measures in the contiguous layout).
         conf_thres: NMS confidence threshold.
         iou_thres: NMS IoU threshold.
         max_det: NMS detections per image.
@@ -63,6 +67,7 @@ class LatencyCallback(L.Callback):
         use_ema: bool = True,
         half: bool = True,
         fuse: bool = True,
+        channels_last: bool = False,
         conf_thres: float = EVAL_CONF_THRES,
         iou_thres: float = EVAL_IOU_THRES,
         max_det: int = EVAL_MAX_DET,
@@ -79,6 +84,7 @@ class LatencyCallback(L.Callback):
         self.use_ema = use_ema
         self.half = half
         self.fuse = fuse
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
         self.nms_kwargs = {"conf_thres": conf_thres, "iou_thres": iou_thres, "max_det": max_det}
         self.log = log
         self.results: dict[str, Any] = {}
@@ -165,7 +171,7 @@ class LatencyCallback(L.Callback):
             timed = timed.fuse()
         for p in timed.parameters():
             p.requires_grad_(False)
-        return timed
+        return timed.to(memory_format=self.memory_format)
 
     def _time_one(
         self,
@@ -179,6 +185,7 @@ class LatencyCallback(L.Callback):
         sync()
         t0 = time.perf_counter()
         x = image.to(device, non_blocking=True).to(dtype).div_(255.0).unsqueeze(0)
+        x = x.contiguous(memory_format=self.memory_format)
         sync()
         t1 = time.perf_counter()
         out = model(x)
@@ -222,6 +229,9 @@ class LatencyCallback(L.Callback):
                 "num_images": self.num_images,
                 "warmup": self.warmup,
                 "fused": bool(self.fuse),
+                "memory_format": "channels_last"
+                if self.memory_format == torch.channels_last
+                else "contiguous",
                 "device": device_name(device),
                 "precision": "fp16" if half else "fp32",
             }

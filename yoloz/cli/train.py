@@ -381,6 +381,7 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
         latency = LatencyCallback(
             num_images=int(cfg.get("latency_images", 100)),
             warmup=int(cfg.get("latency_warmup", 10)),
+            channels_last=bool(cfg.get("latency_channels_last", False)),
         )
         results = run_test(
             test_module, datamodule, cfg.trainer, out_dir, config=resolved, callbacks=[latency]

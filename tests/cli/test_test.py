@@ -178,6 +178,7 @@ def test_command_line_with_data_file(trained_run, tmp_path):
             f"ckpt={trained_run / 'best.ckpt'}",
             f"data={data_yaml}",
             "class_subset=[orange]",
+            "latency.channels_last=true",
             f"hydra.run.dir={run_dir}",
             *args,
         ],
@@ -190,7 +191,9 @@ def test_command_line_with_data_file(trained_run, tmp_path):
     assert "Test results" in output and "subset (orange)" in output and "Latency" in output
     for name in ("results.json", "predictions.json", "metrics.csv", "pr_curves.png"):
         assert (run_dir / name).is_file(), name
-    assert json.loads((run_dir / "results.json").read_text())["class_subset"] == ["orange"]
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["class_subset"] == ["orange"]
+    assert json.dumps(results).count('"memory_format": "channels_last"') == 1
 
 
 def _reported(cfg, capsys) -> tuple[int, str]:

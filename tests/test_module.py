@@ -412,3 +412,62 @@ def test_gradients_are_clipped_before_each_optimizer_step(tmp_path):
     trainer = tiny_trainer(tmp_path, max_epochs=1, limit_train_batches=2)
     trainer.fit(module, datamodule=tiny_datamodule(tmp_path))
     assert len(norms) == 2 and all(n <= 1e-3 * 1.0001 for n in norms)
+
+
+def test_mixed_precision_clips_unscaled_gradients(tmp_path):
+    """16-mixed (fp16 autocast + GradScaler, as on a GPU): clipping sees true-scale gradients.
+
+    Lightning turns ``precision="16-mixed"`` into bf16 on the CPU, so the fp16 plugin is given
+    explicitly with torch's CPU GradScaler: the same manual-optimisation and unscaling path.
+    """
+    import lightning as L
+    from lightning.pytorch.plugins import MixedPrecision
+
+    def run(precision: str, clip: float | None) -> tuple[list[float], list[float], YoloZModule]:
+        before, after = [], []
+
+        class Recording(YoloZModule):
+            def on_before_optimizer_step(self, optimizer):
+                before.append(self._grad_norm())
+                super().on_before_optimizer_step(optimizer)
+                after.append(self._grad_norm())
+
+            def _grad_norm(self) -> float:
+                grads = [
+                    p.grad.float().norm() for p in self.model.parameters() if p.grad is not None
+                ]
+                return float(torch.linalg.vector_norm(torch.stack(grads)))
+
+        L.seed_everything(0)
+        module = Recording(
+            model=model_config("yolov5_n"),
+            num_classes=4,
+            class_names=["yellow", "blue", "orange", "large_orange"],
+            hyp=HYP,
+            img_size=64,
+            batch_size=4,
+            nominal_batch_size=4,
+            clip_grad_norm=clip,
+            autoanchor=False,
+        )
+        if precision == "16-mixed":
+            scaler = torch.amp.GradScaler("cpu")
+            extra = {"plugins": [MixedPrecision("16-mixed", "cpu", scaler=scaler)]}
+        else:
+            extra = {"precision": precision}
+        trainer = tiny_trainer(tmp_path, max_epochs=1, limit_train_batches=3, **extra)
+        trainer.fit(module, datamodule=tiny_datamodule(tmp_path))
+        if precision == "16-mixed":
+            assert trainer.precision_plugin.scaler is scaler and scaler.get_scale() > 1
+        assert trainer.global_step == 3
+        return before, after, module
+
+    full, _, _ = run("32-true", None)
+    mixed, _, _ = run("16-mixed", None)
+    finite = [(f, m) for f, m in zip(full, mixed, strict=True) if math.isfinite(m)]
+    assert finite, "every mixed-precision step overflowed"
+    # Scaled gradients would be ~65536 times larger; unscaled ones match fp32 closely.
+    assert all(0.5 < m / f < 2.0 for f, m in finite)
+    _, clipped, module = run("16-mixed", 1e-3)
+    assert all(n <= 1e-3 * 1.01 for n in clipped if math.isfinite(n))
+    assert all(torch.isfinite(p).all() for p in module.model.parameters())

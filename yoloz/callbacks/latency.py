@@ -51,8 +51,8 @@ class LatencyCallback(L.Callback):
         half: fp16 on CUDA devices (ignored on the CPU).
         fuse: fold BatchNorm first (the study's deployed form).
         channels_last: run model and input in channels-last memory format (on the 2-core CPU
-            about 1.1x faster for yolov5_s and 1.3x for yoloz_s; off by default, as YOLOv5
-            measures in the contiguous layout).
+            1.1-1.34x faster for yolov5_s and yoloz_s; off by default, as YOLOv5 measures in
+            the contiguous layout).
         conf_thres: NMS confidence threshold.
         iou_thres: NMS IoU threshold.
         max_det: NMS detections per image.

@@ -74,9 +74,12 @@ class Conv(nn.Module):
         self.conv = nn.Conv2d(c1, c2, k, s, k // 2 if p is None else p, groups=g, bias=False)
         self.bn: nn.Module = nn.BatchNorm2d(c2, eps=BN_EPS, momentum=BN_MOMENTUM)
         self.act = activation(act)
+        self.fused = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Applies conv, BatchNorm (identity once fused) and the activation."""
+        """Applies conv, BatchNorm (skipped once fused into the conv) and the activation."""
+        if self.fused:
+            return self.act(self.conv(x))
         return self.act(self.bn(self.conv(x)))
 
     def fuse(self) -> None:
@@ -84,6 +87,7 @@ class Conv(nn.Module):
         if isinstance(self.bn, nn.BatchNorm2d):
             self.conv = fuse_conv_bn(self.conv, self.bn)
             self.bn = nn.Identity()
+            self.fused = True
 
 
 @torch.no_grad()

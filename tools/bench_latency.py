@@ -28,12 +28,12 @@ import functools
 import io
 import json
 import logging
+import math
 import statistics
 import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +42,7 @@ from omegaconf import OmegaConf
 from torch import nn
 
 import yoloz
-from yoloz.models.builder import build_model_from_config
+from yoloz.models.builder import build_model_from_config, config_options
 from yoloz.models.summary import count_gflops, count_parameters
 
 
@@ -98,12 +98,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 STUDY = "study"
 
 
+@functools.cache
 def experiment_names() -> list[str]:
     """Returns the experiment overlays in ``conf/experiment/`` (e.g. ``study_fpn``)."""
-    folder = resources.files("yoloz.conf") / "experiment"
-    return sorted(
-        item.name[: -len(".yaml")] for item in folder.iterdir() if item.name.endswith(".yaml")
-    )
+    return config_options("experiment")
 
 
 def expand_study(names: Sequence[str]) -> list[str]:
@@ -266,7 +264,6 @@ def benchmark(args: argparse.Namespace) -> list[LatencyRow]:
                 name, args.num_classes, device, memory_format
             )
             gflops[ref] = count_gflops(models[ref], args.img_size)
-        torch.set_num_threads(args.threads)  # the upstream package changes thread settings
     image = torch.rand(1, 3, args.img_size, args.img_size, device=device)
     image = image.contiguous(memory_format=memory_format)
     args.matmul_gflops = matmul_gflops(device)
@@ -314,8 +311,7 @@ def format_table(rows: Sequence[LatencyRow], args: argparse.Namespace) -> str:
             f"{row.p90_ms:.1f} | {row.min_ms:.1f} | {row.ratio:.2f} x {row.baseline} |"
         )
         if args.reference:
-            has_reference = row.reference_ratio == row.reference_ratio  # not NaN
-            line += f" {row.reference_ratio:.3f} |" if has_reference else " |"
+            line += " |" if math.isnan(row.reference_ratio) else f" {row.reference_ratio:.3f} |"
         lines.append(line)
     return "\n".join(lines)
 

@@ -318,7 +318,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         num_images=int(cfg.latency.num_images),
         warmup=int(cfg.latency.warmup),
         half=bool(cfg.latency.half),
-        channels_last=bool(cfg.latency.get("channels_last", False)),
+        channels_last=bool(cfg.latency.channels_last),
     )
     outputs = TestOutputsCallback(out_dir, map_callback)
     resolved = OmegaConf.to_container(cfg, resolve=True)

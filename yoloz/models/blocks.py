@@ -84,7 +84,7 @@ class Conv(nn.Module):
 
     def fuse(self) -> None:
         """Folds the BatchNorm into the convolution in place (for inference)."""
-        if isinstance(self.bn, nn.BatchNorm2d):
+        if not self.fused:
             self.conv = fuse_conv_bn(self.conv, self.bn)
             self.bn = nn.Identity()
             self.fused = True

@@ -164,15 +164,17 @@ def build_component(part: str, node: Mapping[str, Any], **provided: Any) -> Any:
 
 def list_models() -> list[str]:
     """Returns the preset names in ``conf/model/`` (e.g. ``yolov5_s``, ``yoloz_s``)."""
-    return _yaml_names(resources.files(CONFIG_MODULE) / MODEL_GROUP)
+    return config_options(MODEL_GROUP)
 
 
 def component_configs(part: str) -> list[str]:
     """Returns the config options of a component group (``conf/model/<part>/*.yaml``)."""
-    return _yaml_names(resources.files(CONFIG_MODULE) / MODEL_GROUP / part)
+    return config_options(f"{MODEL_GROUP}/{part}")
 
 
-def _yaml_names(folder: Any) -> list[str]:
+def config_options(group: str) -> list[str]:
+    """Returns the options of a config group, e.g. ``experiment`` or ``model/neck``, sorted."""
+    folder = resources.files(CONFIG_MODULE).joinpath(*group.split("/"))
     if not folder.is_dir():
         return []
     return sorted(

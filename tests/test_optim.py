@@ -119,6 +119,30 @@ def test_lr_lambda_values():
     assert hyp_lr_lambda({**HYP, "lr_schedule": "cosine"}, 100)(25) == cosine(25)
 
 
+def v5_one_cycle(y1: float, y2: float, steps: int):
+    """YOLOv5 v5.0's ``one_cycle``, written as its train.py uses it (``one_cycle(1, lrf, E)``)."""
+    return lambda x: ((1 - math.cos(x * math.pi / steps)) / 2) * (y2 - y1) + y1
+
+
+@pytest.mark.parametrize(("epochs", "lrf"), [(300, 0.2), (100, 0.01), (7, 0.5)])
+def test_cosine_is_yolov5_v5_one_cycle(epochs, lrf):
+    ours, reference = lr_lambda(epochs, lrf, "cosine"), v5_one_cycle(1.0, lrf, epochs)
+    for epoch in (0, 1, epochs / 4, epochs / 3, epochs / 2, epochs - 1, epochs):
+        assert ours(epoch) == pytest.approx(reference(epoch), rel=1e-12, abs=1e-12)
+    assert ours(0) == pytest.approx(1.0)
+    assert ours(epochs / 3) == pytest.approx(1 - (1 - lrf) / 4)  # cos(pi/3) = 1/2
+    assert ours(epochs / 2) == pytest.approx((1 + lrf) / 2)
+    assert ours(epochs) == pytest.approx(lrf)
+
+
+def test_scratch_v5_schedule_values():
+    """lrf 0.2 over 300 epochs: 1 -> 0.6 at mid-training -> 0.2; v5.0 warm-up is >= 1000 its."""
+    lf = hyp_lr_lambda({**HYP, "lrf": 0.2, "lr_schedule": "cosine"}, 300)
+    assert [round(lf(e), 12) for e in (0, 100, 150, 300)] == [1.0, 0.8, 0.6, 0.2]
+    assert num_warmup_iters(3.0, 50, min_iters=1000) == 1000
+    assert num_warmup_iters(3.0, 500, min_iters=1000) == 1500
+
+
 def test_scheduler_steps_per_epoch():
     optimizer = build_optimizer(Tiny(), HYP, batch_size=16)
     scheduler = build_scheduler(optimizer, HYP, epochs=10)

@@ -18,7 +18,7 @@ anchor_t: 4.0  # anchor-multiple threshold of the target assignment
 label_smoothing: 0.0
 
 # Photometric augmentation
-hsv_h: 0.015  # hue shift, fraction of the hue circle
+hsv_h: 0.015  # hue gain range 1 +/- hsv_h (multiplies OpenCV hue, as YOLOv5)
 hsv_s: 0.7  # saturation gain range 1 +/- hsv_s
 hsv_v: 0.4  # value gain range 1 +/- hsv_v
 

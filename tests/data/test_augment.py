@@ -124,6 +124,44 @@ def test_hsv_zero_gain_is_identity_and_gain_changes_values():
     assert not np.array_equal(changed, img)
 
 
+def yolov5_hsv_reference(
+    img: np.ndarray, rng: np.random.Generator, gains: tuple[float, float, float]
+) -> np.ndarray:
+    """YOLOv5's HSV jitter written out per pixel: every channel is multiplied by its gain."""
+    r = rng.uniform(-1, 1, 3) * np.asarray(gains) + 1
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV).astype(np.float64)
+    hsv[..., 0] = (hsv[..., 0] * r[0]) % 180
+    hsv[..., 1] = np.clip(hsv[..., 1] * r[1], 0, 255)
+    hsv[..., 2] = np.clip(hsv[..., 2] * r[2], 0, 255)
+    return cv2.cvtColor(hsv.astype(np.uint8), cv2.COLOR_HSV2BGR)
+
+
+@pytest.mark.parametrize("seed", [0, 2, 3, 4, 11])
+@pytest.mark.parametrize(
+    "gains", [(0.015, 0.7, 0.4), (0.5, 0.0, 0.0), (0.9, 0.3, 0.9), (0.0, 0.7, 0.0)]
+)
+def test_hsv_matches_yolov5_multiplicative_hue(seed, gains):
+    img = np.random.default_rng(100 + seed).integers(0, 256, (48, 64, 3), dtype=np.uint8)
+    ours_rng, ref_rng = np.random.default_rng(seed), np.random.default_rng(seed)
+    out = augment_hsv(img.copy(), ours_rng, *gains)
+    np.testing.assert_array_equal(out, yolov5_hsv_reference(img, ref_rng, gains))
+    # Same number of draws: the rest of the pipeline's random stream is unchanged.
+    assert ours_rng.random() == ref_rng.random()
+
+
+def test_hsv_hue_gain_scales_hue_and_keeps_red():
+    """Hue 0 (pure red) is a fixed point of a hue gain; an additive shift would move it."""
+    img = np.zeros((8, 8, 3), np.uint8)
+    img[:4] = RED
+    img[4:] = (255, 0, 0)  # blue: OpenCV hue 120
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        gain = np.random.default_rng(seed).uniform(-1, 1, 3)[0] * 0.5 + 1
+        hue = cv2.cvtColor(augment_hsv(img.copy(), rng, 0.5, 0.0, 0.0), cv2.COLOR_BGR2HSV)[..., 0]
+        assert (hue[:4] == 0).all()
+        assert abs(int(hue[4, 0]) - (120 * gain) % 180) <= 1
+
+
 def test_flips_move_boxes_with_pixels():
     img = np.full((60, 80, 3), 90, np.uint8)
     img[10:20, 5:25] = RED

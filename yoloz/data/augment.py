@@ -282,12 +282,18 @@ def random_perspective(
 def augment_hsv(
     img: np.ndarray, rng: np.random.Generator, hgain: float, sgain: float, vgain: float
 ) -> np.ndarray:
-    """Random hue shift and saturation/value gains through lookup tables.
+    """Random hue, saturation and value gains through lookup tables (YOLOv5's HSV jitter).
+
+    One draw ``r = uniform(-1, 1, 3) * (hgain, sgain, vgain) + 1`` (three values from ``rng``,
+    none when every gain is 0) gives three multiplicative gains, applied in OpenCV's HSV
+    space: ``h' = (h * r[0]) % 180`` (OpenCV hue is 0..179), ``s' = clip(s * r[1], 0, 255)``
+    and ``v' = clip(v * r[2], 0, 255)``, truncated to uint8, as YOLOv5's ``augment_hsv``.
+    The hue is scaled, not shifted: a hue of 0 (red) never moves.
 
     Args:
         img: uint8 [h, w, 3] BGR, modified in place.
         rng: Random generator.
-        hgain: Hue shift range +/- fraction of the hue circle.
+        hgain: Hue gain range 1 +/- hgain.
         sgain: Saturation gain range 1 +/- sgain.
         vgain: Value gain range 1 +/- vgain.
 
@@ -296,10 +302,10 @@ def augment_hsv(
     """
     if not (hgain or sgain or vgain):
         return img
-    dh, gs, gv = rng.uniform(-1, 1, 3) * (hgain, sgain, vgain) + (0, 1, 1)
+    gh, gs, gv = rng.uniform(-1, 1, 3) * (hgain, sgain, vgain) + 1
     hue, sat, val = cv2.split(cv2.cvtColor(img, cv2.COLOR_BGR2HSV))
-    ramp = np.arange(256, dtype=np.float32)
-    lut_h = ((ramp + dh * 180) % 180).astype(np.uint8)  # OpenCV hue is 0..179
+    ramp = np.arange(256, dtype=np.float64)
+    lut_h = ((ramp * gh) % 180).astype(np.uint8)
     lut_s = np.clip(ramp * gs, 0, 255).astype(np.uint8)
     lut_v = np.clip(ramp * gv, 0, 255).astype(np.uint8)
     hsv = cv2.merge((cv2.LUT(hue, lut_h), cv2.LUT(sat, lut_s), cv2.LUT(val, lut_v)))

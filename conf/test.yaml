@@ -19,10 +19,12 @@ img_size: null
 batch_size: 16
 workers: 2
 
-# Evaluation NMS (YOLOv5's val.py settings).
+# Evaluation NMS (YOLOv5's val.py settings; multi_label: every class above conf_thres is a
+# candidate of its own).
 conf_thres: 0.001
 iou_thres: 0.6
 max_det: 300
+multi_label: true
 
 # Classes averaged again into the *_subset metrics. "auto": yellow and blue for a cone dataset
 # (the study's average), none otherwise; or a list of class names, or null for none.

@@ -8,7 +8,11 @@
 defaults:
   - _self_
   - model: ${yoloz.on_gpu:yoloz_s,yoloz_n}
+  # The study overlays' deep/wide multiples (model/multiples/*.yaml), set by experiment=study_*.
+  - model/multiples@model: null
   - data: synthetic_cones
+  # Scale of the study overlays (experiment=study_*): n, s, m, l or x.
+  - scale: s
   - hyp: scratch_low
   - trainer: default
   - callbacks: default
@@ -55,7 +59,7 @@ module:
     conf_thres: 0.001
     iou_thres: 0.6
     max_det: 300
-    multi_label: false
+    multi_label: true  # YOLOv5's val.py: every class above conf_thres is a candidate
 
 paths:
   runs_dir: runs/train

@@ -471,3 +471,43 @@ def test_mixed_precision_clips_unscaled_gradients(tmp_path):
     _, clipped, module = run("16-mixed", 1e-3)
     assert all(n <= 1e-3 * 1.01 for n in clipped if math.isfinite(n))
     assert all(torch.isfinite(p).all() for p in module.model.parameters())
+
+
+# ------------------------------------------------------------------ evaluation NMS settings
+
+
+def test_validation_nms_follows_yolov5_val(monkeypatch):
+    from hydra import compose, initialize_config_module
+
+    import yoloz.ops
+    from yoloz.cli.train import compose_config
+
+    expected = {"conf_thres": 0.001, "iou_thres": 0.6, "max_det": 300, "multi_label": True}
+    module = tiny_module()
+    assert module.hparams.eval_cfg == expected
+    assert dict(compose_config([]).module.eval_cfg) == expected
+    with initialize_config_module("yoloz.conf", version_base="1.3"):
+        test_cfg = compose(config_name="test", overrides=["ckpt=x"])
+    assert {k: test_cfg[k] for k in expected} == expected
+    seen = {}
+
+    def spy(pred, **kwargs):
+        seen.update(kwargs)
+        return [pred.new_zeros((0, 6)) for _ in pred]
+
+    monkeypatch.setattr(yoloz.ops, "non_max_suppression", spy)
+    batch = {"images": torch.zeros(1, 3, 64, 64, dtype=torch.uint8), "meta": [_meta()]}
+    module._eval_step(batch, "val")
+    assert seen == expected
+
+
+def _meta() -> dict:
+    return {
+        "path": "a.png",
+        "image_id": 0,
+        "orig_shape": (64, 64),
+        "ratio": (1.0, 1.0),
+        "pad": (0.0, 0.0),
+        "boxes": torch.zeros(0, 4),
+        "labels": torch.zeros(0, dtype=torch.int64),
+    }

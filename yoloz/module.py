@@ -45,6 +45,7 @@ import yaml
 from torch import Tensor, nn
 
 from yoloz.errors import CheckpointError, ConfigError, YolozError
+from yoloz.ops import EVAL_CONF_THRES, EVAL_IOU_THRES, EVAL_MAX_DET, EVAL_MULTI_LABEL
 from yoloz.optim import (
     ModelEMA,
     apply_warmup,
@@ -64,7 +65,12 @@ warnings.filterwarnings("ignore", message=r"Using ModelCheckpoint with manual op
 #: Key under which the module's own training state is stored in a checkpoint.
 STATE_KEY = "yoloz_state"
 
-DEFAULT_EVAL = {"conf_thres": 0.001, "iou_thres": 0.6, "max_det": 300, "multi_label": False}
+DEFAULT_EVAL = {
+    "conf_thres": EVAL_CONF_THRES,
+    "iou_thres": EVAL_IOU_THRES,
+    "max_det": EVAL_MAX_DET,
+    "multi_label": EVAL_MULTI_LABEL,
+}
 
 
 class NonFiniteLossError(YolozError):

@@ -15,13 +15,16 @@ import torch
 from torch import Tensor
 from torchvision.ops import batched_nms
 
-# Thresholds of the two uses of NMS (YOLOv5's val.py and detect.py defaults).
+# Settings of the two uses of NMS (YOLOv5's val.py and detect.py defaults): evaluation keeps
+# every class above the threshold as its own candidate (multi-label), detection the best one.
 EVAL_CONF_THRES = 0.001
 EVAL_IOU_THRES = 0.6
 EVAL_MAX_DET = 300
+EVAL_MULTI_LABEL = True
 DETECT_CONF_THRES = 0.25
 DETECT_IOU_THRES = 0.45
 DETECT_MAX_DET = 1000
+DETECT_MULTI_LABEL = False
 
 # At most this many candidates per image enter NMS (highest scores first); guards against
 # an untrained model that scores every anchor above the threshold.

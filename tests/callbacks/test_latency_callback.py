@@ -1,7 +1,7 @@
 import lightning as L
 import pytest
 import torch
-from tiny_fixtures import TinyDetector, TinyModule, loader
+from tiny_fixtures import TinyModule, loader
 
 from yoloz.callbacks import LatencyCallback, format_latency
 
@@ -43,11 +43,26 @@ def test_latency_in_a_test_run(tmp_path):
     assert "inference" in format_latency(res)
 
 
-def test_prefers_ema_and_can_be_told_not_to():
-    module = TinyModule()
-    module.ema = TinyDetector(2)
-    assert LatencyCallback().model_to_time(module) is module.ema
+def test_times_the_fused_ema_weights_of_the_real_module():
+    from yoloz.models import model_config
+    from yoloz.module import YoloZModule
+
+    module = YoloZModule(model_config("yolov5_n"), 2, ["a", "b"], {}, img_size=64, batch_size=2)
+    callback = LatencyCallback(num_images=2, warmup=0, log=False)
+    assert callback.model_to_time(module) is module.eval_model is module.ema.module
     assert LatencyCallback(use_ema=False).model_to_time(module) is module.model
+    image = torch.randint(0, 256, (3, 64, 64), dtype=torch.uint8)
+    res = callback.measure(callback.model_to_time(module), iter([image] * 3), "cpu")
+    assert res["fused"] and res["batchnorm_layers"] == 0  # every BatchNorm folded
+    unfused = LatencyCallback(num_images=1, warmup=0, fuse=False, log=False)
+    assert unfused.measure(module.model, iter([image] * 2), "cpu")["batchnorm_layers"] == 57
+
+
+def test_refuses_to_time_unfusable_models_or_modules_without_eval_model():
+    with pytest.raises(TypeError, match="fuse"):
+        LatencyCallback(log=False).measure(torch.nn.Conv2d(3, 3, 1), iter([]), "cpu")
+    with pytest.raises(TypeError, match="eval_model"):
+        LatencyCallback().model_to_time(L.LightningModule())
 
 
 def test_measure_on_a_real_detector():

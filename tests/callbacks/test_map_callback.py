@@ -83,6 +83,26 @@ def test_input_frame_changes_only_binning(tmp_path):
     assert logged["val/map50"] == pytest.approx(float(expected(12)["map50"]), abs=1e-4)
 
 
+def test_test_results_carry_the_bins_of_both_frames(tmp_path):
+    edges = {"class_subset": ["blue"], "area_edges": (64.0, 256.0)}  # boxes are 3-23 px
+    both = SizeBinnedMAPCallback(**edges, print_table=False)
+    trainer([both], tmp_path).test(TinyModule(), loader(12), verbose=False)
+    inp = SizeBinnedMAPCallback(**edges, frame="input", print_table=False)
+    trainer([inp], tmp_path).test(TinyModule(), loader(12), verbose=False)
+    got, ref_input = both.plain_results("test"), inp.plain_results("test")
+    ref_original = expected(12, **edges)
+    bin_keys = [k for k in ref_original if {"small", "medium", "large"} & set(k.split("_"))]
+    assert {"map50_small", "map_large", "mar_medium", "map50_small_subset"} <= set(bin_keys)
+    for key in bin_keys:
+        assert got[key] == pytest.approx(float(ref_original[key]), abs=1e-6), key
+        assert got[f"{key}_input"] == pytest.approx(ref_input[key], abs=1e-6), key
+        assert ref_input[f"{key}_original"] == pytest.approx(got[key], abs=1e-6), key
+    # the 48x96 images shrink by 2/3 into the 64 px input, so binning there differs
+    assert any(got[k] != got[f"{k}_input"] for k in bin_keys)
+    assert "map50_input" not in got  # only size-bin keys depend on the frame
+    assert not any(k.endswith("_input") for k in both.plain_results("val"))
+
+
 def test_missing_outputs_raise_clear_error(tmp_path):
     class Silent(TinyModule):
         def validation_step(self, batch, batch_idx):

@@ -109,7 +109,11 @@ class TinyModule(L.LightningModule):
         super().__init__()
         self.save_hyperparameters()
         self.model = TinyDetector(num_classes)
-        self.ema = None
+
+    @property
+    def eval_model(self) -> TinyDetector:
+        """The model evaluated and timed (YoloZModule's contract; no EMA here)."""
+        return self.model
 
     def _step(self, batch: dict) -> dict:
         preds = [fake_predictions(m) for m in batch["meta"]]

@@ -13,7 +13,13 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from yoloz.ops import EVAL_CONF_THRES, EVAL_IOU_THRES, EVAL_MAX_DET, non_max_suppression
+from yoloz.ops import (
+    EVAL_CONF_THRES,
+    EVAL_IOU_THRES,
+    EVAL_MAX_DET,
+    EVAL_MULTI_LABEL,
+    non_max_suppression,
+)
 
 WHEN = ("start", "end")
 PHASES = ("preprocess", "inference", "nms", "total")
@@ -24,9 +30,11 @@ LOGGED_FIGURES = ("fps", "params", "gflops")
 class LatencyCallback(L.Callback):
     """Times pre-processing, inference and NMS of single images, as the study does.
 
-    Protocol: a deep copy of the evaluation model (``pl_module.ema`` when present and
-    ``use_ema``, else ``pl_module.model``) with BatchNorm folded into the convolutions
-    (``.fuse()``), in eval mode on the module's device, fp16 on a GPU when ``half`` (else fp32).
+    Protocol: a deep copy of the model the module evaluates (``pl_module.eval_model``: the EMA
+    weights when the module keeps them; ``pl_module.model`` with ``use_ema=False``) with
+    BatchNorm folded into the convolutions (``.fuse()``; a model without ``fuse`` is an error
+    while ``fuse`` is on), in eval mode on the module's device, fp16 on a GPU when ``half``
+    (else fp32).
     Images come one at a time (batch 1) from the test dataloader at the test image size,
     letterboxed already. ``warmup`` untimed images, then ``num_images`` timed ones (the loader
     is cycled when it has fewer). Each phase is timed with ``time.perf_counter`` and, on a
@@ -47,7 +55,8 @@ class LatencyCallback(L.Callback):
         num_images: timed images.
         warmup: untimed images first.
         when: "start" or "end" of the test epoch.
-        use_ema: time the EMA model when the module has one.
+        use_ema: time ``pl_module.eval_model`` (the EMA weights when there are any); False
+            times ``pl_module.model``, the raw weights.
         half: fp16 on CUDA devices (ignored on the CPU).
         fuse: fold BatchNorm first (the study's deployed form).
         channels_last: run model and input in channels-last memory format (on the 2-core CPU
@@ -56,6 +65,7 @@ class LatencyCallback(L.Callback):
         conf_thres: NMS confidence threshold.
         iou_thres: NMS IoU threshold.
         max_det: NMS detections per image.
+        multi_label: NMS candidates per class (evaluation) rather than per box.
         log: log the numbers through the module (off for use outside a Trainer).
     """
 
@@ -71,6 +81,7 @@ class LatencyCallback(L.Callback):
         conf_thres: float = EVAL_CONF_THRES,
         iou_thres: float = EVAL_IOU_THRES,
         max_det: int = EVAL_MAX_DET,
+        multi_label: bool = EVAL_MULTI_LABEL,
         log: bool = True,
     ) -> None:
         super().__init__()
@@ -85,7 +96,12 @@ class LatencyCallback(L.Callback):
         self.half = half
         self.fuse = fuse
         self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
-        self.nms_kwargs = {"conf_thres": conf_thres, "iou_thres": iou_thres, "max_det": max_det}
+        self.nms_kwargs = {
+            "conf_thres": conf_thres,
+            "iou_thres": iou_thres,
+            "max_det": max_det,
+            "multi_label": multi_label,
+        }
         self.log = log
         self.results: dict[str, Any] = {}
 
@@ -118,13 +134,18 @@ class LatencyCallback(L.Callback):
             pl_module.log_dict(numbers, sync_dist=False, rank_zero_only=True)
 
     def model_to_time(self, pl_module: L.LightningModule) -> nn.Module:
-        """The module's EMA model (if any and ``use_ema``) or its model."""
-        ema = getattr(pl_module, "ema", None)
-        if self.use_ema and isinstance(ema, nn.Module):
-            return ema
-        model = getattr(pl_module, "model", None)
+        """The model the module evaluates (``eval_model``), or ``model`` with ``use_ema=False``.
+
+        Raises:
+            TypeError: the module does not offer that model as an ``nn.Module``.
+        """
+        name = "eval_model" if self.use_ema else "model"
+        model = getattr(pl_module, name, None)
         if not isinstance(model, nn.Module):
-            raise AttributeError(f"{type(pl_module).__name__} has no .model to time")
+            raise TypeError(
+                f"LatencyCallback times {type(pl_module).__name__}.{name}, which must be the "
+                f"detector (an nn.Module), got {type(model).__name__}"
+            )
         return model
 
     @torch.inference_mode(False)
@@ -145,6 +166,9 @@ class LatencyCallback(L.Callback):
         on_gpu = device.type == "cuda"
         half = bool(self.half and on_gpu)
         timed = self._prepare(model, device, half)
+        batchnorm_layers = sum(
+            isinstance(m, nn.modules.batchnorm._BatchNorm) for m in timed.modules()
+        )
         first = next(images)
         size = (int(first.shape[-2]), int(first.shape[-1]))
         params = sum(p.numel() for p in model.parameters())
@@ -162,12 +186,17 @@ class LatencyCallback(L.Callback):
                 if i >= self.warmup:
                     for phase, value in zip(PHASES, times, strict=True):
                         samples[phase].append(value)
-        return self._summarise(samples, params, gflops, size, device, half)
+        return self._summarise(samples, params, gflops, size, device, half, batchnorm_layers)
 
     def _prepare(self, model: nn.Module, device: torch.device, half: bool) -> nn.Module:
         """A fused eval-mode copy on the device (fp32; halved after the FLOP count)."""
         timed = copy.deepcopy(model).float().to(device).eval()
-        if self.fuse and hasattr(timed, "fuse"):
+        if self.fuse:
+            if not callable(getattr(timed, "fuse", None)):
+                raise TypeError(
+                    f"LatencyCallback(fuse=True) needs a model with .fuse(); "
+                    f"{type(timed).__name__} has none (pass fuse=False to time it unfused)"
+                )
             timed = timed.fuse()
         for p in timed.parameters():
             p.requires_grad_(False)
@@ -210,6 +239,7 @@ class LatencyCallback(L.Callback):
         size: tuple[int, int],
         device: torch.device,
         half: bool,
+        batchnorm_layers: int,
     ) -> dict[str, Any]:
         """Median, p90 and mean per phase and the descriptive fields."""
         out: dict[str, Any] = {}
@@ -229,6 +259,7 @@ class LatencyCallback(L.Callback):
                 "num_images": self.num_images,
                 "warmup": self.warmup,
                 "fused": bool(self.fuse),
+                "batchnorm_layers": batchnorm_layers,
                 "memory_format": "channels_last"
                 if self.memory_format == torch.channels_last
                 else "contiguous",

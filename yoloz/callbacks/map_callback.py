@@ -42,7 +42,11 @@ class SizeBinnedMAPCallback(L.Callback):
     (``yoloz.ops.detections_to_original`` and ``yoloz.ops.targets_from_meta`` build these from
     NMS output and the batch's ``meta``). With ``frame="input"`` the callback maps both to
     network-input pixels with each image's ``meta["ratio"]`` and ``meta["pad"]`` before
-    binning by area.
+    binning by area. With ``both_frames`` (default) the test results also hold every size-bin
+    key binned in the other frame, with its name as a suffix: ``map50_small_input``,
+    ``map_medium_subset_input``, ... for the default original frame (IoU does not depend on
+    the frame, so only the binning differs; the study defines "small" in the input image,
+    COCO in the original).
 
     At the end of each validation/test epoch every scalar of the metric is logged as
     ``val/<key>`` / ``test/<key>`` (``val/map50``, ``val/map50_small``, ... and the ``_subset``
@@ -57,6 +61,7 @@ class SizeBinnedMAPCallback(L.Callback):
         area_edges: size-bin edges in squared pixels.
         bin_names: names of the bins (default small/medium/large).
         frame: "original" (default, COCO convention) or "input" pixels for the size bins.
+        both_frames: also bin the test results in the other frame (keys ``*_<frame>``).
         plot_dir: folder for the test plots; None writes none.
         confusion_conf: score threshold of the confusion matrix.
         confusion_iou: IoU threshold of the confusion matrix.
@@ -71,6 +76,7 @@ class SizeBinnedMAPCallback(L.Callback):
         area_edges: Sequence[float] = DEFAULT_AREA_EDGES,
         bin_names: Sequence[str] | None = None,
         frame: str = "original",
+        both_frames: bool = True,
         plot_dir: str | Path | None = None,
         confusion_conf: float = 0.25,
         confusion_iou: float = 0.45,
@@ -85,6 +91,7 @@ class SizeBinnedMAPCallback(L.Callback):
         self.area_edges = tuple(float(e) for e in area_edges)
         self.bin_names = tuple(bin_names) if bin_names else None
         self.frame = frame
+        self.other_frame = next(f for f in FRAMES if f != frame) if both_frames else None
         self.plot_dir = Path(plot_dir) if plot_dir is not None else None
         self.confusion_conf = float(confusion_conf)
         self.confusion_iou = float(confusion_iou)
@@ -104,40 +111,64 @@ class SizeBinnedMAPCallback(L.Callback):
 
     # ------------------------------------------------------------------ metric life cycle
 
+    def _other_frame_key(self, stage: str) -> str | None:
+        """Key of the stage's second metric (binned in the other frame), if it has one."""
+        return f"{stage}_{self.other_frame}" if stage == "test" and self.other_frame else None
+
     def _start(self, stage: str, pl_module: L.LightningModule) -> None:
         num_classes, class_names = _classes_of(pl_module)
         metric = self._metrics.get(stage)
         if metric is None or metric.num_classes != num_classes:
-            metric = SizeBinnedMAP(
-                num_classes,
-                class_names=class_names,
-                class_subset=self.class_subset,
-                max_detections=self.max_detections,
-                area_edges=self.area_edges,
-                bin_names=self.bin_names,
-            )
-            self._metrics[stage] = metric
+            self._metrics[stage] = self._new_metric(num_classes, class_names)
             self._confusions[stage] = DetectionConfusionMatrix(
                 num_classes, conf_thres=self.confusion_conf, iou_thres=self.confusion_iou
             )
+            other = self._other_frame_key(stage)
+            if other is not None:
+                self._metrics[other] = self._new_metric(num_classes, class_names)
         # On the module's device so that DDP gathers work with any backend (NCCL included).
-        for m in (metric, self._confusions[stage]):
+        other = self._other_frame_key(stage)
+        running = [self._metrics[stage], self._confusions[stage]]
+        for m in running + ([self._metrics[other]] if other else []):
             m.reset()
             m.to(pl_module.device)
 
+    def _new_metric(self, num_classes: int, class_names: list[str] | None) -> SizeBinnedMAP:
+        return SizeBinnedMAP(
+            num_classes,
+            class_names=class_names,
+            class_subset=self.class_subset,
+            max_detections=self.max_detections,
+            area_edges=self.area_edges,
+            bin_names=self.bin_names,
+        )
+
     def _update(self, stage: str, outputs: Any, batch: Any) -> None:
         preds, target = _check_outputs(outputs, stage)
-        if self.frame == "input":
+        framed = {"original": (preds, target)}
+        if self.frame == "input" or self._other_frame_key(stage):
             metas = batch["meta"]
-            preds = [_to_input_frame(p, m) for p, m in zip(preds, metas, strict=True)]
-            target = [_to_input_frame(t, m) for t, m in zip(target, metas, strict=True)]
+            framed["input"] = (
+                [_to_input_frame(p, m) for p, m in zip(preds, metas, strict=True)],
+                [_to_input_frame(t, m) for t, m in zip(target, metas, strict=True)],
+            )
+        preds, target = framed[self.frame]
         self._metrics[stage].update(preds, target)
+        other = self._other_frame_key(stage)
+        if other is not None:
+            self._metrics[other].update(*framed[self.other_frame])
         if stage == "test":
             self._confusions[stage].update(preds, target)
 
     def _finish(self, stage: str, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         metric = self._metrics[stage]
         results = {k: v.detach().cpu() for k, v in metric.compute().items()}
+        other = self._other_frame_key(stage)
+        if other is not None:
+            bins = set(metric.bin_names)
+            for key, value in self._metrics[other].compute().items():
+                if bins & set(key.split("_")):
+                    results[f"{key}_{self.other_frame}"] = value.detach().cpu()
         self.results[stage] = results
         self.details[stage] = metric.details
         scalars = {f"{stage}/{k}": float(v) for k, v in results.items() if v.numel() == 1}

@@ -285,7 +285,10 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         if not 0.0 <= float(cfg[key]) <= 1.0:
             raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
     module.hparams.eval_cfg.update(
-        conf_thres=float(cfg.conf_thres), iou_thres=float(cfg.iou_thres), max_det=int(cfg.max_det)
+        conf_thres=float(cfg.conf_thres),
+        iou_thres=float(cfg.iou_thres),
+        max_det=int(cfg.max_det),
+        multi_label=bool(cfg.multi_label),
     )
     module.hparams.img_size = img_size
 

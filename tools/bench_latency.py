@@ -18,6 +18,7 @@ Example::
     python tools/bench_latency.py yolov5_n yolov5_s yoloz_n yoloz_s --img-size 640 --threads 2
     python tools/bench_latency.py yolov5_s --reference --runs 100
     python tools/bench_latency.py study --runs 30   # every study_* variant against yolov5_s
+    python tools/bench_latency.py study --scale n --img-size 256   # the variants at N
 """
 
 from __future__ import annotations
@@ -70,6 +71,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "or `study` for every study_* experiment",
     )
     parser.add_argument("--img-size", type=int, default=640, help="square input size (pixels)")
+    parser.add_argument(
+        "--scale",
+        default="s",
+        choices=config_options("scale"),
+        help="scale of the experiment overlays (their `scale=`)",
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument("--warmup", type=int, default=3, help="untimed runs per model")
     parser.add_argument("--runs", type=int, default=20, help="timed runs per model")
@@ -115,31 +122,31 @@ def expand_study(names: Sequence[str]) -> list[str]:
 
 
 @functools.cache
-def experiment_model_config(experiment: str) -> dict:
-    """Composes ``experiment=<name>`` with the training config; returns its model config."""
+def experiment_model_config(experiment: str, scale: str = "s") -> dict:
+    """Composes ``experiment=<name> scale=<scale>``; returns its model config."""
     from yoloz.cli.train import compose_config  # noqa: PLC0415  (Hydra only when asked for)
 
-    cfg = compose_config([f"experiment={experiment}"], output_dir=".")
+    cfg = compose_config([f"experiment={experiment}", f"scale={scale}"], output_dir=".")
     return OmegaConf.to_container(cfg.model, resolve=True)
 
 
-def baseline_of(name: str) -> str:
+def baseline_of(name: str, scale: str = "s") -> str:
     """Returns the YOLOv5 preset of the same scale (``yoloz_s`` -> ``yolov5_s``).
 
-    An experiment's baseline is the YOLOv5 preset of the scale of the model it overrides
-    (``study_fpn`` -> ``yolov5_s``).
+    An experiment's baseline is the YOLOv5 preset of the scale of the model it overrides at
+    the overlays' ``scale`` (``study_fpn`` -> ``yolov5_s``; at scale n ``yolov5_n``).
     """
     if name in experiment_names():
-        name = str(experiment_model_config(name)["name"])
+        name = str(experiment_model_config(name, scale)["name"])
     return f"yolov5_{name.rsplit('_', 1)[-1]}"
 
 
-def with_baselines(names: Sequence[str]) -> list[str]:
+def with_baselines(names: Sequence[str], scale: str = "s") -> list[str]:
     """Returns the names plus any missing same-scale baselines, baselines first."""
     known = yoloz.list_models()
     ordered: list[str] = []
     for name in names:
-        baseline = baseline_of(name)
+        baseline = baseline_of(name, scale)
         # An unknown preset is kept: build_model then fails with the list of presets.
         for item in (baseline, name) if baseline in known else (name,):
             if item not in ordered:
@@ -147,18 +154,22 @@ def with_baselines(names: Sequence[str]) -> list[str]:
     return ordered
 
 
-def build(name: str, num_classes: int) -> nn.Module:
+def build(name: str, num_classes: int, scale: str = "s") -> nn.Module:
     """Builds a preset (``yoloz_s``) or the model of an experiment overlay (``study_fpn``)."""
     if name in experiment_names():
-        return build_model_from_config(experiment_model_config(name), num_classes)
+        return build_model_from_config(experiment_model_config(name, scale), num_classes)
     return yoloz.build_model(name, num_classes=num_classes)
 
 
 def prepare(
-    name: str, num_classes: int, device: torch.device, memory_format: torch.memory_format
+    name: str,
+    num_classes: int,
+    device: torch.device,
+    memory_format: torch.memory_format,
+    scale: str = "s",
 ) -> tuple[nn.Module, int]:
     """Builds a model; returns it fused in eval mode, and its (unfused) parameter count."""
-    model = build(name, num_classes)
+    model = build(name, num_classes, scale)
     params = count_parameters(model)
     return model.to(device).eval().fuse().to(memory_format=memory_format), params
 
@@ -249,13 +260,15 @@ def benchmark(args: argparse.Namespace) -> list[LatencyRow]:
     """Runs the benchmark described by the parsed arguments."""
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    names = with_baselines(expand_study(args.presets))
+    names = with_baselines(expand_study(args.presets), args.scale)
     memory_format = torch.channels_last if args.channels_last else torch.contiguous_format
     models: dict[str, nn.Module] = {}
     params: dict[str, int] = {}
     gflops: dict[str, float] = {}
     for name in names:
-        models[name], params[name] = prepare(name, args.num_classes, device, memory_format)
+        models[name], params[name] = prepare(
+            name, args.num_classes, device, memory_format, args.scale
+        )
         gflops[name] = count_gflops(models[name], args.img_size)
     if args.reference:
         for name in [name for name in names if name.startswith("yolov5_")]:
@@ -277,9 +290,9 @@ def benchmark(args: argparse.Namespace) -> list[LatencyRow]:
             median_ms=medians[name],
             p90_ms=float(np.percentile(times[name], 90)),
             min_ms=min(times[name]),
-            baseline=baseline_of(name),
-            ratio=medians[name] / medians[baseline_of(name)]
-            if baseline_of(name) in medians
+            baseline=baseline_of(name, args.scale),
+            ratio=medians[name] / medians[baseline_of(name, args.scale)]
+            if baseline_of(name, args.scale) in medians
             else float("nan"),
             reference_ratio=medians[name] / medians[reference_name(name)]
             if reference_name(name) in medians

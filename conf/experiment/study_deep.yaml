@@ -1,12 +1,7 @@
 # @package _global_
-# Study variant: the S baseline with the M scale's depth multiple (deep).
+# Study variant: the baseline (study_yolov5 at `scale=`) with the next scale's depth
+# multiple ("deep"; model/multiples/deep_<scale>.yaml; at X the extrapolated 1.67).
 defaults:
-  - override /model: yolov5_s
-
-model:
-  depth_multiple: 0.67
+  - study_yolov5
+  - override /model/multiples@model: deep_${scale}
 tags: [study, study_deep]
-img_size: 640
-batch_size: 16
-trainer:
-  max_epochs: 300

@@ -1,10 +1,6 @@
 # @package _global_
-# Study variant: the S baseline with a DenseNet backbone.
+# Study variant: the baseline (study_yolov5 at `scale=`) with a DenseNet backbone.
 defaults:
-  - override /model: yolov5_s
+  - study_yolov5
   - override /model/backbone: densenet
 tags: [study, study_densenet]
-img_size: 640
-batch_size: 16
-trainer:
-  max_epochs: 300

@@ -1,10 +1,6 @@
 # @package _global_
-# Study variant: the S baseline with an FPN neck instead of PANet.
+# Study variant: the baseline (study_yolov5 at `scale=`) with an FPN neck instead of PANet.
 defaults:
-  - override /model: yolov5_s
+  - study_yolov5
   - override /model/neck: fpn
 tags: [study, study_fpn]
-img_size: 640
-batch_size: 16
-trainer:
-  max_epochs: 300

@@ -1,12 +1,7 @@
 # @package _global_
-# Study variant: the S baseline with the M scale's width multiple (wide).
+# Study variant: the baseline (study_yolov5 at `scale=`) with the next scale's width
+# multiple ("wide"; model/multiples/wide_<scale>.yaml; at X the extrapolated 1.50).
 defaults:
-  - override /model: yolov5_s
-
-model:
-  width_multiple: 0.75
+  - study_yolov5
+  - override /model/multiples@model: wide_${scale}
 tags: [study, study_wide]
-img_size: 640
-batch_size: 16
-trainer:
-  max_epochs: 300

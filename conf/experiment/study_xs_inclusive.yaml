@@ -1,13 +1,10 @@
 # @package _global_
-# Study variant: the S baseline with an extra-small map added (levels P2-P5).
+# Study variant: the baseline (study_yolov5 at `scale=`) with an extra-small map added
+# (levels P2-P5; anchors fitted to the data).
 defaults:
-  - override /model: yolov5_s
+  - study_yolov5
 
 model:
   levels: [2, 3, 4, 5]
   anchors: auto
 tags: [study, study_xs_inclusive]
-img_size: 640
-batch_size: 16
-trainer:
-  max_epochs: 300

@@ -1,9 +1,11 @@
 # @package _global_
-# Study result: YOLO-Z S (DenseNet + FPN, 3 anchors, extra-small exclusive map).
+# Study result: YOLO-Z at the scale chosen by `scale=` (the study's Table 1: S = DenseNet + FPN,
+# 3 anchors; M, L = DenseNet + FPN, 5 anchors; X = DenseNet + BiFPN, 5 anchors; all on the
+# extra-small exclusive maps P2-P4), with the protocol of study_yolov5.
 defaults:
-  - override /model: yoloz_s
+  - override /model: yoloz_${scale}
 
-tags: [study, study_yoloz_s]
+tags: [study, study_yoloz]
 img_size: 640
 batch_size: 16
 trainer:

@@ -113,13 +113,86 @@ def test_every_hparams_search_composes(option):
 
 
 def test_study_variants_change_one_component():
-    base = compose_train(["experiment=study_yolov5_s"]).model
+    base = compose_train(["experiment=study_yolov5"]).model
+    assert base.name == "yolov5_s" and (base.depth_multiple, base.width_multiple) == (0.33, 0.5)
     assert compose_train(["experiment=study_densenet"]).model.backbone.name == "densenet"
     assert compose_train(["experiment=study_bifpn"]).model.neck.name == "bifpn"
     assert list(compose_train(["experiment=study_xs_exclusive"]).model.levels) == [2, 3, 4]
     assert compose_train(["experiment=study_anchors5"]).model.anchors_per_level == 5
+    anchors3 = compose_train(["experiment=study_anchors3"]).model
+    assert anchors3.anchors_per_level == 3 and anchors3.anchors == "auto"
+    assert compose_train(["experiment=study_lr02"]).hyp.lr0 == 0.02
+    assert compose_train(["experiment=study_lr005"]).hyp.lr0 == 0.005
     assert compose_train(["experiment=study_deep"]).model.depth_multiple == 0.67
     assert base.backbone.name == "cspdarknet" and base.neck.name == "pan"
+
+
+# (depth, width) of the baseline, deep and wide variants at every scale; X extrapolates.
+SCALE_MULTIPLES = {
+    "n": ((0.33, 0.25), (0.33, 0.25), (0.33, 0.5)),
+    "s": ((0.33, 0.5), (0.67, 0.5), (0.33, 0.75)),
+    "m": ((0.67, 0.75), (1.0, 0.75), (0.67, 1.0)),
+    "l": ((1.0, 1.0), (1.33, 1.0), (1.0, 1.25)),
+    "x": ((1.33, 1.25), (1.67, 1.25), (1.33, 1.5)),
+}
+
+
+@pytest.mark.parametrize("scale", list(SCALE_MULTIPLES))
+def test_study_overlays_follow_the_scale(scale):
+    expected = dict(zip(("yolov5", "deep", "wide"), SCALE_MULTIPLES[scale], strict=True))
+    for variant, multiples in expected.items():
+        model = compose_train([f"experiment=study_{variant}", f"scale={scale}"]).model
+        assert model.name == f"yolov5_{scale}", variant
+        assert (model.depth_multiple, model.width_multiple) == multiples, variant
+    for variant in ("bifpn", "resnet50", "xs_inclusive", "anchors3", "lr005"):
+        model = compose_train([f"experiment=study_{variant}", f"scale={scale}"]).model
+        assert model.name == f"yolov5_{scale}", variant
+        assert (model.depth_multiple, model.width_multiple) == expected["yolov5"], variant
+    assert compose_train(["experiment=study_yoloz", f"scale={scale}"]).model.name == (
+        f"yoloz_{scale}"
+    )
+
+
+def test_study_deep_at_m_prints_the_m_width_and_l_depth(tmp_path):
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "yoloz.cli.train",
+            "experiment=study_deep",
+            "scale=m",
+            "--cfg",
+            "job",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    model = yaml.safe_load(proc.stdout)["model"]
+    assert model["depth_multiple"] == 1.0 and model["width_multiple"] == 0.75
+    assert model["name"] == "yolov5_m"
+
+
+def test_study_sweeps_list_every_variant():
+    ablation = compose_train(["hparams_search=study_ablation"])
+    variants = str(ablation.hydra.sweeper.params.experiment).split(",")
+    assert len(variants) == len(set(variants)) == 14
+    assert set(variants) == {o for o in options("experiment") if o.startswith("study_")}
+    paper = compose_train(["hparams_search=study_paper"])
+    assert str(paper.hydra.sweeper.params.scale).split(",") == ["s", "m", "l", "x"]
+    assert str(paper.hydra.sweeper.params.experiment) == str(
+        ablation.hydra.sweeper.params.experiment
+    )
+    assert paper.trainer.devices == 4 and "DDPStrategy" in paper.trainer.strategy._target_
+    for scale in ("s", "m", "l", "x"):  # every job of the paper's sweep
+        for variant in variants:
+            job = compose_train(
+                ["hparams_search=study_paper", f"scale={scale}", f"experiment={variant}"]
+            )
+            assert job.model.name.endswith(f"_{scale}") and job.trainer.devices == 4
+            assert job.img_size == 640 and job.trainer.max_epochs == 300 and job.batch_size == 16
 
 
 def test_quickstart_defaults_follow_the_machine():

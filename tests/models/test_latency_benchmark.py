@@ -50,7 +50,8 @@ def test_bad_image_size_is_rejected(bench):
 
 def test_experiments_are_compared_with_the_preset_they_override(bench):
     assert bench.baseline_of("study_fpn") == "yolov5_s"
-    assert bench.baseline_of("study_yoloz_s") == "yolov5_s"
+    assert bench.baseline_of("study_yoloz") == "yolov5_s"
+    assert bench.baseline_of("study_deep", "m") == "yolov5_m"
     expanded = bench.expand_study(["study"])
     assert "study_xs_exclusive" in expanded and "quickstart_cpu" not in expanded
     assert bench.with_baselines(["study_bifpn"]) == ["yolov5_s", "study_bifpn"]

@@ -1,0 +1,8 @@
+# @package scale
+# The M scale of the study overlays (experiment=study_*): baseline yolov5_m,
+# deep = depth of the next scale, wide = width of the next scale.
+name: m
+depth_multiple: 0.67
+width_multiple: 0.75
+next_depth_multiple: 1.00
+next_width_multiple: 1.00

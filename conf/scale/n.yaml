@@ -1,0 +1,8 @@
+# @package scale
+# The N scale of the study overlays (experiment=study_*): baseline yolov5_n,
+# deep = depth of the next scale, wide = width of the next scale.
+name: n
+depth_multiple: 0.33
+width_multiple: 0.25
+next_depth_multiple: 0.33
+next_width_multiple: 0.50

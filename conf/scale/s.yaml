@@ -1,0 +1,8 @@
+# @package scale
+# The S scale of the study overlays (experiment=study_*): baseline yolov5_s,
+# deep = depth of the next scale, wide = width of the next scale.
+name: s
+depth_multiple: 0.33
+width_multiple: 0.50
+next_depth_multiple: 0.67
+next_width_multiple: 0.75

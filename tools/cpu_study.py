@@ -1,0 +1,159 @@
+#!/usr/bin/env python
+"""Runs the CPU study (YOLO-Z against YOLOv5 at the N scale) job by job, resumably.
+
+The protocol is fixed here so that every variant gets exactly the same data, recipe and
+budget; see ``reports/cpu_study/README.md``. Each job is one ``yoloz-train`` process
+(``experiment=study_<variant> scale=n`` plus the protocol overrides) writing its run folder
+under ``--work`` (checkpoints stay there, out of the repository). When a job has finished, its
+small files (``results.json``, ``config.yaml``, ``anchors.yaml``, ``metrics.csv``) are copied
+to ``reports/cpu_study/runs/<job>/``; a job whose copy exists is skipped, and a job interrupted
+mid-run resumes from its ``last.ckpt``. ``--max-minutes`` stops starting new jobs after that
+long, so a chunk of work ends within a session.
+
+Usage::
+
+    python tools/cpu_study.py list
+    python tools/cpu_study.py run --max-minutes 120
+    python tools/cpu_study.py run --only study_yolov5-seed0
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+REPORT_RUNS = ROOT / "reports" / "cpu_study" / "runs"
+WORK = ROOT / "runs" / "cpu_study"
+SCALE = "n"
+KEPT_FILES = ("results.json", "config.yaml", "anchors.yaml", "metrics.csv")
+
+# The CPU quickstart recipe (conf/experiment/quickstart_cpu.yaml) on a larger synthetic set,
+# the same for every job. The lr variants keep the study's ratios (x2, x0.5) to this lr0.
+LR0 = 0.002
+PROTOCOL = (
+    f"scale={SCALE}",
+    "img_size=256",
+    "batch_size=16",
+    "nominal_batch_size=16",
+    "workers=2",
+    "trainer.max_epochs=20",
+    "++hyp.optimizer=AdamW",
+    f"hyp.lr0={LR0}",
+    "hyp.warmup_epochs=1.0",
+    "module.warmup_min_iters=10",
+    "data.synthetic.num_images=800",
+    "data.synthetic.seed=0",
+    "latency_images=50",
+    "latency_warmup=5",
+    "trainer.enable_model_summary=false",
+)
+LR_FACTORS = {"lr02": 2.0, "lr005": 0.5}
+VARIANTS = (
+    "yolov5",
+    "yoloz",
+    "resnet50",
+    "densenet",
+    "fpn",
+    "bifpn",
+    "xs_inclusive",
+    "xs_exclusive",
+    "anchors3",
+    "anchors5",
+    "deep",
+    "wide",
+    "lr02",
+    "lr005",
+)
+HEADLINE = ("yolov5", "yoloz")
+HEADLINE_SEEDS = (0, 1, 2)
+
+
+@dataclass(frozen=True)
+class Job:
+    """One training run of the study."""
+
+    variant: str
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"study_{self.variant}-seed{self.seed}"
+
+    def overrides(self) -> list[str]:
+        extra = [f"hyp.lr0={LR0 * LR_FACTORS[self.variant]:g}"] if self.variant in LR_FACTORS else []
+        return [f"experiment=study_{self.variant}", *PROTOCOL, *extra, f"seed={self.seed}"]
+
+
+def plan() -> list[Job]:
+    """The jobs in the order they run: the headline's seeds first, then the ablation."""
+    jobs = [Job(v, s) for s in HEADLINE_SEEDS for v in HEADLINE]
+    jobs += [Job(v, 0) for v in VARIANTS if v not in HEADLINE]
+    return jobs
+
+
+def is_done(job: Job) -> bool:
+    return (REPORT_RUNS / job.name / "results.json").is_file()
+
+
+def run_job(job: Job, work: Path) -> int:
+    """Trains (or resumes) one job and copies its small files into the report folder."""
+    run_dir = work / job.name
+    last = run_dir / "last.ckpt"
+    if last.is_file():
+        command = ["-m", "yoloz.cli.train", f"resume={last}", f"hydra.run.dir={run_dir}"]
+    else:
+        command = ["-m", "yoloz.cli.train", *job.overrides(), f"hydra.run.dir={run_dir}"]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with (run_dir / "train.log").open("a") as log:
+        log.write(f"\n$ python {' '.join(command)}\n")
+        log.flush()
+        code = subprocess.call([sys.executable, *command], stdout=log, stderr=log, cwd=ROOT)
+    if code == 0 and (run_dir / "results.json").is_file():
+        target = REPORT_RUNS / job.name
+        target.mkdir(parents=True, exist_ok=True)
+        for name in KEPT_FILES:
+            if (run_dir / name).is_file():
+                shutil.copy2(run_dir / name, target / name)
+    return code
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("action", choices=("list", "run"))
+    parser.add_argument("--only", nargs="*", default=None, help="job names to run")
+    parser.add_argument("--max-minutes", type=float, default=None, help="start no job after")
+    parser.add_argument("--work", type=Path, default=WORK, help="folder of the run folders")
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    jobs = [j for j in plan() if args.only is None or j.name in args.only]
+    if args.action == "list":
+        for job in jobs:
+            state = "done" if is_done(job) else "todo"
+            print(f"{state}  {job.name}  {' '.join(job.overrides())}")
+        return 0
+    start = time.monotonic()
+    for job in jobs:
+        if is_done(job):
+            continue
+        minutes = (time.monotonic() - start) / 60
+        if args.max_minutes is not None and minutes > args.max_minutes:
+            print(f"stopping after {minutes:.0f} min; the rest stays to do", flush=True)
+            break
+        print(f"{time.strftime('%H:%M:%S')} start {job.name}", flush=True)
+        code = run_job(job, args.work)
+        print(f"{time.strftime('%H:%M:%S')} end {job.name} (exit {code})", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

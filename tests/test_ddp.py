@@ -20,9 +20,12 @@ TINY = [
     "batch_size=4",
     "nominal_batch_size=4",
     "workers=0",
-    "data.synthetic.num_images=40",
+    # 33 images split 21:5:7: odd val and test splits, which a padded DistributedSampler over
+    # 2 processes would round up to 6 and 8 by repeating an image.
+    "data.synthetic.num_images=33",
     "+data.progress=false",
-    "+data.val_batch_size=1",  # per-image val losses: the mean does not depend on the split
+    # The same eval batches in 1 and 2 processes (batch losses are batch means).
+    "+data.val_batch_size=2",
     "module.anchor_generations=20",
     "module.warmup_min_iters=2",
     "trainer.enable_progress_bar=false",
@@ -40,6 +43,7 @@ def last_val_row(path: Path) -> dict[str, float]:
 
 
 def test_ddp_on_cpu_validates_like_one_process(tmp_path):
+    """2 gloo processes evaluate every val/test image once: metrics equal one process's."""
     run_dir = tmp_path / "ddp"
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
     args = [*TINY, "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2"]
@@ -58,20 +62,35 @@ def test_ddp_on_cpu_validates_like_one_process(tmp_path):
     results = json.loads((run_dir / "results.json").read_text())  # test after fit, 2 processes
     assert "map50" in results["metrics"] and results["model"] == "yolov5_n"
 
-    # the same weights, validated in one process on the same data
+    # the same weights, validated and tested in one process on the same data
     cfg = compose_config([*TINY], tmp_path / "single")
     datamodule = hydra.utils.instantiate(cfg.data, batch_size=4)
     module = YoloZModule.load_from_checkpoint(run_dir / "best.ckpt")
+    map_callback = SizeBinnedMAPCallback(print_table=False)
     trainer = L.Trainer(
         accelerator="cpu",
         devices=1,
         logger=False,
         enable_checkpointing=False,
         enable_progress_bar=False,
-        callbacks=[SizeBinnedMAPCallback(print_table=False)],
+        callbacks=[map_callback],
     )
     single = {
         k: float(v) for k, v in trainer.validate(module, datamodule, verbose=False)[0].items()
     }
+    assert len(datamodule.split_index("val").image_files) % 2 == 1
     for key in ("val/map50", "val/map", "val/map50_small", "val/loss", "val/box_loss"):
         assert single[key] == pytest.approx(ddp[key], rel=1e-5, abs=1e-6), key
+
+    tested = trainer.test(module, datamodule, verbose=False)[0]
+    assert len(datamodule.split_index("test").image_files) % 2 == 1
+    expected = map_callback.plain_results("test")
+    got = results["metrics"]
+    assert got["confusion_matrix"] == expected["confusion_matrix"]  # counts: any repeat shows
+    assert {c: v["num_gt"] for c, v in got["per_class"].items()} == {
+        c: v["num_gt"] for c, v in expected["per_class"].items()
+    }
+    for key in ("map50", "map", "map50_small", "recall"):
+        assert got[key] == pytest.approx(expected[key], rel=1e-5, abs=1e-6), key
+    for key in ("loss", "box_loss", "obj_loss"):
+        assert got[key] == pytest.approx(float(tested[f"test/{key}"]), rel=1e-5), key

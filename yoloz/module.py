@@ -520,9 +520,13 @@ class YoloZModule(L.LightningModule):
         bs = images.shape[0]
         if batch.get("targets") is not None:
             loss, parts = self._loss()([r.float() for r in raw], batch["targets"].float())
-            self.log(f"{stage}/loss", loss / bs, sync_dist=True, batch_size=bs, prog_bar=True)
+            # A float batch size: Lightning averages the per-rank counts as integers when it
+            # syncs a mean (Lightning-AI/pytorch-lightning#21859), which truncates once the
+            # unpadded evaluation sampler gives ranks different image counts.
+            weight = float(bs)
+            self.log(f"{stage}/loss", loss / bs, sync_dist=True, batch_size=weight, prog_bar=True)
             for name, value in zip(("box", "obj", "cls"), parts, strict=True):
-                self.log(f"{stage}/{name}_loss", value, sync_dist=True, batch_size=bs)
+                self.log(f"{stage}/{name}_loss", value, sync_dist=True, batch_size=weight)
         decoded = model.head.decode(raw)
         cfg = self.hparams.eval_cfg
         detections = non_max_suppression(

@@ -5,7 +5,7 @@ import torch
 from omegaconf import OmegaConf
 
 from yoloz.data import DatasetError
-from yoloz.data.datamodule import YoloDataModule, default_hyp
+from yoloz.data.datamodule import UnpaddedDistributedSampler, YoloDataModule, default_hyp
 
 SMALL = {"num_images": 30, "width": 320, "height": 192, "seed": 0, "progress": False}
 
@@ -194,6 +194,52 @@ def test_val_loader_under_a_distributed_sampler_pads_mixed_shapes(tmp_path):
     for batch in DataLoader(ds, batch_size=2, sampler=sampler, collate_fn=collate):
         assert batch["images"].shape[2] % 32 == 0 and batch["images"].shape[3] % 32 == 0
         assert len(batch["meta"]) == 2
+
+
+@pytest.mark.parametrize("group", [1, 3, 4])
+@pytest.mark.parametrize("world", [2, 3, 4, 8])
+@pytest.mark.parametrize("n", [2, 5, 7, 8, 10, 33, 101])
+def test_unpadded_sampler_yields_every_index_once(n, world, group):
+    if n < world:
+        with pytest.raises(DatasetError, match="fewer devices"):
+            UnpaddedDistributedSampler(range(n), world, 0, group)
+        return
+    shares = [list(UnpaddedDistributedSampler(range(n), world, r, group)) for r in range(world)]
+    assert sorted(i for share in shares for i in share) == list(range(n))  # no padding, no loss
+    assert all(share and share == sorted(share) for share in shares)
+    assert [len(UnpaddedDistributedSampler(range(n), world, r, group)) for r in range(world)] == [
+        len(share) for share in shares
+    ]
+    if -(-n // group) >= world:  # whole groups: each loader batch is one rect batch
+        for share in shares:
+            batches = [share[k : k + group] for k in range(0, len(share), group)]
+            assert all(len({i // group for i in b}) == 1 for b in batches)
+            assert all(b[0] % group == 0 for b in batches)
+        assert max(map(len, shares)) - min(map(len, shares)) <= group
+
+
+def test_eval_loaders_use_the_unpadded_sampler_under_ddp(dm, monkeypatch):
+    from types import SimpleNamespace
+
+    from lightning.pytorch.utilities.data import _is_dataloader_shuffled
+    from torch.utils.data.distributed import DistributedSampler
+
+    import yoloz.data.datamodule as datamodule
+
+    assert not isinstance(dm.val_dataloader().sampler, DistributedSampler)  # one process
+    monkeypatch.setattr(datamodule, "_distributed", lambda: True)
+    dm.setup("test")
+    seen: dict[str, list[int]] = {"val": [], "test": []}
+    for rank in (0, 1):
+        monkeypatch.setattr(dm, "trainer", SimpleNamespace(world_size=2, global_rank=rank))
+        for split, loader in (("val", dm.val_dataloader()), ("test", dm.test_dataloader())):
+            # Lightning keeps a DistributedSampler subclass instead of injecting a padded one.
+            assert isinstance(loader.sampler, UnpaddedDistributedSampler)
+            assert isinstance(loader.sampler, DistributedSampler)
+            assert not _is_dataloader_shuffled(loader)
+            seen[split] += [m["image_id"] for b in loader for m in b["meta"]]
+    for split, ids in seen.items():
+        assert sorted(ids) == list(range(len(dm.split_index(split).image_files))), split
 
 
 @pytest.mark.slow

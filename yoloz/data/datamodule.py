@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import logging
+import math
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,11 @@ def _plain(mapping: Mapping[str, Any] | None) -> dict[str, Any] | None:
     return {str(k): _plain(v) if isinstance(v, Mapping) else v for k, v in mapping.items()}
 
 
+def _distributed() -> bool:
+    """Whether a torch.distributed process group is running."""
+    return torch.distributed.is_available() and torch.distributed.is_initialized()
+
+
 class EpochRandomSampler(RandomSampler):
     """Random order; Lightning's per-epoch ``set_epoch`` call is forwarded to ``on_epoch``."""
 
@@ -76,6 +82,56 @@ class EpochDistributedSampler(DistributedSampler):
         """Reshuffles for the epoch and updates the epoch-dependent augmentation."""
         super().set_epoch(epoch)
         self._on_epoch(epoch)
+
+
+class UnpaddedDistributedSampler(DistributedSampler):
+    """Evaluation sampler: each rank gets a disjoint share of the dataset, without padding.
+
+    Torch's ``DistributedSampler`` (and the one Lightning injects into val/test loaders) pads the
+    dataset to a multiple of the world size, so up to ``num_replicas - 1`` images are evaluated
+    twice. Here the positions ``0..N-1`` are cut into consecutive groups of ``group_size`` (the
+    rect-val batches of :class:`~yoloz.data.dataset.YoloDataset`) and the groups are dealt to
+    the ranks round robin, in order: every position is yielded by exactly one rank, and with
+    the loader's batch size equal to ``group_size`` every loader batch is one rect batch, as in
+    a single process. Ranks may get one group more than others; evaluation has no per-batch
+    collective, so uneven batch counts do not hang. When there are fewer groups than ranks the
+    positions are dealt one by one (the collate pads mixed shapes).
+
+    Being a ``DistributedSampler`` subclass, Lightning keeps it instead of injecting its own.
+
+    Args:
+        dataset: The evaluation dataset (``len`` is needed).
+        num_replicas: World size.
+        rank: Global rank of this process.
+        group_size: Consecutive positions kept together (the evaluation batch size).
+
+    Raises:
+        DatasetError: If the dataset has fewer items than ``num_replicas`` (a rank without
+            batches would skip the epoch-end gathers of the others).
+    """
+
+    def __init__(self, dataset: Dataset, num_replicas: int, rank: int, group_size: int = 1) -> None:
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=False)
+        n = len(dataset)  # type: ignore[arg-type]
+        if n < num_replicas:
+            raise DatasetError(
+                f"{n} evaluation images for {num_replicas} processes: every process needs at "
+                "least one; evaluate with fewer devices"
+            )
+        group = max(int(group_size), 1)
+        if math.ceil(n / group) < num_replicas:
+            group = 1
+        self.group_size = group
+        starts = range(rank * group, n, num_replicas * group)
+        self.indices = [i for start in starts for i in range(start, min(start + group, n))]
+        self.num_samples = len(self.indices)
+        self.total_size = n
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return self.num_samples
 
 
 class YoloDataModule(L.LightningDataModule):
@@ -290,13 +346,27 @@ class YoloDataModule(L.LightningDataModule):
             sampler = EpochRandomSampler(dataset, self.set_epoch)
         return self._loader(dataset, self.batch_size, sampler)
 
+    def _eval_loader(self, split: str) -> DataLoader:
+        dataset = self._dataset(split)
+        trainer = self.trainer
+        sampler = None
+        if trainer is not None and trainer.world_size > 1 and _distributed():
+            sampler = UnpaddedDistributedSampler(
+                dataset, trainer.world_size, trainer.global_rank, self.val_batch_size
+            )
+        return self._loader(dataset, self.val_batch_size, sampler)
+
     def val_dataloader(self) -> DataLoader:
-        """Validation batches (letterboxed, original boxes in meta)."""
-        return self._loader(self._dataset("val"), self.val_batch_size)
+        """Validation batches (letterboxed, original boxes in meta).
+
+        Under DDP each process evaluates a disjoint share (:class:`UnpaddedDistributedSampler`),
+        so every image counts once in the gathered metrics and the synced val loss.
+        """
+        return self._eval_loader("val")
 
     def test_dataloader(self) -> DataLoader:
-        """Test batches (val when the dataset has no test split)."""
-        return self._loader(self._dataset("test"), self.val_batch_size)
+        """Test batches (val when the dataset has no test split), unpadded under DDP."""
+        return self._eval_loader("test")
 
     def predict_dataloader(self) -> DataLoader:
         """Prediction batches: images and meta only."""

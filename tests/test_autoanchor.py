@@ -5,17 +5,18 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import yaml
 
 from yoloz.autoanchor import (
     anchor_metrics,
     check_and_fit_anchors,
+    check_autoanchor,
     evolve_anchors,
     filter_small_boxes,
     kmean_anchors,
-    load_anchors_yaml,
-    save_anchors_yaml,
     sort_anchors,
 )
+from yoloz.checkpoint import read_anchors_yaml
 from yoloz.errors import ConfigError
 
 YOLOV5_ANCHORS = np.array(
@@ -175,12 +176,11 @@ class TestCheckAndFit:
             check_and_fit_anchors(self.wh, YOLOV5_ANCHORS, mode="sometimes")
 
 
-def test_yaml_round_trip(tmp_path):
-    path = save_anchors_yaml(tmp_path / "run" / "anchors.yaml", YOLOV5_ANCHORS / 3, {"bpr": 0.9})
-    np.testing.assert_array_equal(load_anchors_yaml(path), YOLOV5_ANCHORS / 3)
-    (tmp_path / "broken.yaml").write_text("anchors: [1, 2]\n")
-    with pytest.raises(ConfigError, match="broken.yaml"):
-        load_anchors_yaml(tmp_path / "broken.yaml")
+def test_autoanchor_setting():
+    for value in (True, False, "check", "force", "off"):
+        assert check_autoanchor(value) == value
+    with pytest.raises(ConfigError, match="autoanchor must be"):
+        check_autoanchor("sometimes")
 
 
 def _load_tool():
@@ -224,8 +224,12 @@ def test_tool_writes_anchors_yaml(tmp_path, capsys):
     assert tool.main([*argv, "--output", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "24 training boxes" in printed and "current anchors: BPR" in printed
-    anchors = load_anchors_yaml(out)
+    anchors = read_anchors_yaml(out)
     assert anchors.shape == (3, 3, 2)
+    # the layout of a training run's anchors.yaml (yoloz.checkpoint), the report at top level
+    written = yaml.safe_load(out.read_text())
+    assert written["levels"] == ["P3", "P4", "P5"] and written["strides"] == [8, 16, 32]
+    assert written["mode"] == "force" and written["replaced"] and written["img_size"] == 96
     assert np.all(np.diff(anchors.prod(axis=2).reshape(-1)) >= 0)
     assert sorted(p for p in (tmp_path / "ds").rglob("*")) == before  # dataset untouched
     # five per level on four levels, starting from the file just written is refused (shape)
@@ -235,4 +239,5 @@ def test_tool_writes_anchors_yaml(tmp_path, capsys):
     out5 = tmp_path / "out" / "a5.yaml"
     argv5 = [*argv, "--levels", "2", "3", "4", "5", "--anchors-per-level", "5"]
     assert tool.main([*argv5, "--output", str(out5)]) == 0
-    assert load_anchors_yaml(out5).shape == (4, 5, 2)
+    assert read_anchors_yaml(out5).shape == (4, 5, 2)
+    assert yaml.safe_load(out5.read_text())["strides"] == [4, 8, 16, 32]

@@ -5,9 +5,9 @@ import torch
 
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.evaluate import (
-    check_checkpoint_container,
     default_class_subset,
     load_for_inference,
+    load_module,
     normalise_class_name,
     resolve_class_subset,
     resolve_device,
@@ -53,23 +53,20 @@ def test_resolve_device():
         resolve_device("meta")
 
 
-def test_checkpoint_container_check(tmp_path):
+def test_load_module_rejects_what_is_no_yoloz_checkpoint(tmp_path):
+    """The checks of `yoloz.checkpoint.load_checkpoint_file` (tested there) apply here too."""
     with pytest.raises(CheckpointError, match="not found"):
-        check_checkpoint_container(tmp_path / "none.ckpt")
+        load_module(tmp_path / "none.ckpt")
     with pytest.raises(CheckpointError, match="is a folder"):
-        check_checkpoint_container(tmp_path)
+        load_module(tmp_path)
     empty = tmp_path / "empty.ckpt"
     empty.write_bytes(b"")
     with pytest.raises(CheckpointError, match="not a PyTorch zip archive"):
-        check_checkpoint_container(empty)
-    truncated = tmp_path / "truncated.ckpt"
-    torch.save({"x": torch.zeros(100)}, truncated)
-    truncated.write_bytes(truncated.read_bytes()[:200])
-    with pytest.raises(CheckpointError, match="not a PyTorch zip archive"):
-        check_checkpoint_container(truncated)
-    good = tmp_path / "good.pt"
-    torch.save({"x": torch.zeros(3)}, good)
-    check_checkpoint_container(good)
+        load_module(empty)
+    weights = tmp_path / "weights.pt"
+    torch.save({"x": torch.zeros(3)}, weights)
+    with pytest.raises(CheckpointError, match="not a Lightning checkpoint"):
+        load_module(weights)
 
 
 def test_load_for_inference_uses_fused_ema(tmp_path):

@@ -16,7 +16,9 @@ levels and anchor count: YOLOv5's defaults for P3-P5 with 3 per level) are measu
 are fitted (k-means then 1,000 generations of evolution, see `yoloz.autoanchor`), and BPR and
 anchors-above-threshold are printed before and after. The anchors written are the ones
 `yoloz.autoanchor.check_and_fit_anchors` picks for ``--mode`` (default ``force``: the fitted
-set). A model uses them with ``model.anchors=[[...]]`` or by loading the file.
+set), in the layout of a training run's ``anchors.yaml`` (`yoloz.checkpoint.write_anchors_yaml`:
+anchors, levels, strides, then the report with ``img_size`` and ``data``). A model uses them
+with ``model.anchors=[[...]]`` or by loading the file.
 """
 
 from __future__ import annotations
@@ -28,15 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from yoloz.autoanchor import (
-    MODES,
-    anchor_metrics,
-    check_and_fit_anchors,
-    load_anchors_yaml,
-    save_anchors_yaml,
-)
-from yoloz.cli.common import report_errors
-from yoloz.errors import ConfigError
+from yoloz.autoanchor import MODES, anchor_metrics, check_and_fit_anchors
+from yoloz.checkpoint import read_anchors_yaml, write_anchors_yaml
+from yoloz.errors import ConfigError, report_errors
+from yoloz.models.levels import stride_of
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -68,7 +65,7 @@ def training_box_sizes(data: str, img_size: int, progress: bool) -> np.ndarray:
 def current_anchors(args: argparse.Namespace) -> np.ndarray:
     """The anchors to compare against: ``--anchors`` or the model's initial set."""
     if args.anchors is not None:
-        anchors = load_anchors_yaml(args.anchors)
+        anchors = read_anchors_yaml(args.anchors)
         if anchors.shape[:2] != (len(args.levels), args.anchors_per_level):
             raise ConfigError(
                 f"{args.anchors}: anchors are {anchors.shape[0]} levels x {anchors.shape[1]}, "
@@ -116,8 +113,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
     print(report["message"])
     print(format_anchors(np.asarray(anchors), args.levels))
-    report = {**report, "levels": list(args.levels), "img_size": args.img_size, "data": args.data}
-    path = save_anchors_yaml(args.output, anchors, report)
+    report = {**report, "img_size": args.img_size, "data": args.data}
+    strides = [stride_of(level) for level in args.levels]
+    path = write_anchors_yaml(args.output, anchors, args.levels, strides, report)
     print(f"wrote {path}")
     return 0
 

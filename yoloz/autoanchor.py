@@ -18,18 +18,17 @@ The procedure follows YOLOv5's auto-anchor:
 - The result is sorted by area and split into levels, smallest anchors on the finest level.
 
 All randomness comes from one seeded `numpy.random.Generator`, so a seed gives one answer.
+
+Training runs the check at fit start through `yoloz.callbacks.AutoAnchor`; ``anchors.yaml`` is
+written and read by `yoloz.checkpoint.write_anchors_yaml` / `read_anchors_yaml`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import yaml
-from scipy.cluster.vq import ClusterError, kmeans2
 from tqdm.auto import tqdm
 
 from yoloz.errors import ConfigError
@@ -48,6 +47,19 @@ MUTATION_CLIP = (0.3, 3.0)
 MAX_FIT_BOXES = 50_000
 #: Modes of `check_and_fit_anchors`.
 MODES = ("check", "auto", "force", "off")
+#: Values of the ``autoanchor`` setting (module hyperparameter, `yoloz.callbacks.AutoAnchor`).
+SETTINGS = (True, False, "check", "force", "off")
+
+
+def check_autoanchor(value: bool | str) -> bool | str:
+    """Validates the ``autoanchor`` setting (True, False, "check", "force" or "off").
+
+    Raises:
+        ConfigError: For any other value.
+    """
+    if isinstance(value, bool) or value in ("check", "force", "off"):
+        return value
+    raise ConfigError(f"autoanchor must be true, false, 'check', 'force' or 'off', got {value!r}")
 
 
 def _as_wh(wh: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -127,6 +139,8 @@ def _kmeans_candidates(
     values: np.ndarray, num_anchors: int, rng: np.random.Generator, restarts: int
 ) -> list[np.ndarray]:
     """``restarts`` k-means++ solutions ``[K, 2]`` of ``values`` divided by their std."""
+    from scipy.cluster.vq import ClusterError, kmeans2  # imported on first fit (0.3 s)
+
     scale = _safe_std(values)
     candidates = []
     for _ in range(restarts):
@@ -376,42 +390,3 @@ def check_and_fit_anchors(
     if isinstance(anchors, torch.Tensor):
         return torch.as_tensor(fitted, dtype=anchors.dtype, device=anchors.device), report
     return fitted, report
-
-
-def save_anchors_yaml(
-    path: str | Path, anchors: np.ndarray | torch.Tensor, report: Mapping[str, Any] | None = None
-) -> Path:
-    """Writes anchors (and a report) as YAML: ``{anchors: [[[w, h], ...], ...], report: {...}}``.
-
-    Args:
-        path: Output file.
-        anchors: ``[L, A, 2]`` anchors in pixels.
-        report: Optional report of `check_and_fit_anchors`.
-
-    Returns:
-        The path written.
-    """
-    path = Path(path)
-    content: dict[str, Any] = {
-        "anchors": [[[float(v) for v in pair] for pair in level] for level in _to_numpy(anchors)]
-    }
-    if report is not None:
-        content["report"] = dict(report)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(yaml.safe_dump(content, sort_keys=False, default_flow_style=None))
-    return path
-
-
-def load_anchors_yaml(path: str | Path) -> np.ndarray:
-    """Reads the anchors of a file written by `save_anchors_yaml`: ``[L, A, 2]`` pixels."""
-    path = Path(path)
-    try:
-        content = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as error:
-        raise ConfigError(f"{path}: cannot read anchors ({error})") from error
-    if not isinstance(content, dict) or "anchors" not in content:
-        raise ConfigError(f"{path}: no 'anchors' key")
-    anchors = np.asarray(content["anchors"], dtype=np.float64)
-    if anchors.ndim != 3 or anchors.shape[-1] != 2:
-        raise ConfigError(f"{path}: anchors must be [levels][anchors][2], got {anchors.shape}")
-    return anchors

@@ -1,14 +1,14 @@
 """Loading checkpoints for inference and running a model on a dataset split.
 
 `load_for_inference` turns a training checkpoint into a fused evaluation model (the EMA
-weights when the checkpoint has them), always through ``torch.load(weights_only=True)``.
+weights when the checkpoint has them), always through ``torch.load(weights_only=True)``
+(`yoloz.checkpoint.load_checkpoint_file`).
 """
 
 from __future__ import annotations
 
 import copy
 import re
-import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -16,9 +16,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from yoloz.errors import CheckpointError, ConfigError
+from yoloz.errors import ConfigError
 
-ZIP_MAGIC = b"PK\x03\x04"
 # The study reports metrics averaged over the yellow and blue cones.
 STUDY_SUBSET = ("yellow", "blue")
 CONE_ALIASES = {"big_orange": "large_orange", "orange_large": "large_orange"}
@@ -57,31 +56,6 @@ def resolve_device(name: str | torch.device | None) -> torch.device:
     return device
 
 
-def check_checkpoint_container(path: Path) -> None:
-    """Checks that ``path`` is a file in torch's zip container (every Lightning checkpoint is).
-
-    Telling a random or truncated file apart up front gives a clearer message than the
-    unpickler's complaint about it.
-
-    Raises:
-        CheckpointError: If the file is missing, is a folder, or is not a zip archive.
-    """
-    if path.is_dir():
-        raise CheckpointError(f"{path}: is a folder, not a checkpoint file")
-    if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint file not found")
-    try:
-        with path.open("rb") as handle:
-            magic = handle.read(4)
-    except OSError as exc:
-        raise CheckpointError(f"{path}: cannot be read ({exc.strerror or exc})") from None
-    if magic != ZIP_MAGIC or not zipfile.is_zipfile(path):
-        raise CheckpointError(
-            f"{path}: not a readable checkpoint (not a PyTorch zip archive; empty, truncated "
-            "or another kind of file)"
-        )
-
-
 def load_module(ckpt: str | Path) -> YoloZModule:
     """Loads a training checkpoint as a `YoloZModule` on the CPU (``weights_only=True``).
 
@@ -90,9 +64,7 @@ def load_module(ckpt: str | Path) -> YoloZModule:
     """
     from yoloz.module import YoloZModule
 
-    path = Path(ckpt).expanduser()
-    check_checkpoint_container(path)
-    return YoloZModule.load_from_checkpoint(path, map_location="cpu")
+    return YoloZModule.load_from_checkpoint(Path(ckpt).expanduser(), map_location="cpu")
 
 
 def load_for_inference(

@@ -17,10 +17,12 @@ import difflib
 from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
+from yoloz.errors import YolozError
+
 T = TypeVar("T")
 
 
-class RegistryError(KeyError):
+class RegistryError(YolozError, KeyError):
     """Raised for duplicate or unknown names; the message names the valid choices."""
 
     def __str__(self) -> str:  # KeyError quotes its message; show it plainly instead.

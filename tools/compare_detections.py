@@ -30,19 +30,10 @@ import numpy as np
 import torch
 from torchvision.ops import box_iou
 
-from yoloz.cli.common import report_errors
-from yoloz.cli.detect import (
-    MISS_COLOR_BGR,
-    Predictor,
-    SourceError,
-    class_colors,
-    draw_box,
-    draw_detections,
-    line_width_for,
-    list_sources,
-    read_image_bgr,
-)
-from yoloz.errors import CheckpointError, ConfigError
+from yoloz.errors import CheckpointError, report_errors
+from yoloz.inference import Predictor, SourceError, list_sources, read_image_bgr
+from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES, DETECT_MAX_DET
+from yoloz.viz import MISS_COLOR, class_colors, draw_box, draw_detections, line_width_for, to_bgr
 
 TITLE_HEIGHT_FRACTION = 0.06
 
@@ -122,14 +113,14 @@ def _draw_circle(img: np.ndarray, box: Sequence[float], lw: int) -> None:
     x1, y1, x2, y2 = (float(v) for v in box)
     centre = (round((x1 + x2) / 2), round((y1 + y2) / 2))
     radius = round(max(x2 - x1, y2 - y1) * 0.6 + 3 * lw)
-    cv2.circle(img, centre, radius, MISS_COLOR_BGR, lw + 1, cv2.LINE_AA)
+    cv2.circle(img, centre, radius, to_bgr(MISS_COLOR), lw + 1, cv2.LINE_AA)
 
 
 def _draw_miss_box(img: np.ndarray, box: Sequence[float], lw: int) -> None:
     margin = 2 * lw
     x1, y1, x2, y2 = (float(v) for v in box)
     grown = (x1 - margin, y1 - margin, x2 + margin, y2 + margin)
-    draw_box(img, grown, MISS_COLOR_BGR, None, lw + 1)
+    draw_box(img, grown, MISS_COLOR, None, lw + 1, bgr=True)
 
 
 def _titled(panel: np.ndarray, title: str) -> np.ndarray:
@@ -189,14 +180,14 @@ def compose_comparison(
 
     as_dets = torch.cat([truth[:, 1:], torch.ones(len(truth), 1), truth[:, :1]], 1)
     gt_panel = draw_detections(
-        img, as_dets, class_names, colors, show_labels=show_labels, show_conf=False
+        img, as_dets, class_names, colors, show_labels=show_labels, show_conf=False, bgr=True
     )
     panels = [_titled(gt_panel, f"ground truth: {len(truth)} objects")]
     for name, det, found, other_only in (
         (names[0], det_a, found_a, a_only_missed),
         (names[1], det_b, found_b, b_only_missed),
     ):
-        panel = draw_detections(img, det, class_names, colors, show_labels=show_labels)
+        panel = draw_detections(img, det, class_names, colors, show_labels=show_labels, bgr=True)
         for box in truth[missed_both, 1:]:
             _draw_miss_box(panel, box, lw)
         for box in truth[other_only, 1:]:
@@ -216,17 +207,15 @@ def compose_comparison(
     return canvas, counts
 
 
-def _predictor(ckpt: Path, device: torch.device, args: argparse.Namespace):
-    from yoloz.evaluate import load_for_inference
-
-    module, model = load_for_inference(ckpt, device)
-    img_size = int(args.img_size or module.hparams.img_size)
-    if img_size % 32:
-        raise ConfigError(f"--img-size must be a multiple of 32, got {img_size}")
-    predictor = Predictor(
-        model, img_size, device, conf_thres=args.conf, iou_thres=args.iou, max_det=args.max_det
+def _predictor(ckpt: Path, args: argparse.Namespace) -> Predictor:
+    return Predictor.from_checkpoint(
+        ckpt,
+        device=args.device,
+        img_size=args.img_size,
+        conf_thres=args.conf,
+        iou_thres=args.iou,
+        max_det=args.max_det,
     )
-    return module, predictor
 
 
 def compare(args: argparse.Namespace) -> list[ImageCounts]:
@@ -237,19 +226,16 @@ def compare(args: argparse.Namespace) -> list[ImageCounts]:
             disagree on the classes.
         SourceError: If an image or its label file cannot be read.
     """
-    from yoloz.evaluate import resolve_device
-
-    device = resolve_device(args.device)
-    module_a, predict_a = _predictor(args.ckpt_a, device, args)
-    module_b, predict_b = _predictor(args.ckpt_b, device, args)
-    class_names = list(module_a.hparams.class_names)
-    if list(module_b.hparams.class_names) != class_names:
+    predict_a = _predictor(args.ckpt_a, args)
+    predict_b = _predictor(args.ckpt_b, args)
+    class_names = predict_a.class_names
+    if predict_b.class_names != class_names:
         raise CheckpointError(
             f"{args.ckpt_a} and {args.ckpt_b} were trained on different classes "
-            f"({class_names} vs {list(module_b.hparams.class_names)})"
+            f"({class_names} vs {predict_b.class_names})"
         )
-    names = (args.name_a or module_a.hparams.model.get("name") or "A",)
-    names += (args.name_b or module_b.hparams.model.get("name") or "B",)
+    names = (args.name_a or predict_a.model_name or "A",)
+    names += (args.name_b or predict_b.model_name or "B",)
     if names[0] == names[1]:
         names = (f"A ({names[0]})", f"B ({names[1]})")
     items = [item for source in args.images for item in list_sources(source)]
@@ -263,8 +249,8 @@ def compare(args: argparse.Namespace) -> list[ImageCounts]:
         canvas, counts = compose_comparison(
             img,
             truth,
-            predict_a(img),
-            predict_b(img),
+            predict_a(img, bgr=True).to_tensor(),
+            predict_b(img, bgr=True).to_tensor(),
             class_names,
             names,
             args.match_iou,
@@ -313,9 +299,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("ckpt_b", type=Path, help="checkpoint of model B")
     parser.add_argument("images", nargs="+", help="images, folders of images or glob patterns")
     parser.add_argument("--out", type=Path, default=Path("compare"), help="output folder")
-    parser.add_argument("--conf", type=float, default=0.25, help="confidence threshold")
-    parser.add_argument("--iou", type=float, default=0.45, help="NMS IoU threshold")
-    parser.add_argument("--max-det", type=int, default=1000, help="most detections per image")
+    parser.add_argument("--conf", type=float, default=DETECT_CONF_THRES, help="score threshold")
+    parser.add_argument("--iou", type=float, default=DETECT_IOU_THRES, help="NMS IoU threshold")
+    parser.add_argument("--max-det", type=int, default=DETECT_MAX_DET, help="most boxes per image")
     parser.add_argument("--match-iou", type=float, default=0.5, help="IoU that counts as found")
     parser.add_argument("--img-size", type=int, default=None, help="network input long side")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")

@@ -1,19 +1,42 @@
 """yoloz: YOLOv5 with swappable backbones, necks and heads for small-object detection.
 
 ``import yoloz`` registers every component, so ``yoloz.build_model`` and the registries
-see all of them regardless of what else the caller imported.
+see all of them regardless of what else the caller imported. ``yoloz.Predictor`` (and its
+``Detections``) come from `yoloz.inference`, imported on first use: OpenCV and torchvision
+load only for a caller that detects.
 """
+
+from typing import TYPE_CHECKING, Any
 
 from yoloz import models  # noqa: F401  (fills the registries)
 from yoloz.models import build_model, list_models, model_summary
 from yoloz.registry import BACKBONES, HEADS, NECKS, Registry, RegistryError
 
+if TYPE_CHECKING:
+    from yoloz.inference import Detections, Predictor
+
 __version__ = "0.1.0"
+
+_LAZY = {"Detections": "yoloz.inference", "Predictor": "yoloz.inference"}
+
+
+def __getattr__(name: str) -> Any:
+    """Imports the inference API on first access (PEP 562)."""
+    if name in _LAZY:
+        import importlib
+
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'yoloz' has no attribute {name!r}")
+
 
 __all__ = [
     "BACKBONES",
     "HEADS",
     "NECKS",
+    "Detections",
+    "Predictor",
     "Registry",
     "RegistryError",
     "__version__",

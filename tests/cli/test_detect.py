@@ -10,16 +10,10 @@ import torch
 from hydra import compose, initialize_config_module
 
 from yoloz.cli.common import report_errors
-from yoloz.cli.detect import (
-    CONE_COLORS_BGR,
-    SourceError,
-    class_colors,
-    detect,
-    list_sources,
-    normalise_class_name,
-    palette_color,
-    yolo_label_lines,
-)
+from yoloz.cli.detect import detect
+from yoloz.evaluate import normalise_class_name
+from yoloz.inference import SourceError, list_sources, yolo_label_lines
+from yoloz.viz import CONE_COLORS, class_colors, palette_color, to_bgr
 
 CONE_NAMES = ["yellow", "blue", "orange", "large_orange"]
 
@@ -85,11 +79,12 @@ def detect_cfg(**values):
 
 
 def test_cone_colours_and_palette():
-    assert class_colors(CONE_NAMES) == [CONE_COLORS_BGR[n] for n in CONE_NAMES]
+    assert class_colors(CONE_NAMES) == [CONE_COLORS[n] for n in CONE_NAMES]
     fsoco = ["yellow_cone", "Blue Cone", "orange-cone", "large_orange_cone"]
     assert class_colors(fsoco) == class_colors(CONE_NAMES)
     assert normalise_class_name("Big Orange") == "large_orange"
-    assert class_colors(["blue"]) == [(255, 0, 0)]  # BGR: blue is the first channel
+    (blue,) = class_colors(["blue"])  # RGB: blue is the last channel, BGR's first
+    assert blue[2] == max(blue) and to_bgr(blue)[0] == max(blue)
     others = class_colors(["car", "person", "yellow"])  # not all cones: palette for all
     assert others == [palette_color(i) for i in range(3)]
     palette = {palette_color(i) for i in range(20)}

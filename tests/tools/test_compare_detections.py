@@ -74,7 +74,7 @@ def test_compose_marks_misses(compare_detections):
 
 
 def test_read_ground_truth_the_yolo_way(compare_detections, tmp_path):
-    from yoloz.cli.detect import SourceError
+    from yoloz.inference import SourceError
 
     image = tmp_path / "set" / "images" / "a.jpg"
     image.parent.mkdir(parents=True)
@@ -166,3 +166,17 @@ def test_errors_are_one_line(two_checkpoints, tmp_path, capsys, compare_detectio
         compare_detections.main([str(a), str(a), str(broken), "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert info.value.code == 2 and "broken.png: cannot be read as an image" in err
+
+
+def test_tools_never_import_the_commands():
+    import ast
+
+    for path in sorted(TOOLS.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            else:
+                continue
+            assert not any(n == "yoloz.cli" or n.startswith("yoloz.cli.") for n in names), path

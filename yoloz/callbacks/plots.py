@@ -17,22 +17,16 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from torch import Tensor
 
-# Cone colours for the study's classes; other classes cycle through matplotlib's palette.
-CLASS_COLOURS = {
-    "yellow": "#e6b800",
-    "blue": "#1f4fd1",
-    "orange": "#ff7f0e",
-    "large_orange": "#c44e00",
-    "large orange": "#c44e00",
-}
+from yoloz.viz import class_colors, to_hex
+
 PR_CURVES_PNG = "pr_curves.png"
 MAP_BY_SIZE_PNG = "map50_by_size.png"
 CONFUSION_PNG = "confusion_matrix.png"
 
 
-def _colour(name: str, index: int) -> str:
-    """A class's plot colour."""
-    return CLASS_COLOURS.get(name.lower(), f"C{index % 10}")
+def _colours(class_names: Sequence[str]) -> list[str]:
+    """Matplotlib colour per class: `yoloz.viz`'s palette (cone classes in cone colours)."""
+    return [to_hex(c) for c in class_colors(class_names)]
 
 
 def plot_pr_curves(details: Mapping[str, Any], path: str | Path) -> Path:
@@ -49,6 +43,7 @@ def plot_pr_curves(details: Mapping[str, Any], path: str | Path) -> Path:
     recall = np.asarray(details["recall_thresholds"])
     precision = np.asarray(details["precision50"], dtype=float)
     names = list(details["class_names"])
+    colours = _colours(names)
     fig, ax = _figure((7, 6))
     valid = []
     for k, name in enumerate(names):
@@ -56,7 +51,7 @@ def plot_pr_curves(details: Mapping[str, Any], path: str | Path) -> Path:
             continue
         valid.append(k)
         ap = precision[k].mean()
-        ax.plot(recall, precision[k], lw=1.2, color=_colour(name, k), label=f"{name} {ap:.3f}")
+        ax.plot(recall, precision[k], lw=1.2, color=colours[k], label=f"{name} {ap:.3f}")
     if valid:
         mean_curve = precision[valid].mean(0)
         ax.plot(
@@ -102,8 +97,8 @@ def plot_map_by_size(
             float(results[f"map50_{b}_subset"]) for b in bins[1:]
         ]
         series.append((f"subset ({subset})", values, "0.5"))
-    for k, name in enumerate(names):
-        series.append((name, [per_class_all[k], *per_bin[k].tolist()], _colour(name, k)))
+    for k, (name, colour) in enumerate(zip(names, _colours(names), strict=True)):
+        series.append((name, [per_class_all[k], *per_bin[k].tolist()], colour))
 
     fig, ax = _figure((max(7, 1.6 * len(bins) * max(1, len(series)) / 3), 5))
     width = 0.8 / len(series)

@@ -20,10 +20,5 @@ def load_tool(name: str) -> ModuleType:
 
 
 @pytest.fixture(scope="session")
-def ablation_report() -> ModuleType:
-    return load_tool("ablation_report")
-
-
-@pytest.fixture(scope="session")
 def compare_detections() -> ModuleType:
     return load_tool("compare_detections")

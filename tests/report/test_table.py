@@ -1,0 +1,121 @@
+import csv
+import io
+import math
+from pathlib import Path
+
+import pytest
+
+from yoloz.report import collect_runs
+from yoloz.report.table import (
+    RESULTS_COLUMNS,
+    aggregate,
+    as_mapping,
+    report_markdown,
+    results_csv,
+    summary_csv,
+    verdict,
+)
+
+EXPECTED_COLUMNS = [
+    "variant", "scale", "img_size", "epochs", "seed", "map50", "map50_small", "map50_medium",
+    "map50_large", "map50_small_input", "map50_subset", "map", "latency_inference_ms", "params",
+    "gflops", "latency_total_ms", "run",
+]  # fmt: skip
+
+
+@pytest.fixture()
+def noisy(tmp_path: Path, write_run, model_cfg) -> list:
+    """N: a 3-seed baseline (σ 0.02) and three variants; S: one baseline seed; M: none."""
+    root = tmp_path / "runs"
+    for seed, (m, s) in enumerate([(0.50, 0.40), (0.52, 0.42), (0.54, 0.44)]):
+        write_run(root / f"yolov5-seed{seed}", model_cfg("n"), m, s, 30.0 + seed, seed=seed)
+    write_run(root / "fpn-seed0", model_cfg("n", neck="fpn"), 0.60, 0.42, 28.0, small_input=0.5)
+    write_run(root / "bifpn-seed0", model_cfg("n", neck="bifpn"), 0.46, 0.30, 35.0)
+    write_run(root / "lr2-seed0", model_cfg("n"), 0.53, 0.43, 30.0, lr0=0.02)
+    write_run(root / "s-base", model_cfg("s"), 0.70, 0.60, 50.0)
+    write_run(root / "s-fpn", model_cfg("s", neck="fpn"), 0.90, 0.60, 50.0)
+    write_run(root / "m-fpn", model_cfg("m", neck="fpn"), 0.90, 0.60, 80.0)
+    return collect_runs([root])
+
+
+def test_aggregate_means_and_seed_std(noisy):
+    rows = aggregate(noisy)
+    assert [(r.scale, r.variant) for r in rows] == [
+        ("n", "yolov5"), ("n", "bifpn"), ("n", "fpn"), ("n", "lr×2"),
+        ("s", "yolov5"), ("s", "fpn"), ("m", "fpn"),
+    ]  # fmt: skip
+    base = as_mapping(rows)[("yolov5", "n")]
+    assert base.n == 3
+    assert [r.values["seed"] for r in base.runs] == [0, 1, 2]
+    assert base.mean["map50"] == pytest.approx(0.51)
+    assert base.std["map50"] == pytest.approx(0.02)
+    assert base.mean["latency_inference_ms"] == pytest.approx(31.0)
+    assert base.mean["latency_total_ms"] == pytest.approx(36.0)
+    assert math.isnan(as_mapping(rows)[("fpn", "n")].std["map50"])  # one run: no std
+    assert math.isnan(base.mean["map50_small_input"])  # no run has it
+
+
+def test_verdicts(noisy):
+    rows = as_mapping(aggregate(noisy))
+    base = rows[("yolov5", "n")]
+    assert verdict(0.08, base, "map50") == "better"
+    assert verdict(-0.041, base, "map50") == "worse"
+    assert verdict(0.04, base, "map50") == "within noise"  # 2 σ exactly is noise
+    assert verdict(0.2, rows[("yolov5", "s")], "map50") == "n/a (1 seed)"
+    assert verdict(0.2, None, "map50") == "n/a (no baseline)"
+
+
+def test_report_markdown_per_scale(noisy):
+    text = report_markdown(aggregate(noisy))
+    assert text.startswith("# Study report: 9 runs\n")
+    assert text.index("## Scale N") < text.index("## Scale S") < text.index("## Scale M")
+    assert "image size 256 px, 36 epochs, seeds 0, 1, 2." in text
+    header = (
+        "| variant | n | mAP@0.5 | small mAP@0.5 | small mAP@0.5 (input px) | subset mAP@0.5 | "
+        "inference ms | params M | GFLOPs | Δ mAP@0.5 (base σ) | mAP@0.5 vs noise | "
+        "Δ small mAP@0.5 (base σ) | small mAP@0.5 vs noise |"
+    )
+    assert text.count(header) == 3
+    assert (
+        "| yolov5 | 3 | 0.5100 ± 0.0200 | 0.4100 ± 0.0200 | - | 0.5200 ± 0.0200 | 31.0 ± 1.0 | "
+        "1.77 | 0.66 | baseline (σ 0.0200) | baseline | baseline (σ 0.0200) | baseline |"
+    ) in text
+    assert (
+        "| fpn | 1 | 0.5900 | 0.4100 | 0.5000 | 0.6000 | 28.0 | 1.77 | 0.66 | "
+        "+0.0800 (σ 0.0200) | better | +0.0000 (σ 0.0200) | within noise |"
+    ) in text
+    assert "| bifpn | 1 | 0.4500 | 0.2900 |" in text
+    assert "-0.0600 (σ 0.0200) | worse | -0.1200 (σ 0.0200) | worse |" in text
+    assert "| fpn | 1 | 0.8900 | 0.5900 | - | 0.9000 | 50.0 | 1.77 | 0.66 | +0.2000 | " in text
+    assert "+0.2000 | n/a (1 seed) | +0.0000 | n/a (1 seed) |" in text
+    assert "| - | n/a (no baseline) | - | n/a (no baseline) |" in text
+
+
+def test_results_csv_columns_and_cells(noisy):
+    records = list(csv.reader(io.StringIO(results_csv(noisy))))
+    assert records[0] == EXPECTED_COLUMNS == list(RESULTS_COLUMNS)
+    by_run = {r[-1]: dict(zip(records[0], r, strict=True)) for r in records[1:]}
+    assert [r[-1] for r in records[1:]][:3] == ["yolov5-seed0", "yolov5-seed1", "yolov5-seed2"]
+    fpn = by_run["fpn-seed0"]
+    assert fpn["variant"] == "fpn" and fpn["scale"] == "n"
+    assert fpn["img_size"] == "256" and fpn["epochs"] == "36" and fpn["seed"] == "0"
+    assert fpn["map50"] == "0.59" and fpn["map50_subset"] == "0.6"
+    assert fpn["map50_small_input"] == "0.5"
+    assert by_run["bifpn-seed0"]["map50_small_input"] == ""  # not in older results files
+    assert fpn["map50_large"] == ""  # COCO's -1
+    assert fpn["latency_inference_ms"] == "28" and fpn["latency_total_ms"] == "33"
+    assert fpn["params"] == "1769329" and fpn["gflops"] == "0.66"
+    assert by_run["lr2-seed0"]["variant"] == "lr×2"
+
+
+def test_summary_csv(noisy):
+    records = list(csv.DictReader(io.StringIO(summary_csv(aggregate(noisy)))))
+    assert len(records) == 7
+    base = records[0]
+    assert (base["variant"], base["scale"], base["n"]) == ("yolov5", "n", "3")
+    assert float(base["map50_mean"]) == pytest.approx(0.51)
+    assert float(base["map50_std"]) == pytest.approx(0.02)
+    assert base["seed_mean"] == "1" and base["latency_inference_ms_std"] == "1"
+    assert base["map50_small_input_mean"] == "" and records[1]["map50_std"] == ""
+    assert list(base)[:5] == ["variant", "scale", "n", "img_size_mean", "img_size_std"]
+    assert list(base)[-2:] == ["latency_total_ms_mean", "latency_total_ms_std"]

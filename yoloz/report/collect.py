@@ -1,0 +1,207 @@
+"""Finds the ``results.json`` files of finished runs and reads each into a :class:`Run`.
+
+``yoloz-train`` (after fit) and ``yoloz-test`` write ``results.json`` into their run folder
+(see `yoloz.cli.common.run_test`): the resolved training config under ``config``, every
+metric under ``metrics``, the batch-1 latency figures under ``latency``, and ``params``,
+``gflops``, ``img_size``. A Hydra multirun puts one such folder per job under
+``multirun/DATE/TIME/N``; the study tool copies finished runs to ``reports/<study>/runs/<job>``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from yoloz.errors import YolozError
+
+RESULTS_FILE = "results.json"
+
+# Figures taken from results.json ``metrics`` (all classes unless the name says ``subset``).
+# ``map50_small_input`` bins objects by their size in network-input pixels (newer files only).
+METRIC_KEYS = (
+    "map50",
+    "map50_small",
+    "map50_medium",
+    "map50_large",
+    "map50_small_input",
+    "map50_subset",
+    "map50_small_subset",
+    "map",
+)
+REQUIRED_METRICS = ("map50", "map50_small")
+# Every numeric figure of a run, in the order of the per-run CSV.
+VALUE_KEYS = (
+    "img_size",
+    "epochs",
+    "seed",
+    *METRIC_KEYS,
+    "latency_inference_ms",
+    "latency_total_ms",
+    "params",
+    "gflops",
+)
+# Keys of results.json ``latency`` holding the median batch-1 total, newest first.
+TOTAL_LATENCY_KEYS = ("latency_ms", "total_ms_median", "total_median_ms")
+
+
+class ReportError(YolozError):
+    """A root, run folder or results file cannot be used for the report.
+
+    The message starts with the offending path: ``<path>: <problem>``.
+    """
+
+
+@dataclass(frozen=True)
+class Run:
+    """One finished run, as read from its ``results.json``.
+
+    Attributes:
+        path: The results file.
+        name: The run folder relative to the root it was found under (its folder name for a
+            root that is the run folder or the file itself), POSIX separators.
+        model: The resolved model config (``config.model``).
+        config: The resolved training config (empty when the file has none).
+        lr0: ``config.hyp.lr0``, None when absent.
+        values: Every figure of :data:`VALUE_KEYS` as a float, NaN when missing (COCO's -1,
+            "no objects in this bin", is missing too).
+        variant: The variant name (set by `yoloz.report.variants.name_runs`).
+        scale: The scale letter (``n`` .. ``x``, ``?`` for non-standard multiples).
+    """
+
+    path: Path
+    name: str
+    model: Mapping[str, Any]
+    config: Mapping[str, Any]
+    lr0: float | None
+    values: Mapping[str, float] = field(default_factory=dict)
+    variant: str = ""
+    scale: str = ""
+
+    @property
+    def has_subset(self) -> bool:
+        """Whether the run has the class-subset mAP@0.5 and small-object mAP@0.5."""
+        return not (
+            math.isnan(self.values["map50_subset"]) or math.isnan(self.values["map50_small_subset"])
+        )
+
+
+def find_results(roots: Iterable[Path]) -> list[tuple[Path, Path]]:
+    """Finds every ``results.json`` at or below the roots.
+
+    Args:
+        roots: Folders (searched recursively) or results files.
+
+    Returns:
+        ``(root, results_file)`` pairs sorted by file path; a file reachable from two roots
+        is listed once, under the first root given.
+
+    Raises:
+        ReportError: If a root does not exist.
+    """
+    found: dict[Path, tuple[Path, Path]] = {}
+    for root in roots:
+        if not root.exists():
+            raise ReportError(f"{root}: no such file or folder")
+        paths = [root] if root.is_file() else sorted(root.rglob(RESULTS_FILE))
+        for path in paths:
+            found.setdefault(path.resolve(), (root, path))
+    return sorted(found.values(), key=lambda pair: pair[1].as_posix())
+
+
+def run_name(root: Path, path: Path) -> str:
+    """Names a run by its folder relative to ``root`` (the folder's own name at the root)."""
+    folder = path.parent
+    if root.is_file() or folder.resolve() == root.resolve():
+        return folder.resolve().name
+    return folder.relative_to(root).as_posix()
+
+
+def _number(value: Any) -> float:
+    """A JSON number as a float; NaN for anything else and for COCO's -1 (no objects)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return math.nan
+    value = float(value)
+    return math.nan if value < 0 else value
+
+
+def _lookup(tree: Mapping[str, Any], *keys: str) -> Any:
+    node: Any = tree
+    for key in keys:
+        if not isinstance(node, Mapping) or key not in node:
+            return None
+        node = node[key]
+    return node
+
+
+def _total_latency(results: Mapping[str, Any]) -> float:
+    latency = results.get("latency")
+    if isinstance(latency, Mapping):
+        for key in TOTAL_LATENCY_KEYS:
+            if isinstance(latency.get(key), int | float):
+                return _number(latency[key])
+    return _number(results.get("latency_ms"))
+
+
+def load_results(path: Path) -> dict[str, Any]:
+    """Reads a results file as a mapping with a ``metrics`` section.
+
+    Raises:
+        ReportError: If the file is unreadable, not JSON, or not a yoloz results file.
+    """
+    try:
+        results = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ReportError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ReportError(f"{path}: cannot be read ({exc})") from None
+    if not isinstance(results, dict) or not isinstance(results.get("metrics"), dict):
+        raise ReportError(f"{path}: no 'metrics' section; not a yoloz results file")
+    return results
+
+
+def read_run(path: Path, root: Path | None = None) -> Run:
+    """Reads one ``results.json`` into a :class:`Run` (variant and scale not yet named).
+
+    Args:
+        path: The results file.
+        root: The root it was found under (names the run); defaults to its folder.
+
+    Raises:
+        ReportError: If the file is broken, has no model config, or lacks mAP@0.5 or
+            small-object mAP@0.5.
+    """
+    results = load_results(path)
+    config = results.get("config") if isinstance(results.get("config"), dict) else {}
+    model = config.get("model") if isinstance(config.get("model"), dict) else None
+    if model is None and isinstance(results.get("model_config"), dict):
+        model = results["model_config"]
+    if not model:
+        raise ReportError(f"{path}: no model config; cannot name the variant")
+    metrics = results["metrics"]
+    missing = [key for key in REQUIRED_METRICS if math.isnan(_number(metrics.get(key)))]
+    if missing:
+        raise ReportError(f"{path}: metric {missing[0]!r} missing")
+    values = {key: _number(metrics.get(key)) for key in METRIC_KEYS}
+    img_size = results.get("img_size", config.get("img_size"))
+    values.update(
+        img_size=_number(img_size),
+        epochs=_number(_lookup(config, "trainer", "max_epochs")),
+        seed=_number(config.get("seed")),
+        latency_inference_ms=_number(_lookup(results, "latency", "inference_ms")),
+        latency_total_ms=_total_latency(results),
+        params=_number(results.get("params")),
+        gflops=_number(results.get("gflops")),
+    )
+    lr0 = _number(_lookup(config, "hyp", "lr0"))
+    return Run(
+        path=path,
+        name=run_name(root if root is not None else path.parent, path),
+        model=model,
+        config=config,
+        lr0=None if math.isnan(lr0) else lr0,
+        values={key: values[key] for key in VALUE_KEYS},
+    )

@@ -1,0 +1,267 @@
+"""The report's plots as PNG files, byte-identical for the same rows.
+
+Figures are built on matplotlib's ``Figure`` with the Agg canvas directly (the user's pyplot
+backend is never touched) and saved without the ``Software`` metadata, so the bytes depend on
+the rows and the matplotlib version only.
+
+- ``ablation_bars.png``: per variant, bars of mAP@0.5, small-object mAP@0.5 and inference
+  latency (one bar per scale), error bars the std over seeds, a dashed line at the baseline.
+- ``ablation_family.png``: mAP@0.5 against inference latency, one point per variant and scale
+  with error bars; the baseline and the YOLO-Z family highlighted and joined across scales.
+- ``ablation_tradeoff.png``: inference latency against small-object mAP@0.5, one line per
+  variant through its scales.
+- ``ablation_ratios.png``: each variant's ratio to the baseline at the same scale.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from yoloz.report.table import Row, as_mapping, baselines, ratio
+from yoloz.report.variants import BASELINE, scale_order
+
+FAMILY = "yoloz"
+# Metadata that would make the bytes depend on more than the figure.
+PNG_METADATA = {"Software": None}
+DPI = 120
+BASELINE_STYLE = {"color": "black", "marker": "s", "markersize": 8, "zorder": 4}
+FAMILY_STYLE = {"color": "#d62728", "marker": "*", "markersize": 13, "zorder": 5}
+OTHER_MARKERS = ("o", "^", "v", "D", "P", "X", "<", ">")
+
+
+def _figure(size: tuple[float, float], rows: int = 1, cols: int = 1, **kwargs: Any) -> tuple:
+    fig = Figure(figsize=size, dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(rows, cols, squeeze=False, **kwargs)
+
+
+def _save(fig: Figure, path: Path, rect: tuple[float, float, float, float] | None = None) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout(rect=rect)
+    fig.savefig(path, format="png", dpi=DPI, metadata=PNG_METADATA)
+    return path
+
+
+def _variants(rows: Sequence[Row]) -> list[str]:
+    return sorted({r.variant for r in rows}, key=lambda v: (v != BASELINE, v))
+
+
+def _scales(rows: Sequence[Row]) -> list[str]:
+    return sorted({r.scale for r in rows}, key=lambda s: (scale_order(s), s))
+
+
+def _colour(index: int, count: int) -> Any:
+    """Colour ``index`` of ``count``: matplotlib's 10-colour cycle, or tab20 past 10."""
+    if count <= 10:
+        return f"C{index % 10}"
+    return colormaps["tab20"](index % 20)
+
+
+def _err(value: float) -> float:
+    return 0.0 if math.isnan(value) else value
+
+
+def _finite(values: Sequence[float]) -> list[float]:
+    return [v for v in values if not math.isnan(v)]
+
+
+def plot_bars(rows: Sequence[Row], path: Path) -> Path:
+    """Bars per variant of mAP@0.5, small-object mAP@0.5 and inference latency (± seed std).
+
+    Args:
+        rows: Aggregated rows (all-class metrics).
+        path: PNG file to write.
+    """
+    variants, scales = _variants(rows), _scales(rows)
+    table = as_mapping(rows)
+    base = baselines(rows)
+    panels = (
+        ("map50", "mAP@0.5"),
+        ("map50_small", "small-object mAP@0.5"),
+        ("latency_inference_ms", "inference latency (ms, batch 1)"),
+    )
+    fig, axes = _figure((max(7.0, 0.45 * len(variants) * len(scales) + 2.5), 10), 3, 1)
+    width = 0.8 / len(scales)
+    for ax, (key, title) in zip(axes[:, 0], panels, strict=True):
+        for j, scale in enumerate(scales):
+            xs, ys, errs = [], [], []
+            for i, variant in enumerate(variants):
+                row = table.get((variant, scale))
+                if row is not None and not math.isnan(row.mean[key]):
+                    xs.append(i + (j - (len(scales) - 1) / 2) * width)
+                    ys.append(row.mean[key])
+                    errs.append(_err(row.std[key]))
+            colour = f"C{j % 10}"
+            ax.bar(xs, ys, width=width, yerr=errs, capsize=3, color=colour, label=scale.upper())
+            if scale in base and not math.isnan(base[scale].mean[key]):
+                ax.axhline(base[scale].mean[key], color=colour, ls="--", lw=1)
+        ax.set_title(title)
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_xticks(range(len(variants)), variants, rotation=40, ha="right", fontsize=8)
+        if key != "latency_inference_ms":
+            values = [r.mean[key] for r in rows]
+            tops = [r.mean[key] + _err(r.std[key]) for r in rows]
+            finite, finite_tops = _finite(values), _finite(tops)
+            if finite:
+                spread = max(finite_tops) - min(finite)
+                low = max(0.0, min(finite) - max(0.5 * spread, 0.02))
+                ax.set_ylim(low, min(1.0, max(finite_tops) + 0.1 * spread + 0.01))
+    if len(scales) > 1:
+        axes[0, 0].legend(title="scale", fontsize=8)
+    return _save(fig, path)
+
+
+def _style(variant: str, index: int) -> dict[str, Any]:
+    if variant == BASELINE:
+        return dict(BASELINE_STYLE)
+    if variant == FAMILY:
+        return dict(FAMILY_STYLE)
+    return {
+        "color": _colour(index, 10),
+        "marker": OTHER_MARKERS[(index // 10) % len(OTHER_MARKERS)],
+        "markersize": 6,
+        "alpha": 0.85,
+        "zorder": 3,
+    }
+
+
+def plot_family(rows: Sequence[Row], path: Path) -> Path:
+    """mAP@0.5 against inference latency: one point per variant and scale, ± seed std.
+
+    The baseline (black squares) and the YOLO-Z family (red stars) are joined across scales.
+    """
+    variants, scales = _variants(rows), _scales(rows)
+    fig, axes = _figure((8.5, 6))
+    ax = axes[0, 0]
+    for index, variant in enumerate(v for v in variants if v not in (BASELINE, FAMILY)):
+        _family_points(ax, rows, variant, _style(variant, index), len(scales) > 1)
+    for variant in (BASELINE, FAMILY):
+        _family_points(ax, rows, variant, _style(variant, 0), len(scales) > 1, joined=True)
+    ax.set_xlabel("inference latency (ms, batch 1)")
+    ax.set_ylabel("mAP@0.5")
+    ax.set_title(f"{BASELINE} vs {FAMILY} and the ablation variants")
+    ax.grid(alpha=0.3)
+    handles, labels = ax.get_legend_handles_labels()
+    if handles:
+        ax.legend(handles, labels, fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    return _save(fig, path)
+
+
+def _family_points(
+    ax: Any,
+    rows: Sequence[Row],
+    variant: str,
+    style: dict[str, Any],
+    label_scale: bool,
+    joined: bool = False,
+) -> None:
+    """Draws one variant's points (± seed std) on the family plot, labelled next to them."""
+    members = sorted(
+        (r for r in rows if r.variant == variant), key=lambda r: (scale_order(r.scale), r.scale)
+    )
+    members = [
+        r
+        for r in members
+        if not (math.isnan(r.mean["latency_inference_ms"]) or math.isnan(r.mean["map50"]))
+    ]
+    if not members:
+        return
+    xs = [r.mean["latency_inference_ms"] for r in members]
+    ys = [r.mean["map50"] for r in members]
+    ax.errorbar(
+        xs,
+        ys,
+        xerr=[_err(r.std["latency_inference_ms"]) for r in members],
+        yerr=[_err(r.std["map50"]) for r in members],
+        ls="-" if joined and len(members) > 1 else "none",
+        lw=1.5,
+        capsize=3,
+        label=variant,
+        **style,
+    )
+    for row, x, y in zip(members, xs, ys, strict=True):
+        # A joined series is named by its legend entry; its points only need the scale.
+        text = (
+            variant
+            if not label_scale
+            else row.scale.upper()
+            if joined
+            else f"{variant} {row.scale.upper()}"
+        )
+        ax.annotate(text, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=6)
+
+
+def plot_tradeoff(rows: Sequence[Row], path: Path, metric_note: str, key: str) -> Path:
+    """Inference latency (x) against small-object mAP@0.5 (y), one line per variant.
+
+    Args:
+        rows: Aggregated rows.
+        path: PNG file to write.
+        metric_note: How the metric was computed ("class subset" or "all classes").
+        key: The small-object figure to plot (``map50_small`` or ``map50_small_subset``).
+    """
+    fig, axes = _figure((7, 5))
+    ax = axes[0, 0]
+    names = _variants(rows)
+    for i, variant in enumerate(names):
+        members = sorted(
+            (r for r in rows if r.variant == variant), key=lambda r: (scale_order(r.scale), r.scale)
+        )
+        xs = [r.mean["latency_inference_ms"] for r in members]
+        ys = [r.mean[key] for r in members]
+        ax.plot(xs, ys, marker="o", label=variant, color=_colour(i, len(names)))
+        for r, x, y in zip(members, xs, ys, strict=True):
+            if not (math.isnan(x) or math.isnan(y)):
+                ax.annotate(r.scale.upper(), (x, y), textcoords="offset points", xytext=(4, 4))
+    ax.set_xlabel("inference latency (ms, batch 1)")
+    ax.set_ylabel(f"small-object mAP@0.5 ({metric_note})")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    return _save(fig, path)
+
+
+def plot_ratios(rows: Sequence[Row], path: Path, keys: Sequence[str]) -> Path:
+    """Ratio to the baseline at the same scale: one panel per figure, bars per variant.
+
+    Args:
+        rows: Aggregated rows.
+        path: PNG file to write.
+        keys: The mAP@0.5, small-object mAP@0.5 and latency figures, in that order.
+    """
+    variants = [v for v in _variants(rows) if v != BASELINE]
+    scales = _scales(rows)
+    table = as_mapping(rows)
+    base = baselines(rows)
+    fig, axes = _figure((14, 4.5), 1, 3)
+    width = 0.8 / max(len(variants), 1)
+    titles = ("mAP@0.5", "small-object mAP@0.5", "inference latency")
+    for ax, key, title in zip(axes[0], keys, titles, strict=True):
+
+        def value(variant: str, scale: str, key: str = key) -> float:
+            row = table.get((variant, scale))
+            return math.nan if row is None else ratio(row, base.get(scale), key)
+
+        for i, variant in enumerate(variants):
+            xs = [j + (i - (len(variants) - 1) / 2) * width for j in range(len(scales))]
+            heights = [value(variant, s) - 1.0 for s in scales]
+            # Bars grow from 1.0 so a ratio below the baseline points down.
+            colour = _colour(i, len(variants))
+            ax.bar(xs, heights, bottom=1.0, width=width, label=variant, color=colour)
+        ax.axhline(1.0, color="black", lw=1)
+        ax.set_xticks(range(len(scales)), [s.upper() for s in scales])
+        ax.set_title(f"{title} / {BASELINE}")
+        ax.grid(axis="y", alpha=0.3)
+        finite = _finite([value(v, s) for v in variants for s in scales])
+        if finite:
+            spread = max(abs(f - 1.0) for f in finite)
+            ax.set_ylim(1.0 - 1.3 * spread - 0.01, 1.0 + 1.3 * spread + 0.01)
+    if variants:
+        axes[0, 2].legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
+    return _save(fig, path)

@@ -1,13 +1,15 @@
 # yoloz-train. Bare `yoloz-train` is the quickstart: the synthetic cones, a YOLO-Z model sized
 # for the machine (yoloz_s at 640 on a GPU; yoloz_n at 256 on the CPU, see
-# experiment/quickstart_cpu.yaml), then the test table of the best checkpoint. Every value can be
-# overridden on the command line, e.g.
+# experiment/quickstart_cpu.yaml), then the test table of the best checkpoint. The command makes
+# that choice (it adds experiment=quickstart_<gpu|cpu> and the model when the command line names
+# no experiment, sweep or resume) and prints it; this file composes the same on every machine.
+# Every value can be overridden on the command line, e.g.
 #   yoloz-train model=yoloz_m data=path/to/data.yaml trainer=ddp trainer.devices=4 hyp.lr0=0.02
-# `${yoloz.on_gpu:A,B}` is A when a CUDA device is present, else B. The values below are the
-# YOLOv5 recipe; `experiment=none` drops the machine-sized quickstart overlay.
+# `${yoloz.on_gpu:A,B}` (values only) is A when a CUDA device is present, else B. The values below
+# are the YOLOv5 recipe; `experiment=none` keeps it.
 defaults:
   - _self_
-  - model: ${yoloz.on_gpu:yoloz_s,yoloz_n}
+  - model: yoloz_s
   # The study overlays' deep/wide multiples (model/multiples/*.yaml), set by experiment=study_*.
   - model/multiples@model: null
   - data: synthetic_cones
@@ -18,9 +20,9 @@ defaults:
   - callbacks: default
   - logger: csv
   - hydra: default
-  # Overlays that set several values at once (a study variant, a paper result). Default: the
-  # quickstart values for this machine.
-  - experiment: ${yoloz.on_gpu:quickstart_gpu,quickstart_cpu}
+  # Overlays that set several values at once (a study variant, a paper result, the quickstart
+  # that yoloz-train picks for the machine).
+  - experiment: none
   - hparams_search: null
 
 task_name: train

@@ -10,8 +10,9 @@ import pytest
 import torch
 import yaml
 
-from yoloz.cli.train import build_module, compose_config
+from yoloz.cli.train import compose_config
 from yoloz.optim import lr_lambda
+from yoloz.tasks.build import build_module
 
 HYP_DIR = Path(__file__).resolve().parents[1] / "conf" / "hyp"
 #: Keys scratch_v5 adds on purpose (scratch_low relies on the code's defaults for them).

@@ -1,5 +1,4 @@
 import math
-import pickle
 import zipfile
 from pathlib import Path
 
@@ -8,14 +7,10 @@ import pytest
 import torch
 import yaml
 
+from yoloz.checkpoint import read_anchors_yaml, to_plain
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.models import model_config
-from yoloz.module import (
-    NonFiniteLossError,
-    YoloZModule,
-    load_checkpoint_file,
-    to_plain,
-)
+from yoloz.module import NonFiniteLossError, YoloZModule
 
 HYP = {
     "lr0": 0.01,
@@ -85,33 +80,37 @@ def test_ema_update_follows_the_ramp():
     assert int(module.ema.updates) == 1
 
 
-def test_anchor_mode_follows_the_request():
-    assert tiny_module().anchor_mode() == "check"
-    assert tiny_module(autoanchor=False).anchor_mode() == "off"
-    auto = {**model_config("yolov5_n"), "anchors": "auto"}
-    assert tiny_module(model=auto).anchor_mode() == "auto"
-    assert tiny_module(autoanchor="force").anchor_mode() == "force"
-    five = {**model_config("yolov5_n"), "anchors_per_level": 5}
-    assert tiny_module(model=five).anchor_mode() == "auto"
-    xs = {**model_config("yolov5_n"), "levels": [2, 3, 4]}
-    assert tiny_module(model=xs).anchor_mode() == "auto"
-    with pytest.raises(ConfigError):
+def test_autoanchor_setting_is_validated():
+    assert tiny_module(autoanchor="force").hparams.autoanchor == "force"
+    with pytest.raises(ConfigError, match="autoanchor must be"):
         tiny_module(autoanchor="sometimes")
 
 
-def test_fit_anchors_recomputes_for_auto_and_updates_ema():
-    rng = np.random.default_rng(0)
-    wh = np.concatenate([rng.normal(c, 0.1 * c, (200, 2)) for c in (4.0, 12.0, 30.0)])
-    module = tiny_module(
-        model={**model_config("yolov5_n"), "anchors": "auto"}, anchor_generations=50
-    )
-    anchors, report = module.fit_anchors(np.abs(wh) + 1)
-    assert anchors is not None and anchors.shape == (3, 3, 2)
-    assert report["replaced"] and report["bpr_after"] > 0.98
-    module.set_anchors(torch.as_tensor(anchors))
-    assert torch.equal(module.model.head.anchors, module.ema.module.head.anchors)
-    written = module.anchors_as_dict()
-    assert written["levels"] == ["P3", "P4", "P5"] and len(written["anchors"]) == 3
+def test_set_anchors_updates_model_ema_and_loss(tmp_path):
+    module = tiny_module()
+    module._loss()
+    anchors = module.model.head.anchors.detach().clone() * 1.5
+    module.set_anchors(anchors)
+    assert torch.equal(module.model.head.anchors, anchors)
+    assert torch.equal(module.ema.module.head.anchors, anchors)
+    assert module.loss_fn is None and torch.equal(module._loss().anchors, anchors)
+    module.anchor_report = {"mode": "force", "bpr_after": 1.0}
+    module.write_anchors(tmp_path / "anchors.yaml")  # kept for the training command, for now
+    written = yaml.safe_load((tmp_path / "anchors.yaml").read_text())
+    assert written["levels"] == ["P3", "P4", "P5"] and written["strides"] == [8, 16, 32]
+    assert written["mode"] == "force" and written["bpr_after"] == 1.0
+    np.testing.assert_allclose(read_anchors_yaml(tmp_path / "anchors.yaml"), anchors.numpy())
+
+
+def test_module_declares_autoanchor_only_when_the_trainer_has_none(tmp_path):
+    from yoloz.callbacks import AutoAnchor
+
+    module = tiny_module()
+    module.trainer = tiny_trainer(tmp_path)
+    (declared,) = module.configure_callbacks()
+    assert isinstance(declared, AutoAnchor) and declared.path is None
+    module.trainer = tiny_trainer(tmp_path, [AutoAnchor(dirpath=tmp_path)])
+    assert module.configure_callbacks() == []
 
 
 # ------------------------------------------------------------------------------ checkpoints
@@ -164,23 +163,6 @@ def test_malicious_pickle_is_not_executed(tmp_path):
     # the unsafe loader would run it: proves the payload is live
     torch.load(path, weights_only=False)
     assert marker.read_text() == "pwned"
-
-
-def test_bad_checkpoints_give_clear_errors(tmp_path):
-    with pytest.raises(CheckpointError, match="not found"):
-        load_checkpoint_file(tmp_path / "missing.ckpt")
-    junk = tmp_path / "junk.ckpt"
-    junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
-        load_checkpoint_file(junk)
-    other = tmp_path / "other.ckpt"
-    torch.save({"state_dict": {}}, other)
-    with pytest.raises(CheckpointError, match="not a yoloz"):
-        load_checkpoint_file(other)
-    pickled = tmp_path / "pickled.ckpt"
-    pickled.write_bytes(pickle.dumps({"a": 1}))
-    with pytest.raises(CheckpointError):
-        load_checkpoint_file(pickled)
 
 
 def test_nonfinite_losses_skip_then_stop():

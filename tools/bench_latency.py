@@ -43,7 +43,8 @@ from omegaconf import OmegaConf
 from torch import nn
 
 import yoloz
-from yoloz.models.builder import build_model_from_config, config_options
+from yoloz.config import compose, config_options
+from yoloz.models.builder import build_model_from_config
 from yoloz.models.summary import count_gflops, count_parameters
 
 
@@ -124,9 +125,7 @@ def expand_study(names: Sequence[str]) -> list[str]:
 @functools.cache
 def experiment_model_config(experiment: str, scale: str = "s") -> dict:
     """Composes ``experiment=<name> scale=<scale>``; returns its model config."""
-    from yoloz.cli.train import compose_config  # noqa: PLC0415  (Hydra only when asked for)
-
-    cfg = compose_config([f"experiment={experiment}", f"scale={scale}"], output_dir=".")
+    cfg = compose("train", [f"experiment={experiment}", f"scale={scale}"])
     return OmegaConf.to_container(cfg.model, resolve=True)
 
 

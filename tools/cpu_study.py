@@ -84,10 +84,13 @@ class Job:
 
     @property
     def name(self) -> str:
+        """The run folder's name, e.g. ``study_yolov5-seed0``."""
         return f"study_{self.variant}-seed{self.seed}"
 
     def overrides(self) -> list[str]:
-        extra = [f"hyp.lr0={LR0 * LR_FACTORS[self.variant]:g}"] if self.variant in LR_FACTORS else []
+        """The ``yoloz-train`` overrides of this job."""
+        factor = LR_FACTORS.get(self.variant)
+        extra = [f"hyp.lr0={LR0 * factor:g}"] if factor is not None else []
         return [f"experiment=study_{self.variant}", *PROTOCOL, *extra, f"seed={self.seed}"]
 
 

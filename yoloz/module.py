@@ -20,30 +20,30 @@ YOLOv5's ``hyp.scratch-low`` training:
 - A non-finite loss skips the batch with a warning; ``max_nonfinite_steps`` in a row stop the
   run with `NonFiniteLossError`.
 
-Auto-anchor runs once at the start of a fresh fit on global rank 0 and the result is broadcast
-to every rank; resumed fits keep the anchors stored in the checkpoint.
+Auto-anchor is `yoloz.callbacks.AutoAnchor`: at the start of a fresh fit it checks (and
+refits) the anchors and calls `YoloZModule.set_anchors`; the module declares one in
+`YoloZModule.configure_callbacks` when the Trainer has none. Resumed fits keep the anchors
+stored in the checkpoint.
 
-Checkpoints hold plain containers, tensors, numbers and strings only, so they load with
-``torch.load(..., weights_only=True)``; `YoloZModule.load_from_checkpoint` loads that way and
-rebuilds the model from the stored hyperparameters, without Hydra.
+Checkpoints hold plain containers, tensors, numbers and strings only (`yoloz.checkpoint`), so
+they load with ``torch.load(..., weights_only=True)``; `YoloZModule.load_from_checkpoint` loads
+that way and rebuilds the model from the stored hyperparameters, without Hydra.
 """
 
 from __future__ import annotations
 
 import logging
-import pickle
 import warnings
-import zipfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import lightning as L
-import numpy as np
 import torch
-import yaml
 from torch import Tensor, nn
 
+from yoloz.autoanchor import check_autoanchor
+from yoloz.checkpoint import load_checkpoint_file, to_plain
 from yoloz.errors import CheckpointError, ConfigError, YolozError
 from yoloz.ops import EVAL_CONF_THRES, EVAL_IOU_THRES, EVAL_MAX_DET, EVAL_MULTI_LABEL
 from yoloz.optim import (
@@ -56,11 +56,6 @@ from yoloz.optim import (
 )
 
 log = logging.getLogger(__name__)
-
-# Both are expected here and say nothing a user can act on: the EMA copy is an eval-mode
-# submodule by design, and mid-epoch checkpoints are meant to hold the state after the step.
-warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode")
-warnings.filterwarnings("ignore", message=r"Using ModelCheckpoint with manual optimization")
 
 #: Key under which the module's own training state is stored in a checkpoint.
 STATE_KEY = "yoloz_state"
@@ -75,87 +70,6 @@ DEFAULT_EVAL = {
 
 class NonFiniteLossError(YolozError):
     """Training produced a non-finite loss too many times in a row."""
-
-
-def to_plain(value: Any) -> Any:
-    """Converts OmegaConf containers, tuples and numpy scalars to plain Python values.
-
-    Checkpoints must only hold types that ``torch.load(weights_only=True)`` accepts, so every
-    hyperparameter goes through this first.
-    """
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(value, DictConfig | ListConfig):
-            value = OmegaConf.to_container(value, resolve=True)
-    except ImportError:  # pragma: no cover - omegaconf is a dependency
-        pass
-    if isinstance(value, Mapping):
-        return {str(k): to_plain(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [to_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
-def load_checkpoint_file(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """Loads a checkpoint with ``weights_only=True`` semantics.
-
-    Args:
-        path: The ``.ckpt`` file.
-        map_location: Where tensors are loaded.
-
-    Returns:
-        The checkpoint dictionary.
-
-    Raises:
-        CheckpointError: If the file is missing, unreadable, carries objects other than plain
-            containers and tensors (a pickle that could run code), or is no yoloz checkpoint.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: checkpoint file not found")
-    if not zipfile.is_zipfile(path):
-        raise CheckpointError(
-            f"{path}: not a readable checkpoint (not a PyTorch zip archive: empty, truncated or "
-            "another kind of file)"
-        )
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except pickle.UnpicklingError as exc:
-        raise CheckpointError(
-            f"{path}: refused to load, the file holds objects other than tensors and plain "
-            f"containers ({_unsafe_reason(exc)})"
-        ) from None
-    except (RuntimeError, EOFError, OSError, ValueError) as exc:
-        raise CheckpointError(f"{path}: not a readable checkpoint ({exc})") from None
-    if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
-        raise CheckpointError(f"{path}: not a Lightning checkpoint (no state_dict)")
-    hparams = ckpt.get("hyper_parameters")
-    if not isinstance(hparams, dict) or "model" not in hparams or "num_classes" not in hparams:
-        raise CheckpointError(f"{path}: not a yoloz training checkpoint (no model config)")
-    return ckpt
-
-
-def check_autoanchor(value: bool | str) -> bool | str:
-    """Validates the ``autoanchor`` setting (True, False, "check", "force" or "off")."""
-    if isinstance(value, bool) or value in ("check", "force", "off"):
-        return value
-    raise ConfigError(f"autoanchor must be true, false, 'check', 'force' or 'off', got {value!r}")
-
-
-def _unsafe_reason(exc: BaseException) -> str:
-    """The line of torch's weights-only error that names the refused object."""
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    for line in lines:
-        if "Unsupported" in line or "global" in line.lower():
-            return line.split(" Please ")[0][:200]
-    return lines[0][:200] if lines else type(exc).__name__
 
 
 class YoloZModule(L.LightningModule):
@@ -178,8 +92,9 @@ class YoloZModule(L.LightningModule):
         ema_tau: EMA ramp constant in optimiser steps.
         warmup_min_iters: Smallest number of warm-up iterations (100 in YOLOv5).
         max_nonfinite_steps: Non-finite losses in a row that stop training.
-        autoanchor: At fit start: True/"check" checks the anchors and recomputes them when
-            BPR < 0.98, "force" always recomputes, False/"off" keeps them (see `anchor_mode`).
+        autoanchor: Read by `yoloz.callbacks.AutoAnchor` at fit start: True/"check" checks
+            the anchors and recomputes them when BPR < 0.98, "force" always recomputes,
+            False/"off" keeps them (see `yoloz.callbacks.autoanchor.anchor_mode`).
         anchor_generations: Genetic-evolution generations of auto-anchor.
         seed: Seed of auto-anchor.
         eval_cfg: NMS settings for validation/test (conf_thres, iou_thres, max_det,
@@ -240,6 +155,8 @@ class YoloZModule(L.LightningModule):
             ModelEMA(self.model, decay=ema_decay, tau=ema_tau) if ema_decay > 0 else None
         )
         self.loss_fn: nn.Module | None = None
+        #: Report of the last auto-anchor check (set by `yoloz.callbacks.AutoAnchor`; saved in
+        #: checkpoints).
         self.anchor_report: dict[str, Any] | None = None
         self._iteration = 0  # batches seen since the start of the fit, across epochs
         self._last_opt_iteration = -1
@@ -286,72 +203,6 @@ class YoloZModule(L.LightningModule):
 
     # -------------------------------------------------------------------------- auto-anchor
 
-    def run_autoanchor(self) -> None:
-        """Runs auto-anchor before a fresh fit (rank 0 computes, every rank receives)."""
-        if self.trainer.ckpt_path is not None:
-            log.info("resuming: anchors come from the checkpoint")
-            return
-        datamodule = self.trainer.datamodule
-        if datamodule is None or not hasattr(datamodule, "train_box_sizes"):
-            return
-        anchors = None
-        if self.trainer.is_global_zero:
-            anchors, self.anchor_report = self.fit_anchors(datamodule.train_box_sizes())
-        anchors = self.trainer.strategy.broadcast(anchors, src=0)
-        if anchors is not None:
-            self.set_anchors(torch.as_tensor(anchors, dtype=torch.float32))
-        self.anchor_report = self.trainer.strategy.broadcast(self.anchor_report, src=0)
-
-    def anchor_mode(self) -> str:
-        """The auto-anchor mode of `yoloz.autoanchor.check_and_fit_anchors` for this model.
-
-        ``anchors: auto``, or ``default`` on a layout other than YOLOv5's (levels P3-P5 with 3
-        anchors each, where the initial set is only a placeholder): ``"auto"`` (compute).
-        ``default`` on YOLOv5's layout or an explicit list: ``"check"`` (recompute when BPR <
-        0.98). ``autoanchor: force`` recomputes always, ``autoanchor: false`` never checks
-        (``"off"``; placeholders are still replaced).
-        """
-        setting = self.hparams.autoanchor
-        if setting == "force":
-            return "force"
-        model = self.hparams.model
-        requested = model.get("anchors", "default")
-        standard = (
-            list(model.get("levels", [3, 4, 5])) == [3, 4, 5]
-            and int(model.get("anchors_per_level", 3)) == 3
-        )
-        if requested == "auto" or (requested == "default" and not standard):
-            return "auto"
-        return "check" if setting in (True, "check") else "off"
-
-    def fit_anchors(self, wh: np.ndarray) -> tuple[np.ndarray | None, dict[str, Any]]:
-        """Checks the model's anchors against the training boxes and recomputes if needed.
-
-        Args:
-            wh: ``[N, 2]`` training box widths and heights in pixels at the training size.
-
-        Returns:
-            ``(anchors, report)``: the new ``[L, A, 2]`` anchors, or None to keep the current
-            ones, and the plain report of `yoloz.autoanchor.check_and_fit_anchors`.
-        """
-        from yoloz.autoanchor import check_and_fit_anchors
-
-        current = self.model.head.anchors.detach().cpu().numpy()
-        anchors, report = check_and_fit_anchors(
-            np.asarray(wh, dtype=np.float64).reshape(-1, 2),
-            current,
-            anchor_t=float(self.hparams.hyp.get("anchor_t", 4.0)),
-            mode=self.anchor_mode(),
-            generations=self.hparams.anchor_generations,
-            seed=self.hparams.seed,
-            progress=False,
-        )
-        report = to_plain(report)
-        log.info("auto-anchor: %s", report.get("message", report))
-        if not report.get("replaced", False):
-            return None, report
-        return np.asarray(anchors, dtype=np.float32), report
-
     @torch.no_grad()
     def set_anchors(self, anchors: Tensor) -> None:
         """Replaces the anchors (pixels ``[L, A, 2]``) of the model, its EMA and the loss."""
@@ -360,34 +211,17 @@ class YoloZModule(L.LightningModule):
             self.ema.module.set_anchors(anchors.to(self.ema.module.head.anchors.device))
         self.loss_fn = None
 
-    def anchors_as_dict(self) -> dict[str, Any]:
-        """The anchors per level as a plain dict (for ``anchors.yaml``)."""
-        anchors = self.model.head.anchors.detach().cpu()
-        levels = list(self.model.levels)
-        out: dict[str, Any] = {
-            "anchors": [[[round(float(v), 2) for v in a] for a in lvl] for lvl in anchors],
-            "levels": [f"P{lvl}" for lvl in levels],
-            "strides": [int(s) for s in self.model.strides],
-        }
-        if self.anchor_report is not None:
-            out.update({k: v for k, v in self.anchor_report.items()})
-        return out
+    def configure_callbacks(self) -> list[L.Callback]:
+        """An `yoloz.callbacks.AutoAnchor` (no file) when the Trainer has none.
 
-    def write_anchors(self, path: str | Path) -> None:
-        """Writes `anchors_as_dict` to ``path`` as YAML."""
-        Path(path).write_text(yaml.safe_dump(self.anchors_as_dict(), sort_keys=False))
+        A plain ``Trainer.fit(module)`` thereby keeps auto-anchor; a Trainer given its own
+        ``AutoAnchor`` (e.g. the training command's, writing ``anchors.yaml``) keeps that one.
+        """
+        from yoloz.callbacks.autoanchor import AutoAnchor
 
-    def on_fit_start(self) -> None:
-        """Runs auto-anchor on a fresh fit and logs the anchor check."""
-        self.run_autoanchor()
-        if self.anchor_report is not None and self.trainer.ckpt_path is None:
-            metrics = {
-                f"anchors/{k}": float(v)
-                for k, v in self.anchor_report.items()
-                if isinstance(v, int | float | bool)
-            }
-            for logger in self.loggers:
-                logger.log_metrics(metrics, step=self.global_step)
+        if any(isinstance(cb, AutoAnchor) for cb in self.trainer.callbacks):
+            return []
+        return [AutoAnchor()]
 
     # ---------------------------------------------------------------------------- training
 
@@ -551,6 +385,30 @@ class YoloZModule(L.LightningModule):
     def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
         """As `validation_step`, logged under ``test/``."""
         return self._eval_step(batch, "test")
+
+    def predict_step(
+        self, batch: Mapping[str, Any], batch_idx: int, dataloader_idx: int = 0
+    ) -> list[Any]:
+        """Detections of a prediction batch in original-image pixels, for ``Trainer.predict``.
+
+        The evaluation model (the EMA when there is one) with detection NMS (`yoloz.ops`
+        ``DETECT_*``: score 0.25, IoU 0.45, best class per box), the same settings and output
+        as `yoloz.inference.Predictor`; boxes are mapped back with the batch's ``meta``.
+
+        Args:
+            batch: ``{"images": uint8 [B, 3, H, W], "meta": [...]}`` with ``ratio``, ``pad``
+                and ``orig_shape`` (and ``path``) per image, as `YoloDataModule`'s
+                ``predict_dataloader`` gives.
+            batch_idx: Index of the batch.
+            dataloader_idx: Index of the prediction loader.
+
+        Returns:
+            One `yoloz.inference.Detections` per image on the CPU: ``boxes`` [n, 4] xyxy
+            original pixels, ``scores`` [n], ``labels`` [n], ``names``, ``path``, ``orig_shape``.
+        """
+        from yoloz.inference import predict_batch
+
+        return predict_batch(self, batch["images"], batch["meta"], self.hparams.class_names)
 
     def forward(self, images: Tensor) -> Tensor:
         """Decoded predictions of the evaluation model.

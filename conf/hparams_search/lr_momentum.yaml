@@ -2,7 +2,7 @@
 # Grid over the optimiser's main knobs with Hydra's basic sweeper:
 #   yoloz-train hparams_search=lr_momentum
 # One run folder per job under runs/train/multirun/<date>_<time>/<job>; compare them with
-#   python tools/ablation_report.py runs/train/multirun/<date>_<time> --label-key tags
+#   yoloz-report runs/train/multirun/<date>_<time> --label-key tags
 hydra:
   mode: MULTIRUN
   sweeper:

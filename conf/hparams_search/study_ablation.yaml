@@ -2,7 +2,7 @@
 # The study's ablation: one change at a time to the YOLOv5 baseline, one job per variant
 # (conf/experiment/study_*.yaml), then the combined YOLO-Z, at the scale `scale=` (default s):
 #   yoloz-train hparams_search=study_ablation scale=m trainer=gpu
-#   python tools/ablation_report.py runs/train/multirun/<date>_<time>
+#   yoloz-report runs/train/multirun/<date>_<time>
 # 14 jobs per scale; every scale at once: add `scale=n,s,m,l,x` (or hparams_search=study_paper).
 hydra:
   mode: MULTIRUN

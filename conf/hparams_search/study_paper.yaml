@@ -3,7 +3,7 @@
 # one change at a time, YOLO-Z) at the S, M, L and X scales, 640 px, 300 epochs (the study_*
 # overlays), each job on 4 GPUs with DDP (batch 16 in all, as the overlays set): 56 jobs.
 #   yoloz-train hparams_search=study_paper data=path/to/cones/data.yaml
-#   python tools/ablation_report.py runs/train/multirun/<date>_<time>
+#   yoloz-report runs/train/multirun/<date>_<time>
 defaults:
   - override /trainer: ddp
 

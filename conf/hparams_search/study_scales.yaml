@@ -1,7 +1,7 @@
 # @package _global_
 # The study's grid: YOLOv5 against YOLO-Z at every scale, one job each:
 #   yoloz-train hparams_search=study_scales img_size=640 trainer.max_epochs=300
-# then `python tools/ablation_report.py runs/train/multirun/<date>_<time>`.
+# then `yoloz-report runs/train/multirun/<date>_<time>`.
 hydra:
   mode: MULTIRUN
   sweeper:

@@ -9,8 +9,9 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from yoloz.cli.common import register_resolvers, report_errors
-from yoloz.cli.test import coco_predictions, evaluate, metrics_rows
+from yoloz.config import register_resolvers
+from yoloz.errors import report_errors
+from yoloz.tasks.test import coco_predictions, evaluate, metrics_rows
 
 CONE_NAMES = ["yellow", "blue", "orange", "large_orange"]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -13,11 +13,11 @@ import torch
 import yaml
 from hydra import compose, initialize_config_module
 
-from yoloz.cli.common import register_resolvers
+from yoloz.checkpoint import load_checkpoint_file
 from yoloz.cli.train import compose_config, normalise_overrides, train_from_overrides
+from yoloz.config import register_resolvers
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.models import build_model_from_config
-from yoloz.module import load_checkpoint_file
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
 
@@ -286,7 +286,7 @@ def test_resume_rejects_bad_checkpoints(tmp_path):
 
 
 def test_batch_must_split_over_processes(tmp_path):
-    from yoloz.cli.train import per_device_batch
+    from yoloz.tasks.build import per_device_batch
 
     assert per_device_batch(16, 2) == 8
     with pytest.raises(ConfigError, match="split evenly"):

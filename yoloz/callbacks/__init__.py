@@ -1,5 +1,6 @@
-"""Lightning callbacks: size-binned mAP (with the test table and plots) and batch-1 latency."""
+"""Lightning callbacks: size-binned mAP (test table, plots), batch-1 latency, auto-anchor."""
 
+from yoloz.callbacks.autoanchor import AutoAnchor
 from yoloz.callbacks.latency import LatencyCallback, format_latency
 from yoloz.callbacks.map_callback import SizeBinnedMAPCallback, format_results_table
 from yoloz.callbacks.plots import (
@@ -10,6 +11,7 @@ from yoloz.callbacks.plots import (
 )
 
 __all__ = [
+    "AutoAnchor",
     "LatencyCallback",
     "SizeBinnedMAPCallback",
     "format_latency",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -14,10 +13,6 @@ from torch import Tensor
 from yoloz.metrics import DetectionConfusionMatrix, SizeBinnedMAP
 from yoloz.metrics.size_binned_map import DEFAULT_AREA_EDGES
 from yoloz.ops import boxes_to_input
-
-# The metric states are gathered across ranks before `compute()`, so every rank logs the same
-# value and Lightning's advice to reduce them again (sync_dist=True) does not apply.
-warnings.filterwarnings("ignore", message=r"It is recommended to use `self\.log\('(val|test)/")
 
 FRAMES = ("original", "input")
 

@@ -6,16 +6,15 @@ import logging
 import math
 import os
 from collections.abc import Callable, Iterator, Mapping
-from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import lightning as L
 import numpy as np
 import torch
-import yaml
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 
+from yoloz.config import read_option
 from yoloz.data.augment import FilterCounts
 from yoloz.data.dataset import ImageFolderDataset, YoloDataset, collate
 from yoloz.data.errors import DatasetError
@@ -29,8 +28,7 @@ SYNTHETIC = "synthetic"
 
 def default_hyp() -> dict[str, Any]:
     """The packaged ``conf/hyp/scratch_low.yaml`` as a plain dict."""
-    text = resources.files("yoloz.conf").joinpath("hyp", "scratch_low.yaml").read_text()
-    return yaml.safe_load(text)
+    return read_option("hyp", "scratch_low")
 
 
 def _plain(mapping: Mapping[str, Any] | None) -> dict[str, Any] | None:

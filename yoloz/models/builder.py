@@ -21,20 +21,18 @@ from __future__ import annotations
 import copy
 import difflib
 import inspect
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
-from importlib import resources
+from collections.abc import Mapping
 from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from yoloz.config import compose, config_options
 from yoloz.errors import ConfigError
 from yoloz.models.anchors import check_anchors_per_level, resolve_anchors
 from yoloz.models.detector import Detector
 from yoloz.models.levels import check_levels, input_levels
 from yoloz.registry import BACKBONES, HEADS, NECKS, Registry
 
-CONFIG_MODULE = "yoloz.conf"
 MODEL_GROUP = "model"
 COMPONENTS: dict[str, Registry] = {"backbone": BACKBONES, "neck": NECKS, "head": HEADS}
 CONFIG_DEFAULTS: dict[str, Any] = {
@@ -172,18 +170,6 @@ def component_configs(part: str) -> list[str]:
     return config_options(f"{MODEL_GROUP}/{part}")
 
 
-def config_options(group: str) -> list[str]:
-    """Returns the options of a config group, e.g. ``experiment`` or ``model/neck``, sorted."""
-    folder = resources.files(CONFIG_MODULE).joinpath(*group.split("/"))
-    if not folder.is_dir():
-        return []
-    return sorted(
-        item.name[: -len(".yaml")]
-        for item in folder.iterdir()
-        if item.is_file() and item.name.endswith(".yaml")
-    )
-
-
 def model_config(preset: str, **overrides: Any) -> dict[str, Any]:
     """Composes a preset through Hydra and applies overrides; returns the plain model config.
 
@@ -216,10 +202,7 @@ def model_config(preset: str, **overrides: Any) -> dict[str, Any]:
             group_overrides.append(f"{MODEL_GROUP}/{part}={name}")
             node.pop("name")
         component_updates[part] = node
-    with _hydra_config_module():
-        from hydra import compose
-
-        composed = compose(config_name=f"{MODEL_GROUP}/{preset}", overrides=group_overrides)
+    composed = compose(f"{MODEL_GROUP}/{preset}", group_overrides)
     config = to_plain(composed[MODEL_GROUP])
     for part, node in component_updates.items():
         if "name" in node:  # a registered component without a config file of its own
@@ -246,22 +229,3 @@ def build_model(preset: str, num_classes: int, **overrides: Any) -> Detector:
         **overrides: See :func:`model_config`.
     """
     return build_model_from_config(model_config(preset, **overrides), num_classes)
-
-
-@contextmanager
-def _hydra_config_module() -> Iterator[None]:
-    """Initialises Hydra on ``yoloz.conf``; restores an already running Hydra afterwards."""
-    from hydra import initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-
-    global_hydra = GlobalHydra.instance()
-    running = global_hydra.hydra if global_hydra.is_initialized() else None
-    if running is not None:
-        global_hydra.clear()
-    try:
-        with initialize_config_module(CONFIG_MODULE, version_base=None):
-            yield
-    finally:
-        if running is not None:
-            GlobalHydra.instance().clear()
-            GlobalHydra.instance().initialize(running)

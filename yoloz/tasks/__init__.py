@@ -1,0 +1,9 @@
+"""Task functions over the package: what the commands run, callable from Python too.
+
+- `yoloz.tasks.build`: trainer, data module, module and callbacks from a composed config;
+- `yoloz.tasks.train`: training (and resume) of one job, ending with the test of its best
+  checkpoint;
+- `yoloz.tasks.test`: testing a checkpoint, writing ``results.json``, predictions and plots.
+
+The commands in `yoloz.cli` compose the config and call these; nothing here imports `yoloz.cli`.
+"""

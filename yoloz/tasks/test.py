@@ -1,0 +1,459 @@
+"""The test task: a checkpoint on a test split, with results.json, predictions and plots.
+
+`run_test` is shared by the training task (after fit, on ``best.ckpt``) and `evaluate`, which is
+what ``yoloz-test`` runs: both write the same ``results.json``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+import yaml
+from omegaconf import DictConfig, OmegaConf
+
+from yoloz.checkpoint import to_plain
+from yoloz.config import required
+from yoloz.errors import ConfigError
+from yoloz.tasks.build import build_datamodule, trainer_kwargs
+
+log = logging.getLogger(__name__)
+
+
+def to_plain_json(value: Any) -> Any:
+    """A value as JSON-ready plain data (`yoloz.checkpoint.to_plain`; other objects as text)."""
+    return to_plain(value, default=str)
+
+
+PREDICTIONS_FILE = "predictions.json"
+
+METRICS_FILE = "metrics.csv"
+
+RUN_CONFIG = "config.yaml"
+
+SYNTHETIC_NAMES = ["yellow", "blue", "orange", "large_orange"]
+RESULTS_FILE = "results.json"
+
+
+def default_test_callbacks(module: Any, out_dir: str | os.PathLike | None = None) -> list[Any]:
+    """The size-binned mAP (table, plots in ``out_dir``) and batch-1 latency callbacks.
+
+    The study's class subset (yellow and blue) is reported when the dataset has both classes.
+    """
+    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback
+    from yoloz.evaluate import default_class_subset
+
+    subset = default_class_subset(list(module.hparams.class_names))
+    return [SizeBinnedMAPCallback(class_subset=subset, plot_dir=out_dir), LatencyCallback()]
+
+
+def run_test(
+    module: Any,
+    datamodule: Any,
+    trainer_cfg: Any,
+    out_dir: str | os.PathLike,
+    config: Mapping[str, Any] | None = None,
+    callbacks: Sequence[Any] | None = None,
+    loggers: Sequence[Any] | bool = False,
+) -> dict[str, Any]:
+    """Tests ``module`` on the test split and writes ``results.json``; shared by the commands.
+
+    ``yoloz-train`` calls it after fit with the best checkpoint, ``yoloz-test`` for a given
+    checkpoint. The Trainer is built from ``trainer_cfg`` (checkpointing off, no loggers unless
+    given). ``callbacks`` are added to `default_test_callbacks`; a given
+    `~yoloz.callbacks.SizeBinnedMAPCallback` or `~yoloz.callbacks.LatencyCallback` replaces the
+    default one of its type.
+
+    Args:
+        module: A `yoloz.module.YoloZModule` (its EMA/eval model is tested).
+        datamodule: The data module providing the test split.
+        trainer_cfg: The ``trainer`` config node or a mapping of Trainer arguments.
+        out_dir: Folder receiving ``results.json`` (and the default callbacks' plots).
+        config: Resolved config stored under ``"config"`` in the results.
+        callbacks: Extra or replacement callbacks.
+        loggers: Loggers for the test Trainer (False: none).
+
+    Returns:
+        The results written to ``results.json``: ``model``, ``params``, ``gflops``,
+        ``img_size``, ``device``, ``precision``, ``class_names``, ``metrics`` (every key of
+        the size-binned mAP, ``per_class``, the test losses), ``latency`` (the latency
+        callback's figures), ``latency_ms`` (median batch-1 total), ``model_config``,
+        ``config``.
+    """
+    import json
+    from pathlib import Path
+
+    import lightning as L
+
+    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback
+    from yoloz.models.summary import model_summary
+
+    out = Path(out_dir)
+    given = list(callbacks or [])
+    chosen = [
+        c
+        for c in default_test_callbacks(module, out)
+        if not any(isinstance(g, type(c)) for g in given)
+    ] + given
+    kwargs = trainer_kwargs(trainer_cfg)
+    for key in ("max_epochs", "sync_batchnorm", "fast_dev_run", "limit_train_batches"):
+        kwargs.pop(key, None)
+    kwargs.update(
+        callbacks=chosen,
+        logger=list(loggers) if loggers else False,
+        enable_checkpointing=False,
+        default_root_dir=str(out),
+    )
+    trainer = L.Trainer(**kwargs)
+    trainer.test(module, datamodule=datamodule, verbose=False)
+    map_cb = next(c for c in chosen if isinstance(c, SizeBinnedMAPCallback))
+    latency_cb = next((c for c in chosen if isinstance(c, LatencyCallback)), None)
+    metrics = map_cb.plain_results("test")
+    for key, value in trainer.callback_metrics.items():
+        if key.startswith("test/") and key.endswith("loss"):
+            metrics[key.removeprefix("test/")] = to_plain_json(value)
+    latency = to_plain_json(dict(latency_cb.results)) if latency_cb is not None else {}
+    summary = model_summary(module.eval_model, img_size=int(module.hparams.img_size))
+    results = {
+        "model": module.hparams.model.get("name"),
+        "params": int(summary["params"]),
+        "gflops": float(summary["gflops"]),
+        "img_size": int(module.hparams.img_size),
+        "device": str(trainer.strategy.root_device),
+        "precision": str(trainer.precision),
+        "class_names": list(module.hparams.class_names),
+        "metrics": metrics,
+        "latency": latency,
+        "latency_ms": latency.get("latency_ms"),
+        "model_config": to_plain_json(dict(module.hparams.model)),
+        "config": to_plain_json(dict(config)) if config is not None else None,
+    }
+    if trainer.is_global_zero:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / RESULTS_FILE).write_text(json.dumps(results, indent=2))
+    return results
+
+
+class TestOutputsCallback(L.Callback):
+    """Collects the test predictions with their image ids and writes the test files.
+
+    ``predictions.json`` comes from the predictions collected here; ``metrics.csv`` from the
+    results of the run's size-binned mAP callback (one metric computation serves the printed
+    table, the logged metrics, the plots and the CSV).
+
+    Args:
+        out_dir: Folder receiving ``predictions.json`` and ``metrics.csv``.
+        map_callback: The `yoloz.callbacks.SizeBinnedMAPCallback` of the same test run.
+    """
+
+    def __init__(self, out_dir: str | Path, map_callback: Any) -> None:
+        super().__init__()
+        self.out_dir = Path(out_dir)
+        self.map_callback = map_callback
+        self.records: list[dict[str, Any]] = []
+
+    def on_test_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Forgets predictions of an earlier test run."""
+        self.records = []
+
+    def on_test_batch_end(
+        self,
+        trainer: L.Trainer,
+        pl_module: L.LightningModule,
+        outputs: Any,
+        batch: Any,
+        batch_idx: int,
+        dataloader_idx: int = 0,
+    ) -> None:
+        """Keeps each image's detections (original pixels) with its id."""
+        for pred, meta in zip(outputs["preds"], batch["meta"], strict=True):
+            self.records.append(
+                {
+                    "image_id": int(meta["image_id"]),
+                    "boxes": pred["boxes"].detach().cpu().double(),
+                    "scores": pred["scores"].detach().cpu().double(),
+                    "labels": pred["labels"].detach().cpu().long(),
+                }
+            )
+
+    def on_test_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        """Gathers the predictions of every process and writes the files on rank zero."""
+        records = self.records
+        if trainer.world_size > 1 and torch.distributed.is_initialized():
+            gathered: list[Any] = [None] * trainer.world_size
+            torch.distributed.all_gather_object(gathered, records)
+            records = [r for part in gathered for r in part]
+        if not trainer.is_global_zero:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        write_coco_predictions(records, self.out_dir / PREDICTIONS_FILE)
+        callback = self.map_callback
+        if callback is not None and "test" in callback.results:
+            write_metrics_csv(
+                callback.results["test"], callback.details["test"], self.out_dir / METRICS_FILE
+            )
+
+
+def coco_predictions(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """Detections in COCO results format, ordered by image id then decreasing score.
+
+    Args:
+        records: Per image ``{"image_id", "boxes" [n, 4] xyxy, "scores" [n], "labels" [n]}``.
+
+    Returns:
+        ``[{"image_id", "category_id", "bbox": [x, y, w, h], "score"}, ...]``; duplicate
+        image ids (DDP padding repeats images) are kept once.
+    """
+    out: list[dict[str, Any]] = []
+    seen: set[int] = set()
+    for record in sorted(records, key=lambda r: r["image_id"]):
+        image_id = int(record["image_id"])
+        if image_id in seen:
+            continue
+        seen.add(image_id)
+        boxes = torch.as_tensor(record["boxes"]).reshape(-1, 4).tolist()
+        scores = torch.as_tensor(record["scores"]).reshape(-1).tolist()
+        labels = torch.as_tensor(record["labels"]).reshape(-1).tolist()
+        for (x1, y1, x2, y2), score, label in sorted(
+            zip(boxes, scores, labels, strict=True), key=lambda t: -t[1]
+        ):
+            out.append(
+                {
+                    "image_id": image_id,
+                    "category_id": int(label),
+                    "bbox": [round(x1, 3), round(y1, 3), round(x2 - x1, 3), round(y2 - y1, 3)],
+                    "score": round(float(score), 5),
+                }
+            )
+    return out
+
+
+def write_coco_predictions(records: Sequence[Mapping[str, Any]], path: Path) -> Path:
+    """Writes `coco_predictions` of ``records`` to ``path`` (JSON list)."""
+    path.write_text(json.dumps(coco_predictions(records)))
+    return path
+
+
+METRIC_COLUMNS = ("precision", "recall", "map50", "map50_small", "map50_medium", "map50_large")
+
+
+def metrics_rows(results: Mapping[str, Any], details: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The per-class table: ``all``, ``subset`` (if any), then one row per class.
+
+    Columns: ``class``, ``labels`` (ground-truth boxes), ``precision`` and ``recall`` (at the
+    best-F1 confidence; summary rows only), ``map50``, ``map50_<bin>`` per size bin and
+    ``map`` (IoU .50:.95). COCO's -1 (no ground truth) is written as an empty cell.
+    """
+    bins = list(details["bin_names"])
+    names = list(details["class_names"])
+    counts = [int(c) for c in torch.as_tensor(details["num_gt_per_class"]).tolist()]
+
+    def value(key: str) -> float | str:
+        number = float(results[key])
+        return "" if number < 0 else round(number, 6)
+
+    def summary(label: str, suffix: str, labels: int) -> dict[str, Any]:
+        row: dict[str, Any] = {"class": label, "labels": labels}
+        row["precision"] = value(f"precision{suffix}")
+        row["recall"] = value(f"recall{suffix}")
+        row["map50"] = value(f"map50{suffix}")
+        for b in bins:
+            row[f"map50_{b}"] = value(f"map50_{b}{suffix}")
+        row["map"] = value(f"map{suffix}")
+        return row
+
+    rows = [summary("all", "", sum(counts))]
+    subset = list(details.get("subset_indices", []))
+    if subset:
+        rows.append(summary("subset", "_subset", sum(counts[i] for i in subset)))
+    ap50 = torch.as_tensor(results["ap50_per_class"]).reshape(-1).tolist()
+    ap = torch.as_tensor(results["ap_per_class"]).reshape(-1).tolist()
+    per_bin = torch.as_tensor(details["ap50_per_class_bin"]).tolist()
+    for k, name in enumerate(names):
+        row = {"class": name, "labels": counts[k], "precision": "", "recall": ""}
+        row["map50"] = "" if ap50[k] < 0 else round(ap50[k], 6)
+        for b, bin_name in enumerate(bins):
+            row[f"map50_{bin_name}"] = "" if per_bin[k][b] < 0 else round(per_bin[k][b], 6)
+        row["map"] = "" if ap[k] < 0 else round(ap[k], 6)
+        rows.append(row)
+    return rows
+
+
+def write_metrics_csv(results: Mapping[str, Any], details: Mapping[str, Any], path: Path) -> Path:
+    """Writes `metrics_rows` as CSV."""
+    rows = metrics_rows(results, details)
+    with path.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def run_config_of(ckpt: Path) -> dict[str, Any] | None:
+    """The resolved training config saved next to a checkpoint (``config.yaml``), if any."""
+    path = ckpt.parent / RUN_CONFIG
+    if not path.is_file():
+        return None
+    try:
+        config = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        log.warning("%s: unreadable (%s); ignoring it", path, exc)
+        return None
+    return config if isinstance(config, dict) else None
+
+
+def data_node(cfg: DictConfig, ckpt: Path, class_names: Sequence[str]) -> tuple[dict, str]:
+    """The data module config to test on, and where it came from.
+
+    Order: ``data=...`` on the command line; the training run's ``config.yaml`` next to the
+    checkpoint; the synthetic cones when the checkpoint's classes are theirs.
+
+    Raises:
+        ConfigError: If none applies.
+    """
+    if cfg.get("data") is not None:
+        return OmegaConf.to_container(cfg.data, resolve=True), "data=..."
+    run_config = run_config_of(ckpt)
+    if run_config and isinstance(run_config.get("data"), dict):
+        return dict(run_config["data"]), str(ckpt.parent / RUN_CONFIG)
+    if list(class_names) == SYNTHETIC_NAMES:
+        return {"_target_": "yoloz.data.datamodule.YoloDataModule", "data": "synthetic"}, (
+            "the synthetic cones (the checkpoint's classes)"
+        )
+    raise ConfigError(
+        f"no dataset given and no {RUN_CONFIG} next to {ckpt}: pass data=path/to/data.yaml"
+    )
+
+
+def build_test_datamodule(
+    node: Mapping[str, Any], img_size: int, batch_size: int, workers: int
+) -> Any:
+    """Instantiates a data module config for testing at ``img_size``."""
+    data_cfg = OmegaConf.create(
+        {"data": dict(node), "img_size": img_size, "workers": workers, "hyp": node.get("hyp") or {}}
+    )
+    return build_datamodule(data_cfg, batch_size)
+
+
+def evaluate(cfg: DictConfig) -> dict[str, Any]:
+    """Runs ``yoloz-test`` with a composed ``conf/test.yaml`` config.
+
+    Returns:
+        The results written to ``results.json``.
+
+    Raises:
+        CheckpointError: If the checkpoint is missing, unsafe or not a yoloz checkpoint.
+        ConfigError: For a bad setting or a dataset whose classes differ from the model's.
+        DatasetError: If the dataset cannot be used.
+    """
+    from yoloz.evaluate import load_module, resolve_class_subset
+
+    ckpt = Path(str(required(cfg, "ckpt", "yoloz-test ckpt=PATH [data=...]"))).expanduser()
+    module = load_module(ckpt)
+    class_names = list(module.hparams.class_names)
+    img_size = int(cfg.img_size or module.hparams.img_size)
+    if img_size % 32:
+        raise ConfigError(f"img_size must be a multiple of 32, got {img_size}")
+    for key in ("conf_thres", "iou_thres", "confusion_conf", "confusion_iou"):
+        if not 0.0 <= float(cfg[key]) <= 1.0:
+            raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
+    module.hparams.eval_cfg.update(
+        conf_thres=float(cfg.conf_thres),
+        iou_thres=float(cfg.iou_thres),
+        max_det=int(cfg.max_det),
+        multi_label=bool(cfg.multi_label),
+    )
+    module.hparams.img_size = img_size
+
+    subset = resolve_class_subset(
+        OmegaConf.to_container(cfg.class_subset)
+        if OmegaConf.is_config(cfg.class_subset)
+        else cfg.class_subset,
+        class_names,
+    )
+    node, origin = data_node(cfg, ckpt, class_names)
+    datamodule = build_test_datamodule(node, img_size, int(cfg.batch_size), int(cfg.workers))
+    datamodule.prepare_data()
+    if list(datamodule.class_names) != class_names:
+        raise ConfigError(
+            f"the dataset's classes {list(datamodule.class_names)} differ from the "
+            f"checkpoint's {class_names} ({ckpt})"
+        )
+    log.info("testing %s on %s", ckpt, origin)
+    out_dir = Path(str(cfg.paths.output_dir))
+    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback
+
+    map_callback = SizeBinnedMAPCallback(
+        class_subset=subset,
+        area_edges=tuple(float(e) for e in cfg.area_edges),
+        plot_dir=out_dir if cfg.plots else None,
+        confusion_conf=float(cfg.confusion_conf),
+        confusion_iou=float(cfg.confusion_iou),
+    )
+    latency_callback = LatencyCallback(
+        num_images=int(cfg.latency.num_images),
+        warmup=int(cfg.latency.warmup),
+        half=bool(cfg.latency.half),
+        channels_last=bool(cfg.latency.channels_last),
+    )
+    outputs = TestOutputsCallback(out_dir, map_callback)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    resolved["data"] = {
+        **node,
+        "img_size": img_size,
+        "batch_size": int(cfg.batch_size),
+        "num_workers": int(cfg.workers),
+    }
+    results = run_test(
+        module,
+        datamodule,
+        cfg.trainer,
+        out_dir,
+        config=resolved,
+        callbacks=[map_callback, latency_callback, outputs],
+    )
+    results = add_test_details(results, outputs, ckpt, subset, out_dir)
+    print(summary_line(results, out_dir))
+    return results
+
+
+def add_test_details(
+    results: dict[str, Any],
+    outputs: TestOutputsCallback,
+    ckpt: Path,
+    subset: Sequence[str] | None,
+    out_dir: Path,
+) -> dict[str, Any]:
+    """Adds the checkpoint, class subset, image count and file list to ``results.json``."""
+    callback = outputs.map_callback
+    results["checkpoint"] = str(ckpt)
+    results["class_subset"] = list(subset) if subset else None
+    if "test" in callback.details:
+        results["num_images"] = int(callback.details["test"]["num_images"])
+    files = [RESULTS_FILE, PREDICTIONS_FILE, METRICS_FILE]
+    files += [Path(p).name for p in callback.plot_paths.values()]
+    results["files"] = [
+        name for name in files if (out_dir / name).is_file() or name == RESULTS_FILE
+    ]
+    (out_dir / RESULTS_FILE).write_text(json.dumps(results, indent=2))
+    return results
+
+
+def summary_line(results: Mapping[str, Any], out_dir: Path) -> str:
+    """One line: the headline numbers and where the files are."""
+    metrics = results.get("metrics", {})
+    parts = [f"{results.get('model')}: mAP@0.5 {metrics.get('map50', float('nan')):.4f}"]
+    if "map50_small" in metrics:
+        parts.append(f"small {metrics['map50_small']:.4f}")
+    if "map50_subset" in metrics:
+        parts.append(f"subset {metrics['map50_subset']:.4f}")
+    if "latency_ms" in results:
+        parts.append(f"latency {results['latency_ms']:.1f} ms")
+    return ", ".join(parts) + f" -> {out_dir}"

@@ -10,11 +10,17 @@ to ``reports/cpu_study/runs/<job>/``; a job whose copy exists is skipped, and a 
 mid-run resumes from its ``last.ckpt``. ``--max-minutes`` stops starting new jobs after that
 long, so a chunk of work ends within a session.
 
+``latency`` re-times every finished run's model in ONE round-robin run (fused, fp32, batch 1, the
+runs' test input shape, 2 threads; one forward pass of each model per round), so the machine's
+load hits every variant alike, and writes ``latency.json`` beside each run's ``results.json``;
+`yoloz-report` takes the inference figure from there when present.
+
 Usage::
 
     python tools/cpu_study.py list
     python tools/cpu_study.py run --max-minutes 120
     python tools/cpu_study.py run --only study_yolov5-seed0
+    python tools/cpu_study.py latency --rounds 100
 """
 
 from __future__ import annotations
@@ -127,18 +133,67 @@ def run_job(job: Job, work: Path) -> int:
     return code
 
 
+def time_finished_runs(rounds: int, warmup: int, threads: int) -> dict[str, dict[str, float]]:
+    """Times the models of every finished run round-robin; writes their ``latency.json``."""
+    import json
+    import statistics
+
+    import numpy as np
+    import torch
+    import yaml
+    from bench_latency import time_round_robin
+
+    from yoloz.models.builder import build_model_from_config
+
+    torch.set_num_threads(threads)
+    models: dict[str, torch.nn.Module] = {}
+    shapes = set()
+    for folder in sorted(p.parent for p in REPORT_RUNS.glob("*/results.json")):
+        config = yaml.safe_load((folder / "config.yaml").read_text())
+        results = json.loads((folder / "results.json").read_text())
+        model = build_model_from_config(config["model"], len(results["class_names"]))
+        models[folder.name] = model.eval().fuse()
+        shapes.add(tuple(results["latency"]["img_size"]))
+    if len(shapes) != 1:
+        raise SystemExit(f"the runs were tested at different input shapes: {sorted(shapes)}")
+    (height, width) = shapes.pop()
+    image = torch.rand(1, 3, height, width)
+    with torch.inference_mode():
+        times = time_round_robin(models, image, warmup, rounds)
+    out: dict[str, dict[str, float]] = {}
+    for name, values in times.items():
+        out[name] = {
+            "inference_ms": statistics.median(values),
+            "inference_ms_p90": float(np.percentile(values, 90)),
+            "rounds": rounds,
+            "warmup": warmup,
+            "threads": threads,
+            "img_size": [height, width],
+            "models_in_round": len(models),
+        }
+        (REPORT_RUNS / name / "latency.json").write_text(json.dumps(out[name], indent=2) + "\n")
+    return out
+
+
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("action", choices=("list", "run"))
+    parser.add_argument("action", choices=("list", "run", "latency"))
     parser.add_argument("--only", nargs="*", default=None, help="job names to run")
     parser.add_argument("--max-minutes", type=float, default=None, help="start no job after")
     parser.add_argument("--work", type=Path, default=WORK, help="folder of the run folders")
+    parser.add_argument("--rounds", type=int, default=100, help="latency: timed rounds")
+    parser.add_argument("--warmup", type=int, default=10, help="latency: untimed runs per model")
+    parser.add_argument("--threads", type=int, default=2, help="latency: torch threads")
     return parser.parse_args(argv)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     jobs = [j for j in plan() if args.only is None or j.name in args.only]
+    if args.action == "latency":
+        for name, row in time_finished_runs(args.rounds, args.warmup, args.threads).items():
+            print(f"{name:32s} {row['inference_ms']:8.2f} ms (p90 {row['inference_ms_p90']:.2f})")
+        return 0
     if args.action == "list":
         for job in jobs:
             state = "done" if is_done(job) else "todo"

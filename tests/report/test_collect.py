@@ -75,3 +75,16 @@ def test_broken_results_name_the_file(tmp_path, content, problem):
     path.write_text(content)
     with pytest.raises(ReportError, match=f"^{path}: .*{problem}"):
         read_run(path)
+
+
+def test_a_retimed_latency_beside_the_results_replaces_the_inference_figure(
+    tmp_path, write_run, model_cfg
+):
+    path = write_run(tmp_path / "run", model_cfg("n"), 0.5, 0.4, 30.0, total=41.0)
+    (path.parent / "latency.json").write_text(json.dumps({"inference_ms": 12.5, "rounds": 100}))
+    run = read_run(path)
+    assert run.values["latency_inference_ms"] == 12.5
+    assert run.values["latency_total_ms"] == 41.0  # the run's own total stays
+    (path.parent / "latency.json").write_text("{not json")
+    with pytest.raises(ReportError, match="latency.json"):
+        read_run(path)

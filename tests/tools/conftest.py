@@ -22,3 +22,9 @@ def load_tool(name: str) -> ModuleType:
 @pytest.fixture(scope="session")
 def compare_detections() -> ModuleType:
     return load_tool("compare_detections")
+
+
+@pytest.fixture(scope="session")
+def cpu_study() -> ModuleType:
+    load_tool("bench_latency")  # the study's latency round-robin reuses its timer
+    return load_tool("cpu_study")

@@ -146,6 +146,23 @@ def _total_latency(results: Mapping[str, Any]) -> float:
     return _number(results.get("latency_ms"))
 
 
+#: A re-timed inference latency beside ``results.json`` (e.g. from one round-robin run of every
+#: variant, ``tools/cpu_study.py latency``); it replaces the figure measured after training.
+LATENCY_FILE = "latency.json"
+
+
+def _inference_latency(path: Path, results: Mapping[str, Any]) -> float:
+    """Median batch-1 inference ms: ``latency.json`` beside the results if any, else the run's."""
+    retimed = path.parent / LATENCY_FILE
+    if retimed.is_file():
+        try:
+            value = json.loads(retimed.read_text()).get("inference_ms")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as exc:
+            raise ReportError(f"{retimed}: not a readable latency file ({exc})") from None
+        return _number(value)
+    return _number(_lookup(results, "latency", "inference_ms"))
+
+
 def load_results(path: Path) -> dict[str, Any]:
     """Reads a results file as a mapping with a ``metrics`` section.
 
@@ -191,7 +208,7 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         img_size=_number(img_size),
         epochs=_number(_lookup(config, "trainer", "max_epochs")),
         seed=_number(config.get("seed")),
-        latency_inference_ms=_number(_lookup(results, "latency", "inference_ms")),
+        latency_inference_ms=_inference_latency(path, results),
         latency_total_ms=_total_latency(results),
         params=_number(results.get("params")),
         gflops=_number(results.get("gflops")),

@@ -7,7 +7,7 @@ import pytest
 import torch
 import yaml
 
-from yoloz.checkpoint import read_anchors_yaml, to_plain
+from yoloz.checkpoint import read_anchors_yaml, to_plain, write_anchors_yaml
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.models import model_config
 from yoloz.module import NonFiniteLossError, YoloZModule
@@ -95,7 +95,13 @@ def test_set_anchors_updates_model_ema_and_loss(tmp_path):
     assert torch.equal(module.ema.module.head.anchors, anchors)
     assert module.loss_fn is None and torch.equal(module._loss().anchors, anchors)
     module.anchor_report = {"mode": "force", "bpr_after": 1.0}
-    module.write_anchors(tmp_path / "anchors.yaml")  # kept for the training command, for now
+    write_anchors_yaml(
+        tmp_path / "anchors.yaml",
+        module.model.head.anchors,
+        levels=list(module.model.levels),
+        strides=[int(s) for s in module.model.strides],
+        report=module.anchor_report,
+    )
     written = yaml.safe_load((tmp_path / "anchors.yaml").read_text())
     assert written["levels"] == ["P3", "P4", "P5"] and written["strides"] == [8, 16, 32]
     assert written["mode"] == "force" and written["bpr_after"] == 1.0

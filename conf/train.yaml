@@ -8,6 +8,10 @@
 # `${yoloz.on_gpu:A,B}` (values only) is A when a CUDA device is present, else B. The values below
 # are the YOLOv5 recipe; `experiment=none` keeps it.
 defaults:
+  # Typed, closed hyp and module nodes (yoloz.schema: a misspelled key is an error), holding the
+  # defaults of hyp/scratch_low.yaml and of the module node below.
+  - schema/hyp
+  - schema/module
   - _self_
   - model: yoloz_s
   # The study overlays' deep/wide multiples (model/multiples/*.yaml), set by experiment=study_*.

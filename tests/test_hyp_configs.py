@@ -12,13 +12,12 @@ import yaml
 
 from yoloz.cli.train import compose_config
 from yoloz.optim import lr_lambda
+from yoloz.schema import keys
 from yoloz.tasks.build import build_module
 
 HYP_DIR = Path(__file__).resolve().parents[1] / "conf" / "hyp"
-#: Keys scratch_v5 adds on purpose (scratch_low relies on the code's defaults for them).
-V5_EXTRA_KEYS = {"lr_schedule", "optimizer"}
 #: Values scratch_v5 changes on purpose: v5.0's schedule and box_candidates.
-V5_CHANGED = {"lrf": 0.2, "min_box_side": 2.0, "max_box_aspect": 20.0}
+V5_CHANGED = {"lrf": 0.2, "lr_schedule": "cosine", "min_box_side": 2.0, "max_box_aspect": 20.0}
 #: v5.0 data/hyp.scratch.yaml values our code reads.
 V5_HYP = {
     "lr0": 0.01,
@@ -76,8 +75,10 @@ def test_scratch_v5_composes_the_v5_recipe():
 
 
 def test_scratch_v5_has_the_keys_of_scratch_low():
+    """The schema gives both every hyp key; the keys v5 omits keep scratch_low's values."""
     v5, low = compose("hyp=scratch_v5").hyp, compose("hyp=scratch_low").hyp
-    assert set(v5) == set(low) | V5_EXTRA_KEYS
+    assert list(v5) == list(low) == keys("hyp")
+    assert "balance" not in yaml.safe_load((HYP_DIR / "scratch_v5.yaml").read_text())["hyp"]
     changed = {k: v5[k] for k in low if v5[k] != low[k]}
     assert changed == V5_CHANGED
 

@@ -29,6 +29,8 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
+from yoloz.schema import complete_hyp, hyp_defaults
+
 #: YOLOv5's objectness balance for three levels.
 BALANCE_3_LEVELS: tuple[float, ...] = (4.0, 1.0, 0.4)
 #: YOLOv5's balance for any other number of levels (its first ``L`` entries are used).
@@ -81,7 +83,8 @@ def scaled_loss_gains(
     ``box *= 3 / L``, ``cls *= nc / 80 * 3 / L``, ``obj *= (img_size / 640)^2 * 3 / L``.
 
     Args:
-        hyp: Hyperparameters holding ``box``, ``obj`` and ``cls`` gains.
+        hyp: Hyperparameters holding ``box``, ``obj`` and ``cls`` gains (missing keys: the
+            defaults of `yoloz.schema.complete_hyp`).
         num_levels: Number of detection levels ``L``.
         num_classes: Number of classes ``nc``.
         img_size: Training image size in pixels.
@@ -89,6 +92,7 @@ def scaled_loss_gains(
     Returns:
         ``{"box": ..., "obj": ..., "cls": ...}``, the gains to pass to `YoloLoss`.
     """
+    hyp = complete_hyp(hyp)
     level_scale = 3.0 / num_levels
     return {
         "box": float(hyp["box"]) * level_scale,
@@ -263,6 +267,9 @@ class YoloLoss(nn.Module):
         label_smoothing: Class label smoothing ``eps`` (targets ``1 - eps/2`` and ``eps/2``).
         balance: Objectness weights per level; `default_balance` when None.
 
+    ``box`` to ``label_smoothing`` default (None) to the ``hyp`` value of the same name
+    (`yoloz.schema.hyp_defaults`), unscaled; `from_hyp` scales the gains to the model.
+
     Call with ``preds`` (list of ``[B, A, H, W, 5 + nc]`` raw maps, level order) and ``targets``
     ``[N, 6]`` = (image index, class, cx, cy, w, h) normalised; returns
     ``(total, parts)`` with ``total`` a scalar ``(box + obj + cls) * B`` and ``parts`` the
@@ -278,14 +285,20 @@ class YoloLoss(nn.Module):
         num_classes: int,
         anchors: Tensor | Sequence,
         strides: Tensor | Sequence[int],
-        box: float = 0.05,
-        obj: float = 1.0,
-        cls: float = 0.5,
-        anchor_t: float = 4.0,
-        label_smoothing: float = 0.0,
+        box: float | None = None,
+        obj: float | None = None,
+        cls: float | None = None,
+        anchor_t: float | None = None,
+        label_smoothing: float | None = None,
         balance: Sequence[float] | None = None,
     ) -> None:
         super().__init__()
+        hyp = hyp_defaults()
+        box = hyp["box"] if box is None else box
+        obj = hyp["obj"] if obj is None else obj
+        cls = hyp["cls"] if cls is None else cls
+        anchor_t = hyp["anchor_t"] if anchor_t is None else anchor_t
+        label_smoothing = hyp["label_smoothing"] if label_smoothing is None else label_smoothing
         anchors_t = torch.as_tensor(anchors, dtype=torch.float32).clone()
         strides_t = torch.as_tensor(strides, dtype=torch.float32).clone().flatten()
         if anchors_t.ndim != 3 or anchors_t.shape[-1] != 2:
@@ -323,8 +336,8 @@ class YoloLoss(nn.Module):
         """Builds the loss from a hyperparameter set with YOLOv5's per-model gain scaling.
 
         Args:
-            hyp: Holds ``box``, ``obj``, ``cls``, ``anchor_t`` and optionally
-                ``label_smoothing`` and ``balance``.
+            hyp: ``box``, ``obj``, ``cls``, ``anchor_t``, ``label_smoothing`` and
+                ``balance``; missing keys take the defaults of `yoloz.schema.complete_hyp`.
             num_classes: Number of classes.
             anchors: ``[L, A, 2]`` anchors in pixels.
             strides: ``[L]`` strides.
@@ -334,10 +347,11 @@ class YoloLoss(nn.Module):
         Returns:
             The configured loss.
         """
+        hyp = complete_hyp(hyp)
         num_levels = len(strides)
         gains = scaled_loss_gains(hyp, num_levels, num_classes, img_size)
         if balance is None:
-            balance = hyp.get("balance")
+            balance = hyp["balance"]
         return cls(
             num_classes,
             anchors,
@@ -345,8 +359,8 @@ class YoloLoss(nn.Module):
             box=gains["box"],
             obj=gains["obj"],
             cls=gains["cls"],
-            anchor_t=float(hyp.get("anchor_t", 4.0)),
-            label_smoothing=float(hyp.get("label_smoothing", 0.0)),
+            anchor_t=float(hyp["anchor_t"]),
+            label_smoothing=float(hyp["label_smoothing"]),
             balance=balance,
         )
 

@@ -29,13 +29,14 @@ import torch
 from torch import Tensor, nn
 
 from yoloz.errors import ConfigError
+from yoloz.schema import complete_hyp, module_defaults
 
 #: Batch size the gradients are accumulated to and the weight decay is scaled to.
 NOMINAL_BATCH = 64
 #: Parameter group names, in optimiser order.
 GROUP_NAMES = ("bias", "weight", "norm")
-#: Fewest warm-up iterations when warm-up is on (YOLOv5: 100).
-MIN_WARMUP_ITERS = 100
+#: Fewest warm-up iterations when warm-up is on (YOLOv5: 100; ``module.warmup_min_iters``).
+MIN_WARMUP_ITERS: int = module_defaults()["warmup_min_iters"]
 OPTIMIZERS = ("SGD", "Adam", "AdamW")
 LR_SCHEDULES = ("linear", "cosine")
 
@@ -106,9 +107,9 @@ def build_optimizer(
 
     Args:
         model: The model whose trainable parameters are optimised.
-        hyp: ``lr0``, ``momentum``, ``weight_decay``; optional ``optimizer`` (``"SGD"``
-            default, ``"Adam"``, ``"AdamW"``) and ``nesterov`` (default True, SGD only).
-            Adam's beta1 is ``momentum``, beta2 0.999.
+        hyp: ``optimizer`` (``"SGD"``, ``"Adam"``, ``"AdamW"``), ``lr0``, ``momentum``,
+            ``weight_decay`` and ``nesterov`` (SGD only); missing keys take the defaults of
+            `yoloz.schema.complete_hyp`. Adam's beta1 is ``momentum``, beta2 0.999.
         batch_size: Batch size per optimiser micro-step (the global batch under DDP).
         nominal_batch: Batch the gradients are accumulated to.
 
@@ -116,7 +117,8 @@ def build_optimizer(
         The optimiser with groups ``bias`` (decay 0), ``weight`` (scaled decay), ``norm``
         (decay 0), each holding ``name``, ``lr`` = ``initial_lr`` = ``lr0``.
     """
-    name = str(hyp.get("optimizer", "SGD"))
+    hyp = complete_hyp(hyp)
+    name = str(hyp["optimizer"])
     lr0, momentum = float(hyp["lr0"]), float(hyp["momentum"])
     decay = scaled_weight_decay(float(hyp["weight_decay"]), batch_size, nominal_batch)
     params = parameter_groups(model)
@@ -125,7 +127,7 @@ def build_optimizer(
         for group in GROUP_NAMES
     ]
     if name == "SGD":
-        nesterov = bool(hyp.get("nesterov", True))
+        nesterov = bool(hyp["nesterov"])
         optimizer = torch.optim.SGD(groups, lr=lr0, momentum=momentum, nesterov=nesterov)
     elif name == "Adam":
         optimizer = torch.optim.Adam(groups, lr=lr0, betas=(momentum, 0.999))
@@ -160,8 +162,9 @@ def lr_lambda(epochs: int, lrf: float, schedule: str = "linear") -> Callable[[fl
 
 
 def hyp_lr_lambda(hyp: Mapping[str, Any], epochs: int) -> Callable[[float], float]:
-    """`lr_lambda` from ``hyp["lrf"]`` and ``hyp["lr_schedule"]`` (default linear)."""
-    return lr_lambda(epochs, float(hyp["lrf"]), str(hyp.get("lr_schedule", "linear")))
+    """`lr_lambda` from ``hyp["lrf"]`` and ``hyp["lr_schedule"]`` (`complete_hyp` defaults)."""
+    hyp = complete_hyp(hyp)
+    return lr_lambda(epochs, float(hyp["lrf"]), str(hyp["lr_schedule"]))
 
 
 def build_scheduler(
@@ -225,7 +228,8 @@ def warmup_values(
         iteration: Batches seen since the start of training (0-based).
         epoch: Current epoch (0-based).
         num_warmup: Warm-up length from `num_warmup_iters` (0: no warm-up).
-        hyp: ``lr0``, ``momentum``, ``warmup_momentum``, ``warmup_bias_lr``.
+        hyp: ``lr0``, ``momentum``, ``warmup_momentum``, ``warmup_bias_lr`` (missing keys:
+            `complete_hyp` defaults).
         lr_factor: Per-epoch factor from `lr_lambda`.
         batch_size: Batch size per micro-step.
         nominal_batch: Batch the gradients are accumulated to.
@@ -235,19 +239,20 @@ def warmup_values(
     Returns:
         The values of this iteration.
     """
+    hyp = complete_hyp(hyp)
     if initial_lrs is None:
         initial_lrs = [float(hyp["lr0"])] * len(group_names)
     targets = [float(lr) * lr_factor(epoch) for lr in initial_lrs]
     if num_warmup <= 0 or iteration > num_warmup:
         return WarmupValues(targets, None, accumulate_steps(batch_size, nominal_batch))
     xi = [0.0, float(num_warmup)]
-    bias_start = float(hyp.get("warmup_bias_lr", 0.1))
+    bias_start = float(hyp["warmup_bias_lr"])
     lrs = [
         float(np.interp(iteration, xi, [bias_start if name == "bias" else 0.0, target]))
         for name, target in zip(group_names, targets, strict=True)
     ]
     momentum = float(
-        np.interp(iteration, xi, [float(hyp.get("warmup_momentum", 0.8)), float(hyp["momentum"])])
+        np.interp(iteration, xi, [float(hyp["warmup_momentum"]), float(hyp["momentum"])])
     )
     accumulate = max(1, int(np.interp(iteration, xi, [1.0, nominal_batch / batch_size]).round()))
     return WarmupValues(lrs, momentum, accumulate)

@@ -1,10 +1,15 @@
 # YOLOv5 hyp.scratch-low: training values (read by the optimiser, schedule and loss) and the
 # augmentation pipeline of yoloz.data. Override on the command line, e.g. hyp.mosaic=0.5.
+# This file is the one source of every hyp default: yoloz.schema types the keys (a misspelled
+# one is an error) and fills the keys another hyp file or a Python dict leaves out from here.
 
 # Optimiser and schedule
+optimizer: SGD  # SGD, Adam or AdamW
 lr0: 0.01  # initial learning rate (SGD)
 lrf: 0.01  # final learning rate = lr0 * lrf
+lr_schedule: linear  # per-epoch decay to lrf: linear or cosine (v5.0's one-cycle)
 momentum: 0.937  # SGD momentum / Adam beta1
+nesterov: true  # Nesterov momentum (SGD only)
 weight_decay: 0.0005
 warmup_epochs: 3.0
 warmup_momentum: 0.8
@@ -16,6 +21,7 @@ cls: 0.5  # class loss gain
 obj: 1.0  # objectness loss gain
 anchor_t: 4.0  # anchor-multiple threshold of the target assignment
 label_smoothing: 0.0
+balance: null  # objectness weight per level, finest first; null: YOLOv5's for the level count
 
 # Photometric augmentation
 hsv_h: 0.015  # hue gain range 1 +/- hsv_h (multiplies OpenCV hue, as YOLOv5)

@@ -10,6 +10,8 @@
 # but an experiment overlay comes later still: experiment=quickstart_cpu (the CPU default)
 # resets optimizer, lr0, warmup_epochs and warmup_min_iters, so pair this recipe with
 # experiment=none or a study_* experiment, e.g. `yoloz-train hyp=scratch_v5 experiment=none`.
+# The keys left out here (nesterov, balance) keep scratch_low's values: the typed hyp node of
+# yoloz.schema holds every key before this file merges in.
 hyp:
   # Optimiser and schedule
   optimizer: SGD  # v5.0 default (Nesterov, as build_optimizer)

@@ -7,10 +7,14 @@ Images are HWC uint8 BGR numpy arrays (OpenCV's layout); boxes travel as ``label
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import cv2
 import numpy as np
+
+from yoloz.schema import complete_hyp, hyp_defaults
 
 PAD_VALUE = 114
 """Grey used for letterbox and mosaic padding."""
@@ -83,21 +87,38 @@ def unletterbox_boxes(
 # --------------------------------------------------------------------------- box filter
 
 
+def _hyp_default(key: str) -> Any:
+    return field(default_factory=lambda: hyp_defaults()[key])
+
+
 @dataclass
 class BoxFilter:
     """Which boxes survive a geometric transform.
 
+    Defaults: the ``hyp`` values ``min_box_side``, ``min_box_area_ratio`` and
+    ``max_box_aspect`` (`yoloz.schema.hyp_defaults`); `from_hyp` reads them from a hyp mapping.
+
     Attributes:
         min_side: Minimum width and height in output pixels. A box below it cannot be
-            localised; the default (1 px) keeps every box a detector could see.
+            localised; scratch_low's 1 px keeps every box a detector could see.
         min_area_ratio: Minimum visible area / area the box would have without clipping; drops
             boxes that are mostly cut off by the crop (0 disables).
         max_aspect: Maximum max(w/h, h/w) (thin slivers left by clipping).
     """
 
-    min_side: float = 1.0
-    min_area_ratio: float = 0.1
-    max_aspect: float = 100.0
+    min_side: float = _hyp_default("min_box_side")
+    min_area_ratio: float = _hyp_default("min_box_area_ratio")
+    max_aspect: float = _hyp_default("max_box_aspect")
+
+    @classmethod
+    def from_hyp(cls, hyp: Mapping[str, Any] | None = None) -> BoxFilter:
+        """The filter of a hyp mapping (missing keys: `yoloz.schema.complete_hyp` defaults)."""
+        hyp = complete_hyp(hyp)
+        return cls(
+            min_side=float(hyp["min_box_side"]),
+            min_area_ratio=float(hyp["min_box_area_ratio"]),
+            max_aspect=float(hyp["max_box_aspect"]),
+        )
 
 
 @dataclass
@@ -168,12 +189,15 @@ def perspective_matrix(
     out_shape: tuple[int, int],
     rng: np.random.Generator,
     degrees: float = 0.0,
-    translate: float = 0.1,
-    scale: float = 0.5,
+    translate: float = 0.0,
+    scale: float = 0.0,
     shear: float = 0.0,
     perspective: float = 0.0,
 ) -> tuple[np.ndarray, float]:
     """Draws a random 3x3 warp: centre, perspective, rotate/scale, shear, translate.
+
+    Every range defaults to 0 (no change of that kind); the training values are the ``hyp``
+    keys of the same names (`yoloz.data.dataset.YoloDataset` passes them).
 
     Args:
         in_shape: (height, width) of the source image.
@@ -236,8 +260,8 @@ def random_perspective(
     rng: np.random.Generator,
     box_filter: BoxFilter,
     degrees: float = 0.0,
-    translate: float = 0.1,
-    scale: float = 0.5,
+    translate: float = 0.0,
+    scale: float = 0.0,
     shear: float = 0.0,
     perspective: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, FilterCounts]:

@@ -32,6 +32,7 @@ from yoloz.data.augment import (
 )
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import IMAGE_SUFFIXES, SplitIndex, list_images
+from yoloz.schema import complete_hyp
 
 _COUNTER_SLOTS = 65
 """Rows of the shared drop counters: row 0 for the main process, 1.. for loader workers."""
@@ -114,7 +115,8 @@ class YoloDataset(Dataset):
         index: The validated split.
         img_size: Network input long side (multiple of ``stride``).
         augment: Training pipeline when True.
-        hyp: Augmentation values (``conf/hyp/scratch_low.yaml`` keys).
+        hyp: Augmentation values (``conf/hyp`` keys); missing keys, or all with None, take the
+            defaults of `yoloz.schema.complete_hyp`.
         stride: Largest model stride.
         rect: Evaluation only: batch images of similar aspect ratio with per-batch shapes.
         batch_size: Batch size used to compute the rectangular shapes.
@@ -139,14 +141,10 @@ class YoloDataset(Dataset):
         self.index = index
         self.img_size = img_size
         self.augment = augment
-        self.hyp = dict(hyp or {})
+        self.hyp = complete_hyp(hyp)
         self.stride = stride
         self.seed = seed
-        self.box_filter = BoxFilter(
-            min_side=float(self.hyp.get("min_box_side", 1.0)),
-            min_area_ratio=float(self.hyp.get("min_box_area_ratio", 0.1)),
-            max_aspect=float(self.hyp.get("max_box_aspect", 100.0)),
-        )
+        self.box_filter = BoxFilter.from_hyp(self.hyp)
         n = len(index)
         if rect and not augment:
             self.order, self.batch_shapes = rect_batch_shapes(
@@ -251,12 +249,12 @@ class YoloDataset(Dataset):
     def _train_sample(self, i: int) -> dict[str, Any]:
         rng = self._generator()
         hyp = self.hyp
-        use_mosaic = self.mosaic_enabled and rng.random() < float(hyp.get("mosaic", 1.0))
+        use_mosaic = self.mosaic_enabled and rng.random() < float(hyp["mosaic"])
         meta = self._base_meta(i)
         if use_mosaic:
             img, labels = self._mosaic(i, rng)
             meta.update(ratio=(1.0, 1.0), pad=(0, 0), mosaic=True)
-            if rng.random() < float(hyp.get("mixup", 0.0)):
+            if rng.random() < float(hyp["mixup"]):
                 other = int(rng.integers(len(self)))
                 img2, labels2 = self._mosaic(other, rng)
                 img, labels = mixup(img, labels, img2, labels2, rng)
@@ -266,13 +264,13 @@ class YoloDataset(Dataset):
         augment_hsv(
             img,
             rng,
-            float(hyp.get("hsv_h", 0.015)),
-            float(hyp.get("hsv_s", 0.7)),
-            float(hyp.get("hsv_v", 0.4)),
+            float(hyp["hsv_h"]),
+            float(hyp["hsv_s"]),
+            float(hyp["hsv_v"]),
         )
-        if rng.random() < float(hyp.get("flipud", 0.0)):
+        if rng.random() < float(hyp["flipud"]):
             img, labels = flip_vertical(img, labels)
-        if rng.random() < float(hyp.get("fliplr", 0.5)):
+        if rng.random() < float(hyp["fliplr"]):
             img, labels = flip_horizontal(img, labels)
         return {"image": to_chw_rgb(img), "labels": labels, "meta": meta}
 
@@ -286,11 +284,11 @@ class YoloDataset(Dataset):
             (self.img_size, self.img_size),
             rng,
             self.box_filter,
-            degrees=float(hyp.get("degrees", 0.0)),
-            translate=float(hyp.get("translate", 0.1)),
-            scale=float(hyp.get("scale", 0.5)),
-            shear=float(hyp.get("shear", 0.0)),
-            perspective=float(hyp.get("perspective", 0.0)),
+            degrees=float(hyp["degrees"]),
+            translate=float(hyp["translate"]),
+            scale=float(hyp["scale"]),
+            shear=float(hyp["shear"]),
+            perspective=float(hyp["perspective"]),
         )
         self._count(counts)
         return out, kept

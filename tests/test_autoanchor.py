@@ -183,19 +183,6 @@ def test_autoanchor_setting():
         check_autoanchor("sometimes")
 
 
-def _load_tool():
-    import importlib.util
-    import sys
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "tools" / "autoanchor.py"
-    spec = importlib.util.spec_from_file_location("autoanchor_tool", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["autoanchor_tool"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 def _write_dataset(root, num_images=8):
     import cv2
 
@@ -215,8 +202,8 @@ def _write_dataset(root, num_images=8):
     return data
 
 
-def test_tool_writes_anchors_yaml(tmp_path, capsys):
-    tool = _load_tool()
+def test_tool_writes_anchors_yaml(tmp_path, capsys, load_tool):
+    tool = load_tool("autoanchor")
     data = _write_dataset(tmp_path / "ds")
     before = sorted(p for p in (tmp_path / "ds").rglob("*"))
     out = tmp_path / "out" / "anchors.yaml"

@@ -3,12 +3,12 @@ from pathlib import Path
 import pytest
 import torch
 
+from yoloz.classes import normalise_class_name
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.evaluate import (
     default_class_subset,
     load_for_inference,
     load_module,
-    normalise_class_name,
     resolve_class_subset,
     resolve_device,
 )

@@ -7,10 +7,11 @@ import torch
 from torch import nn
 
 import yoloz
+from yoloz.classes import CONE_CLASSES
 from yoloz.data.augment import letterbox
 from yoloz.errors import ConfigError
 from yoloz.inference import Detections, Predictor, SourceError, yolo_label_lines
-from yoloz.models import model_config
+from yoloz.models import model_config, size_divisibility
 from yoloz.module import YoloZModule
 from yoloz.ops import (
     DETECT_CONF_THRES,
@@ -20,7 +21,7 @@ from yoloz.ops import (
     non_max_suppression,
 )
 
-CONE_NAMES = ["yellow", "blue", "orange", "large_orange"]
+CONE_NAMES = list(CONE_CLASSES)
 IMG_SIZE = 64
 
 
@@ -174,6 +175,13 @@ def test_batches_group_images_by_shape_and_keep_the_order():
     assert sorted(model.calls) == [(1, 3, 32, 64), (1, 3, 64, 32), (2, 3, 32, 64)]
     assert same(out[0], out[2]) and same(out[0], out[3])
     assert predictor([]) == []
+
+
+def test_letterbox_multiple_is_the_models_size_divisibility(module):
+    assert Predictor(module).stride == module.eval_model.size_divisibility == 32
+    # A runtime that does not say gets the multiple of the default model config.
+    stand_in = Predictor(FixedBox((0.0, 0.0, 1.0, 1.0)), class_names=["a", "b"])
+    assert stand_in.stride == size_divisibility()
 
 
 def test_thresholds_default_to_detection_settings(module):

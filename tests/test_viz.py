@@ -1,6 +1,7 @@
 import numpy as np
 import torch
 
+from yoloz.classes import CONE_CLASSES
 from yoloz.inference import Detections
 from yoloz.viz import (
     CONE_COLORS,
@@ -14,7 +15,7 @@ from yoloz.viz import (
     to_hex,
 )
 
-CONE_NAMES = ["yellow", "blue", "orange", "large_orange"]
+CONE_NAMES = list(CONE_CLASSES)
 
 
 def test_one_cone_table_for_every_spelling():

@@ -44,6 +44,7 @@ from torch import nn
 
 import yoloz
 from yoloz.config import compose, config_options
+from yoloz.models import model_config, size_divisibility
 from yoloz.models.builder import build_model_from_config
 from yoloz.models.summary import count_gflops, count_parameters
 
@@ -96,8 +97,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--json", dest="json_path", help="also write the rows to this JSON file")
     args = parser.parse_args(argv)
-    if args.img_size % 32 or args.img_size <= 0:
-        parser.error(f"--img-size must be a positive multiple of 32, got {args.img_size}")
+    multiple = input_multiple(with_baselines(expand_study(args.presets), args.scale), args.scale)
+    if args.img_size % multiple or args.img_size <= 0:
+        parser.error(
+            f"--img-size must be a positive multiple of {multiple} (the models' "
+            f"size_divisibility), got {args.img_size}"
+        )
     if args.runs < 1 or args.warmup < 0 or args.threads < 1:
         parser.error("--runs and --threads must be >= 1 and --warmup >= 0")
     return args
@@ -151,6 +156,25 @@ def with_baselines(names: Sequence[str], scale: str = "s") -> list[str]:
             if item not in ordered:
                 ordered.append(item)
     return ordered
+
+
+def model_config_of(name: str, scale: str = "s") -> dict | None:
+    """The model config of a preset or an experiment overlay; None for an unknown name."""
+    if name in experiment_names():
+        return experiment_model_config(name, scale)
+    if name in yoloz.list_models():
+        return model_config(name)
+    return None
+
+
+def input_multiple(names: Sequence[str], scale: str = "s") -> int:
+    """The input multiple every named model accepts (their configs' ``size_divisibility``).
+
+    Asked of the configs, before any model is built, so a bad ``--img-size`` fails at once;
+    an unknown name is left to `build`, which lists the presets.
+    """
+    configs = [model_config_of(name, scale) for name in names]
+    return math.lcm(*(size_divisibility(config) for config in configs if config))
 
 
 def build(name: str, num_classes: int, scale: str = "s") -> nn.Module:

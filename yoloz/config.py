@@ -1,8 +1,11 @@
 """The one place that knows Hydra: the config module, resolvers, composition and option files.
 
 Every other part of yoloz asks this module: the model builder composes presets with
-:func:`compose`, the data module reads the packaged ``hyp`` defaults with :func:`read_option`,
-the commands run through :func:`run_hydra` and tools list a group with :func:`config_options`.
+:func:`compose`, `yoloz.schema` reads the packaged ``hyp`` and ``module`` defaults with
+:func:`read_config`, the commands run through :func:`run_hydra` and tools list a group with
+:func:`config_options`. :func:`register_schemas` stores `yoloz.schema`'s typed nodes in Hydra's
+ConfigStore, and :func:`check_overrides` turns a misspelled ``hyp.*``/``module.*`` override into
+one line (in :func:`compose` and :func:`run_hydra`, before Hydra composes).
 
 The config tree ``conf/`` is installed as the package ``yoloz.conf`` (see pyproject.toml), so the
 same code finds it in editable and regular installs.
@@ -38,9 +41,10 @@ def _on_gpu(gpu_value: Any, cpu_value: Any) -> Any:
 
 
 def register_resolvers() -> None:
-    """Registers yoloz's OmegaConf resolvers (idempotent).
+    """Registers yoloz's OmegaConf resolvers and Hydra schemas (idempotent).
 
-    :func:`compose` and :func:`run_hydra` call it; nothing else needs to.
+    :func:`compose` and :func:`run_hydra` call it; code composing ``conf/`` with Hydra's own API
+    calls it first (the tree needs the resolvers and `register_schemas`' nodes).
     ``${yoloz.on_gpu:A,B}`` is ``A`` when a CUDA device is present, else ``B``; configs use it for
     values that follow the machine (loader workers, precision, cuDNN benchmark), never in a
     defaults list: choices of config files are made by the commands, which print them.
@@ -50,6 +54,7 @@ def register_resolvers() -> None:
     name = f"{RESOLVER_NAMESPACE}.on_gpu"
     if not OmegaConf.has_resolver(name):
         OmegaConf.register_new_resolver(name, _on_gpu)
+    register_schemas()
 
 
 @contextlib.contextmanager
@@ -84,10 +89,36 @@ def compose(name: str, overrides: Sequence[str] = ()) -> Any:
         The composed ``DictConfig``.
     """
     from hydra import compose as hydra_compose
+    from hydra.errors import ConfigCompositionException
 
     register_resolvers()
+    check_overrides(name, overrides)
     with _config_module():
-        return hydra_compose(config_name=name, overrides=list(overrides))
+        try:
+            return hydra_compose(config_name=name, overrides=list(overrides))
+        except ConfigCompositionException as exc:
+            error = _schema_error(str(exc))
+            if error is None:
+                raise
+            raise error from None
+
+
+def _schema_error(message: str) -> Exception | None:
+    """Hydra's error for an unknown key of a schema node in a config file, as one line."""
+    import re
+
+    from yoloz.errors import ConfigError
+    from yoloz.schema import check_key
+
+    found = re.search(r"Key '[^']+' not in '\w+Schema'\s+full_key: (\S+)", message)
+    if found is None:
+        return None
+    where = re.match(r"In '([^']+)'", message)
+    try:
+        check_key(found.group(1))
+    except ConfigError as exc:
+        return ConfigError(f"{where.group(1)}.yaml: {exc}" if where else str(exc))
+    return None
 
 
 def config_options(group: str) -> list[str]:
@@ -102,10 +133,91 @@ def config_options(group: str) -> list[str]:
     )
 
 
+def read_config(name: str) -> dict[str, Any]:
+    """One config file of the tree as a plain dict (safe YAML; e.g. ``"train"``, ``"hyp/x"``)."""
+    *folders, stem = name.split("/")
+    text = resources.files(CONFIG_MODULE).joinpath(*folders, f"{stem}.yaml").read_text()
+    return yaml.safe_load(text) or {}
+
+
 def read_option(group: str, option: str) -> dict[str, Any]:
     """One option file of a group as a plain dict (safe YAML; e.g. ``("hyp", "scratch_low")``)."""
-    text = resources.files(CONFIG_MODULE).joinpath(*group.split("/"), f"{option}.yaml").read_text()
-    return yaml.safe_load(text) or {}
+    return read_config(f"{group}/{option}")
+
+
+#: The group of the typed schemas (`yoloz.schema`) in Hydra's config store.
+SCHEMA_GROUP = "schema"
+
+
+def register_schemas() -> None:
+    """Stores the typed ``hyp`` and ``module`` schemas in Hydra's ConfigStore (idempotent).
+
+    They are ``schema/hyp`` and ``schema/module`` (packages ``hyp`` and ``module``): the
+    dataclasses of `yoloz.schema` holding the packaged defaults. ``conf/train.yaml`` lists them
+    first in its defaults list, so the nodes are typed and closed before any file merges in.
+    """
+    from hydra.core.config_store import ConfigStore
+
+    from yoloz import schema
+
+    store = ConfigStore.instance()
+    for node, make in (("hyp", schema.hyp_schema), ("module", schema.module_schema)):
+        store.store(group=SCHEMA_GROUP, name=node, node=make(), package=node)
+
+
+def _schema_nodes(name: str) -> list[str]:
+    """The schema nodes a primary config attaches (``schema/<node>`` in its defaults list)."""
+    try:
+        entries = read_config(name).get("defaults") or []
+    except FileNotFoundError:
+        return []
+    prefix = f"{SCHEMA_GROUP}/"
+    return [e[len(prefix) :] for e in entries if isinstance(e, str) and e.startswith(prefix)]
+
+
+def check_overrides(name: str, overrides: Sequence[str]) -> None:
+    """Checks the overrides of schema nodes (``hyp.*``, ``module.*``) before Hydra sees them.
+
+    Hydra would reject ``hyp.lr=0.02`` with a message of several lines, and a non-struct node
+    would silently accept ``+hyp.mosiac=0``; here both are one line naming the close match.
+    Overrides Hydra cannot parse, sweeps and interpolations are left to Hydra.
+
+    Args:
+        name: The primary config; only the nodes its defaults list types are checked.
+        overrides: Hydra overrides, as on a command line.
+
+    Raises:
+        ConfigError: ``unknown key hyp.mosiac; did you mean hyp.mosaic?``, or a value of the
+            wrong type (``hyp.lr0=abc: Value 'abc' of type 'str' could not be converted ...``).
+    """
+    nodes = _schema_nodes(name)
+    if not nodes:
+        return
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    from yoloz.errors import ConfigError
+    from yoloz.schema import check_key, check_value
+
+    parser = OverridesParser.create()
+    for text in overrides:
+        try:
+            override = parser.parse_override(text)
+        except HydraException:
+            continue
+        key = override.key_or_group
+        if override.package is not None or key.partition(".")[0] not in nodes or "." not in key:
+            continue
+        check_key(key)
+        if override.is_delete():
+            raise ConfigError(
+                f"{text}: {key} cannot be deleted (its schema fixes the keys; set it)"
+            )
+        if override.is_sweep_override():
+            continue
+        value = override.value()
+        if not (isinstance(value, str) and "${" in value):
+            check_value(key, value, text)
 
 
 @contextlib.contextmanager
@@ -134,10 +246,32 @@ def run_hydra(
     """
     import hydra
 
+    from yoloz.errors import report_errors
+
     register_resolvers()
+    arguments = list(sys.argv[1:] if arguments is None else arguments)
+    report_errors(check_overrides)(name, _overrides_of(arguments))
     main = hydra.main(version_base=VERSION_BASE, config_path=CONFIG_PATH, config_name=name)(task)
-    with _command_line(sys.argv[1:] if arguments is None else arguments):
+    with _command_line(arguments):
         main()
+
+
+def _overrides_of(arguments: Sequence[str]) -> list[str]:
+    """The overrides of a Hydra command line (its flags and their values left out).
+
+    Parsed with the parser `hydra.main` itself uses, so ``--cfg job`` or ``--info config`` are
+    told apart from overrides exactly as Hydra does.
+    """
+    import io
+
+    from hydra._internal.utils import get_args_parser
+
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):
+            known, extra = get_args_parser().parse_known_args(list(arguments))
+    except SystemExit:  # a bad command line: Hydra reports it itself
+        return []
+    return [*known.overrides, *(a for a in extra if not a.startswith("-"))]
 
 
 def required(cfg: Any, key: str, usage: str) -> Any:

@@ -8,7 +8,6 @@ weights when the checkpoint has them), always through ``torch.load(weights_only=
 from __future__ import annotations
 
 import copy
-import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -16,11 +15,8 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
+from yoloz.classes import STUDY_SUBSET, normalise_class_name
 from yoloz.errors import ConfigError
-
-# The study reports metrics averaged over the yellow and blue cones.
-STUDY_SUBSET = ("yellow", "blue")
-CONE_ALIASES = {"big_orange": "large_orange", "orange_large": "large_orange"}
 
 if TYPE_CHECKING:
     from yoloz.module import YoloZModule
@@ -85,17 +81,11 @@ def load_for_inference(
     return module, model.to(resolve_device(device))
 
 
-def normalise_class_name(name: str) -> str:
-    """Lower-cases, joins words with ``_`` and drops a trailing ``cone`` (``Blue-Cone`` -> blue)."""
-    text = re.sub(r"[^a-z0-9]+", "_", str(name).lower()).strip("_")
-    text = re.sub(r"_?cones?$", "", text) or text
-    return CONE_ALIASES.get(text, text)
-
-
 def default_class_subset(class_names: Sequence[str]) -> list[str] | None:
     """The study's class subset for a dataset: its yellow and blue classes, if it has both.
 
-    Names match after `normalise_class_name` (FSOCO's ``yellow_cone`` counts as yellow).
+    The subset is `yoloz.classes.STUDY_SUBSET`; names match after
+    `~yoloz.classes.normalise_class_name` (FSOCO's ``yellow_cone`` counts as yellow).
 
     Returns:
         The dataset's own spelling of the two names, or None when either is missing.

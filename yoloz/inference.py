@@ -41,6 +41,7 @@ from yoloz.data.augment import letterbox
 from yoloz.data.dataset import collate, to_chw_rgb
 from yoloz.data.formats.yolo import IMAGE_SUFFIXES
 from yoloz.errors import ConfigError, YolozError
+from yoloz.models import size_divisibility
 from yoloz.ops import (
     DETECT_CONF_THRES,
     DETECT_IOU_THRES,
@@ -234,7 +235,8 @@ class Predictor:
     when asked, moved to ``device`` or cast to float16.
 
     Each image is letterboxed as the data pipeline does for prediction (long side
-    ``img_size``, short side padded to a multiple of the largest stride; see
+    ``img_size``, short side padded to a multiple of the model's input multiple,
+    `~yoloz.models.Detector.size_divisibility`; see
     `yoloz.data.dataset.ImageFolderDataset`), so the output is that of ``Trainer.predict``
     with `YoloZModule.predict_step`. Only images of the same letterboxed shape share a forward
     pass (at most ``batch_size`` of them): no image is padded for the sake of another, so a
@@ -246,8 +248,8 @@ class Predictor:
             `~yoloz.models.detector.Detector`, or any callable runtime of one).
         class_names: Names by class index (default: the checkpoint's or module's; else
             ``"0"``, ``"1"``, ...).
-        img_size: Long side of the network input, a multiple of 32 (default: the training image
-            size, else 640).
+        img_size: Long side of the network input, a multiple of the model's
+            ``size_divisibility`` (default: the training image size, else 640).
         device: ``auto``, ``cpu``, ``cuda[:i]`` or a `torch.device` (default: ``auto`` for a
             checkpoint, the model's own device for a model).
         half: Run in float16 (CUDA only; ignored on the CPU).
@@ -317,9 +319,10 @@ class Predictor:
         config = hparams.get("model") or getattr(model, "config", None)
         self.model_name: str | None = config.get("name") if isinstance(config, Mapping) else None
         self.img_size = int(img_size or hparams.get("img_size") or DEFAULT_IMG_SIZE)
-        if self.img_size % 32:
-            raise ConfigError(f"img_size must be a multiple of 32, got {self.img_size}")
-        self.stride = max(32, *(int(s) for s in getattr(model, "strides", [32])))
+        #: The input multiple letterboxed images are padded to (the model's size_divisibility).
+        self.stride = input_multiple(model, config)
+        if self.img_size % self.stride:
+            raise ConfigError(f"img_size must be a multiple of {self.stride}, got {self.img_size}")
         self.conf_thres = float(conf_thres)
         self.iou_thres = float(iou_thres)
         self.max_det = int(max_det)
@@ -415,6 +418,19 @@ class Predictor:
         img, ratio, pad = letterbox(img_bgr, self.img_size, auto=True, stride=self.stride)
         meta = {"path": path, "orig_shape": tuple(img_bgr.shape[:2]), "ratio": ratio, "pad": pad}
         return {"image": to_chw_rgb(img), "meta": meta}
+
+
+def input_multiple(model: Any, config: Mapping[str, Any] | None = None) -> int:
+    """The multiple a model's input height and width must be.
+
+    A `~yoloz.models.Detector` says it (``size_divisibility``); a runtime that does not (an
+    exported model, a stand-in) gets that of its model config, else of the default config
+    (`yoloz.models.size_divisibility`).
+    """
+    value = getattr(model, "size_divisibility", None)
+    if value is not None:
+        return int(value)
+    return size_divisibility(config if isinstance(config, Mapping) else None)
 
 
 def as_bgr(image: np.ndarray, bgr: bool = False) -> np.ndarray:

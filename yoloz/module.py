@@ -45,7 +45,6 @@ from torch import Tensor, nn
 from yoloz.autoanchor import check_autoanchor
 from yoloz.checkpoint import load_checkpoint_file, to_plain
 from yoloz.errors import CheckpointError, ConfigError, YolozError
-from yoloz.ops import EVAL_CONF_THRES, EVAL_IOU_THRES, EVAL_MAX_DET, EVAL_MULTI_LABEL
 from yoloz.optim import (
     ModelEMA,
     apply_warmup,
@@ -54,18 +53,15 @@ from yoloz.optim import (
     num_warmup_iters,
     optimizer_warmup_values,
 )
+from yoloz.schema import complete, complete_hyp, module_defaults
 
 log = logging.getLogger(__name__)
 
 #: Key under which the module's own training state is stored in a checkpoint.
 STATE_KEY = "yoloz_state"
 
-DEFAULT_EVAL = {
-    "conf_thres": EVAL_CONF_THRES,
-    "iou_thres": EVAL_IOU_THRES,
-    "max_det": EVAL_MAX_DET,
-    "multi_label": EVAL_MULTI_LABEL,
-}
+#: The defaults of the ``module`` keywords: ``conf/train.yaml``'s ``module`` node (`yoloz.schema`).
+MODULE_DEFAULTS = module_defaults()
 
 
 class NonFiniteLossError(YolozError):
@@ -80,10 +76,10 @@ class YoloZModule(L.LightningModule):
             `yoloz.models.build_model_from_config`.
         num_classes: Number of classes.
         class_names: Class names, index order.
-        hyp: Hyperparameters (``conf/hyp``): lr0, lrf, momentum, weight_decay, warmup_epochs,
-            warmup_momentum, warmup_bias_lr, box, cls, obj, anchor_t, ... Optional keys:
-            ``optimizer`` (SGD, Adam, AdamW), ``lr_schedule`` (linear, cosine),
-            ``label_smoothing``.
+        hyp: Hyperparameters (``conf/hyp`` keys: optimizer, lr0, lrf, lr_schedule, momentum,
+            box, cls, obj, anchor_t, ...); missing keys take the defaults of
+            `yoloz.schema.complete_hyp` (``conf/hyp/scratch_low.yaml``), unknown keys raise
+            `ConfigError`. Stored complete in the hyperparameters.
         img_size: Training image size (pixels), scales the objectness gain.
         batch_size: Global batch size (all devices together).
         nominal_batch_size: Batch the gradients are accumulated to (64 in YOLOv5).
@@ -98,7 +94,11 @@ class YoloZModule(L.LightningModule):
         anchor_generations: Genetic-evolution generations of auto-anchor.
         seed: Seed of auto-anchor.
         eval_cfg: NMS settings for validation/test (conf_thres, iou_thres, max_det,
-            multi_label).
+            multi_label); missing keys take their defaults.
+
+    The defaults from ``clip_grad_norm`` to ``eval_cfg`` are ``conf/train.yaml``'s ``module``
+    node (`MODULE_DEFAULTS`, typed by `yoloz.schema.ModuleSchema`): one set of values for the
+    command and for Python.
     """
 
     def __init__(
@@ -110,20 +110,20 @@ class YoloZModule(L.LightningModule):
         img_size: int = 640,
         batch_size: int = 16,
         nominal_batch_size: int = 64,
-        clip_grad_norm: float | None = 10.0,
-        ema_decay: float = 0.9999,
-        ema_tau: float = 2000.0,
-        warmup_min_iters: int = 100,
-        max_nonfinite_steps: int = 5,
-        autoanchor: bool | str = True,
-        anchor_generations: int = 1000,
+        clip_grad_norm: float | None = MODULE_DEFAULTS["clip_grad_norm"],
+        ema_decay: float = MODULE_DEFAULTS["ema_decay"],
+        ema_tau: float = MODULE_DEFAULTS["ema_tau"],
+        warmup_min_iters: int = MODULE_DEFAULTS["warmup_min_iters"],
+        max_nonfinite_steps: int = MODULE_DEFAULTS["max_nonfinite_steps"],
+        autoanchor: bool | str = MODULE_DEFAULTS["autoanchor"],
+        anchor_generations: int = MODULE_DEFAULTS["anchor_generations"],
         seed: int = 0,
         eval_cfg: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         model = to_plain(model)
-        hyp = to_plain(hyp)
-        eval_cfg = {**DEFAULT_EVAL, **to_plain(eval_cfg or {})}
+        hyp = complete_hyp(hyp)
+        eval_cfg = complete("module.eval_cfg", eval_cfg)
         class_names = [str(n) for n in class_names]
         if len(class_names) != int(num_classes):
             raise ConfigError(f"{len(class_names)} class names given for {num_classes} classes")
@@ -228,7 +228,7 @@ class YoloZModule(L.LightningModule):
     def num_warmup_iters(self) -> int:
         """Warm-up length in batches: ``max(round(warmup_epochs * batches), warmup_min_iters)``."""
         return num_warmup_iters(
-            float(self.hparams.hyp.get("warmup_epochs", 3.0)),
+            float(self.hparams.hyp["warmup_epochs"]),
             max(int(self.trainer.num_training_batches), 1),
             self.hparams.warmup_min_iters,
         )

@@ -1,7 +1,7 @@
 """One class palette and box drawing, shared by detection, evaluation plots and tools.
 
 Colours are RGB tuples of ints in 0..255 everywhere in this module. Cone classes get their cone
-colour (:data:`CONE_COLORS`, keyed by :func:`~yoloz.evaluate.normalise_class_name`, so
+colour (:data:`CONE_COLORS`, keyed by :func:`~yoloz.classes.normalise_class_name`, so
 ``yellow_cone`` or ``Large Orange`` find theirs); any other dataset gets
 :func:`palette_color`. Drawing works on uint8 ``[h, w, 3]`` images in either channel order:
 pass ``bgr=True`` for OpenCV's BGR images (what ``cv2.imread`` returns and ``cv2.imwrite``
@@ -18,18 +18,25 @@ import cv2
 import numpy as np
 from torch import Tensor
 
-from yoloz.evaluate import normalise_class_name
+from yoloz.classes import CONE_CLASSES, normalise_class_name
 
 Color = tuple[int, int, int]
 
-#: RGB colour of each cone class, by normalised class name. They read on photos and on the
-#: white background of plots alike (a pure yellow would vanish on white).
-CONE_COLORS: dict[str, Color] = {
-    "yellow": (255, 204, 0),
-    "blue": (30, 80, 220),
-    "orange": (255, 128, 0),
-    "large_orange": (204, 68, 0),
-}
+#: RGB colour of each cone class (`yoloz.classes.CONE_CLASSES`), by normalised class name. They
+#: read on photos and on the white background of plots alike (a pure yellow would vanish on
+#: white).
+CONE_COLORS: dict[str, Color] = dict(
+    zip(
+        CONE_CLASSES,
+        (
+            (255, 204, 0),  # yellow
+            (30, 80, 220),  # blue
+            (255, 128, 0),  # orange
+            (204, 68, 0),  # large orange
+        ),
+        strict=True,
+    )
+)
 #: RGB colour of the marks for missed objects (no class colour is this pure red).
 MISS_COLOR: Color = (255, 0, 0)
 

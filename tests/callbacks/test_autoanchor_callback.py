@@ -15,13 +15,14 @@ from yoloz.autoanchor import check_and_fit_anchors
 from yoloz.callbacks import AutoAnchor
 from yoloz.callbacks.autoanchor import anchor_mode
 from yoloz.checkpoint import read_anchors_yaml
+from yoloz.classes import CONE_CLASSES
 from yoloz.data.datamodule import default_hyp
 from yoloz.errors import ConfigError
 from yoloz.models import model_config
 from yoloz.module import YoloZModule
 
 HYP = default_hyp()  # conf/hyp/scratch_low.yaml (anchor_t 4.0)
-NAMES = ["yellow", "blue", "orange", "large_orange"]
+NAMES = list(CONE_CLASSES)
 
 
 def tiny_module(**kwargs: Any) -> YoloZModule:

@@ -1,7 +1,6 @@
 import lightning as L
 import pytest
 import torch
-from tiny_fixtures import TinyModule, loader
 
 from yoloz.callbacks import LatencyCallback, format_latency
 
@@ -19,8 +18,8 @@ def check_sane(res: dict) -> None:
     assert res["device"].startswith("CPU")
 
 
-def test_latency_in_a_test_run(tmp_path):
-    module = TinyModule()
+def test_latency_in_a_test_run(tmp_path, tiny_module_class, tiny_loader):
+    module = tiny_module_class()
     cb = LatencyCallback(num_images=15, warmup=3)
     trainer = L.Trainer(
         accelerator="cpu",
@@ -31,7 +30,7 @@ def test_latency_in_a_test_run(tmp_path):
         callbacks=[cb],
         default_root_dir=tmp_path,
     )
-    logged = trainer.test(module, loader(6, batch_size=4), verbose=False)[0]
+    logged = trainer.test(module, tiny_loader(6, batch_size=4), verbose=False)[0]
     res = cb.results
     check_sane(res)
     assert res["img_size"] == [64, 64] and res["num_images"] == 15

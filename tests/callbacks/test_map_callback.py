@@ -3,7 +3,6 @@ import json
 import lightning as L
 import pytest
 import torch
-from tiny_fixtures import TinyModule, fake_predictions, loader
 
 from yoloz.callbacks import SizeBinnedMAPCallback, format_results_table
 from yoloz.metrics import SizeBinnedMAP
@@ -23,20 +22,27 @@ def trainer(callbacks, tmp_path) -> L.Trainer:
     )
 
 
-def expected(n_images: int, **kwargs) -> dict:
-    metric = SizeBinnedMAP(2, class_names=["yellow", "blue"], **kwargs)
-    data = loader(n_images)
-    for batch in data:
-        metric.update(
-            [fake_predictions(m) for m in batch["meta"]],
-            [{"boxes": m["boxes"], "labels": m["labels"]} for m in batch["meta"]],
-        )
-    return metric.compute()
+@pytest.fixture()
+def expected(tiny_loader, fake_predictions):
+    """``expected(n_images, **metric_options)``: the metric of the tiny module's predictions."""
+
+    def compute(n_images: int, **kwargs) -> dict:
+        metric = SizeBinnedMAP(2, class_names=["yellow", "blue"], **kwargs)
+        data = tiny_loader(n_images)
+        for batch in data:
+            metric.update(
+                [fake_predictions(m) for m in batch["meta"]],
+                [{"boxes": m["boxes"], "labels": m["labels"]} for m in batch["meta"]],
+            )
+        return metric.compute()
+
+    return compute
 
 
-def test_validate_logs_val_keys(tmp_path):
+def test_validate_logs_val_keys(tmp_path, tiny_module_class, tiny_loader, expected):
     cb = SizeBinnedMAPCallback(class_subset=["blue"])
-    logged = trainer([cb], tmp_path).validate(TinyModule(), loader(12), verbose=False)[0]
+    module = tiny_module_class()
+    logged = trainer([cb], tmp_path).validate(module, tiny_loader(12), verbose=False)[0]
     ref = expected(12, class_subset=["blue"])
     assert logged["val/map50"] == pytest.approx(float(ref["map50"]), abs=1e-6)
     assert logged["val/map50_small"] == pytest.approx(float(ref["map50_small"]), abs=1e-6)
@@ -47,9 +53,11 @@ def test_validate_logs_val_keys(tmp_path):
     assert torch.equal(cb.last_results["ap50_per_class"], ref["ap50_per_class"])
 
 
-def test_test_prints_table_writes_plots_and_plain_results(tmp_path, capsys):
+def test_test_prints_table_writes_plots_and_plain_results(
+    tmp_path, capsys, tiny_module_class, tiny_loader
+):
     cb = SizeBinnedMAPCallback(class_subset=["yellow", "blue"], plot_dir=tmp_path / "plots")
-    logged = trainer([cb], tmp_path).test(TinyModule(), loader(8), verbose=False)[0]
+    logged = trainer([cb], tmp_path).test(tiny_module_class(), tiny_loader(8), verbose=False)[0]
     assert "test/map50" in logged and "test/map50_large" in logged
     out = capsys.readouterr()
     assert "mAP50-small" in out.out + out.err and "subset (yellow, blue)" in out.out + out.err
@@ -63,12 +71,15 @@ def test_test_prints_table_writes_plots_and_plain_results(tmp_path, capsys):
     assert len(plain["confusion_matrix"]) == 3
 
 
-def test_input_frame_changes_only_binning(tmp_path):
+def test_input_frame_changes_only_binning(
+    tmp_path, tiny_module_class, tiny_loader, fake_predictions, expected
+):
     cb = SizeBinnedMAPCallback(frame="input")
-    logged = trainer([cb], tmp_path).validate(TinyModule(), loader(12), verbose=False)[0]
+    module = tiny_module_class()
+    logged = trainer([cb], tmp_path).validate(module, tiny_loader(12), verbose=False)[0]
     # The same detections evaluated by hand in input pixels.
     metric = SizeBinnedMAP(2, class_names=["yellow", "blue"])
-    for batch in loader(12):
+    for batch in tiny_loader(12):
         metas = batch["meta"]
         preds = [fake_predictions(m) for m in metas]
         for p, m in zip(preds, metas, strict=True):
@@ -83,12 +94,14 @@ def test_input_frame_changes_only_binning(tmp_path):
     assert logged["val/map50"] == pytest.approx(float(expected(12)["map50"]), abs=1e-4)
 
 
-def test_test_results_carry_the_bins_of_both_frames(tmp_path):
+def test_test_results_carry_the_bins_of_both_frames(
+    tmp_path, tiny_module_class, tiny_loader, expected
+):
     edges = {"class_subset": ["blue"], "area_edges": (64.0, 256.0)}  # boxes are 3-23 px
     both = SizeBinnedMAPCallback(**edges, print_table=False)
-    trainer([both], tmp_path).test(TinyModule(), loader(12), verbose=False)
+    trainer([both], tmp_path).test(tiny_module_class(), tiny_loader(12), verbose=False)
     inp = SizeBinnedMAPCallback(**edges, frame="input", print_table=False)
-    trainer([inp], tmp_path).test(TinyModule(), loader(12), verbose=False)
+    trainer([inp], tmp_path).test(tiny_module_class(), tiny_loader(12), verbose=False)
     got, ref_input = both.plain_results("test"), inp.plain_results("test")
     ref_original = expected(12, **edges)
     bin_keys = [k for k in ref_original if {"small", "medium", "large"} & set(k.split("_"))]
@@ -103,13 +116,15 @@ def test_test_results_carry_the_bins_of_both_frames(tmp_path):
     assert not any(k.endswith("_input") for k in both.plain_results("val"))
 
 
-def test_missing_outputs_raise_clear_error(tmp_path):
-    class Silent(TinyModule):
+def test_missing_outputs_raise_clear_error(tmp_path, tiny_module_class, tiny_loader):
+    class Silent(tiny_module_class):
         def validation_step(self, batch, batch_idx):
             return None
 
     with pytest.raises(TypeError, match="validation_step to return a dict with 'preds'"):
-        trainer([SizeBinnedMAPCallback()], tmp_path).validate(Silent(), loader(4), verbose=False)
+        trainer([SizeBinnedMAPCallback()], tmp_path).validate(
+            Silent(), tiny_loader(4), verbose=False
+        )
 
 
 def test_table_marks_missing_bins():

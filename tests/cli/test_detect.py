@@ -9,13 +9,13 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
+from yoloz.classes import CONE_CLASSES, normalise_class_name
 from yoloz.cli.common import report_errors
 from yoloz.cli.detect import detect
-from yoloz.evaluate import normalise_class_name
 from yoloz.inference import SourceError, list_sources, yolo_label_lines
 from yoloz.viz import CONE_COLORS, class_colors, palette_color, to_bgr
 
-CONE_NAMES = ["yellow", "blue", "orange", "large_orange"]
+CONE_NAMES = list(CONE_CLASSES)
 
 
 def build_tiny_checkpoint(root: Path) -> Path:

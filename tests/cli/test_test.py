@@ -9,11 +9,12 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
+from yoloz.classes import CONE_CLASSES
 from yoloz.config import register_resolvers
 from yoloz.errors import report_errors
 from yoloz.tasks.test import coco_predictions, evaluate, metrics_rows
 
-CONE_NAMES = ["yellow", "blue", "orange", "large_orange"]
+CONE_NAMES = list(CONE_CLASSES)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 

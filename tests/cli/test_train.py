@@ -206,7 +206,7 @@ def test_quickstart_defaults_follow_the_machine():
     assert cfg.data.data == "synthetic" and "quickstart" in cfg.tags
     plain = compose_config(["experiment=none"], "/tmp/unused")
     assert plain.img_size == 640 and plain.nominal_batch_size == 64
-    assert plain.trainer.max_epochs == 300 and "optimizer" not in plain.hyp
+    assert plain.trainer.max_epochs == 300 and plain.hyp.optimizer == "SGD"
 
 
 def test_values_are_overridable():

@@ -2,10 +2,13 @@ import lightning as L
 import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
+from omegaconf import OmegaConf, open_dict
 
+from yoloz.config import compose
 from yoloz.data import DatasetError
 from yoloz.data.datamodule import UnpaddedDistributedSampler, YoloDataModule, default_hyp
+from yoloz.models import size_divisibility
+from yoloz.tasks.build import build_datamodule
 
 SMALL = {"num_images": 30, "width": 320, "height": 192, "seed": 0, "progress": False}
 
@@ -123,6 +126,17 @@ def test_data_configs_instantiate(name, tmp_path):
     assert module.hyp["mosaic"] == 1.0 and module.img_size == 640
 
 
+def test_stride_is_the_models_size_divisibility():
+    assert YoloDataModule("synthetic", synthetic=SMALL).stride == size_divisibility() == 32
+    with pytest.raises(ValueError, match="multiple of the stride 32"):
+        YoloDataModule("synthetic", img_size=48, synthetic=SMALL)
+    cfg = compose("train", ["model=yoloz_n", "data=synthetic_cones", "img_size=96"])
+    with open_dict(cfg):
+        cfg.data.synthetic = SMALL
+    built = build_datamodule(cfg, batch_size=2)
+    assert built.stride == size_divisibility(cfg.model) == 32
+
+
 def test_missing_data_yaml_is_a_dataset_error(tmp_path):
     with pytest.raises(DatasetError, match="data.yaml not found"):
         _ = YoloDataModule(str(tmp_path / "nope.yaml")).num_classes
@@ -176,14 +190,15 @@ def test_trainer_closes_mosaic_for_the_last_epochs(workers):
     assert not any(module.seen[2]) and len(module.seen[2]) == 6
 
 
-def test_val_loader_under_a_distributed_sampler_pads_mixed_shapes(tmp_path):
-    from data_factory import GOOD_LABEL, make_dataset, write_image
+def test_val_loader_under_a_distributed_sampler_pads_mixed_shapes(
+    tmp_path, good_label, make_dataset, write_image
+):
     from torch.utils.data import DataLoader, DistributedSampler
 
     from yoloz.data.dataset import YoloDataset, collate
     from yoloz.data.formats.yolo import load_data_config, scan_split
 
-    data = make_dataset(tmp_path, {f"val/i{k}": GOOD_LABEL for k in range(4)}, splits=("val",))
+    data = make_dataset(tmp_path, {f"val/i{k}": good_label for k in range(4)}, splits=("val",))
     for k, (h, w) in enumerate([(48, 64), (64, 48), (50, 100), (100, 50)]):
         write_image(tmp_path / "images" / "val" / f"i{k}.jpg", h, w)
     raw = data.read_text().replace("val: images/val", "val: images/val\ntrain: images/val")

@@ -1,8 +1,9 @@
+import functools
+
 import cv2
 import numpy as np
 import pytest
 import torch
-from data_factory import make_dataset
 
 from yoloz.data.dataset import YoloDataset, collate, rect_batch_shapes
 from yoloz.data.formats.yolo import load_data_config, scan_split
@@ -10,7 +11,13 @@ from yoloz.data.formats.yolo import load_data_config, scan_split
 NO_COLOUR = {"hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0}
 
 
-def red_rect_dataset(tmp_path, n=4):
+@pytest.fixture()
+def red_rect_dataset(make_dataset):
+    """``red_rect_dataset(tmp_path, n=4)``: the scanned split of `_red_rect_dataset`."""
+    return functools.partial(_red_rect_dataset, make_dataset)
+
+
+def _red_rect_dataset(make_dataset, tmp_path, n=4):
     """n images of different sizes, each with one red rectangle labelled class i % 4."""
     labels = {}
     rng = np.random.default_rng(0)
@@ -52,7 +59,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize("mosaic", [1.0, 0.0])
-def test_training_boxes_match_the_pixels(tmp_path, mosaic):
+def test_training_boxes_match_the_pixels(tmp_path, mosaic, red_rect_dataset):
     index = red_rect_dataset(tmp_path)
     hyp = {**NO_COLOUR, "mosaic": mosaic, "min_box_area_ratio": 0.0, "min_box_side": 3.0}
     ds = YoloDataset(index, img_size=256, augment=True, hyp=hyp)
@@ -73,7 +80,7 @@ def test_training_boxes_match_the_pixels(tmp_path, mosaic):
     assert counts.kept == matched
 
 
-def test_eval_sample_meta_maps_back_to_original(tmp_path):
+def test_eval_sample_meta_maps_back_to_original(tmp_path, red_rect_dataset):
     index = red_rect_dataset(tmp_path)
     ds = YoloDataset(index, img_size=256, augment=False, rect=True, batch_size=2)
     batch = collate([ds[0], ds[1]])
@@ -126,7 +133,7 @@ def test_collate_pads_and_normalises_to_the_batch_size():
     torch.testing.assert_close(batch["targets"], torch.tensor([[0, 1, 0.25, 1 / 6, 0.5, 1 / 3]]))
 
 
-def test_same_seed_same_augmentation(tmp_path):
+def test_same_seed_same_augmentation(tmp_path, red_rect_dataset):
     index = red_rect_dataset(tmp_path)
     runs = []
     for _ in range(2):
@@ -141,7 +148,7 @@ def test_same_seed_same_augmentation(tmp_path):
     assert not torch.equal(other["image"], runs[0][0]["image"])
 
 
-def test_mosaic_switch(tmp_path):
+def test_mosaic_switch(tmp_path, red_rect_dataset):
     index = red_rect_dataset(tmp_path)
     ds = YoloDataset(index, img_size=128, augment=True, hyp={"mosaic": 1.0})
     assert ds[0]["meta"]["mosaic"] is True
@@ -149,7 +156,7 @@ def test_mosaic_switch(tmp_path):
     assert ds[0]["meta"]["mosaic"] is False
 
 
-def test_mixup_sample_carries_boxes_of_two_mosaics(tmp_path):
+def test_mixup_sample_carries_boxes_of_two_mosaics(tmp_path, red_rect_dataset):
     index = red_rect_dataset(tmp_path)
     plain = YoloDataset(index, img_size=128, augment=True, hyp={"mixup": 0.0}, seed=1)
     mixed = YoloDataset(index, img_size=128, augment=True, hyp={"mixup": 1.0}, seed=1)

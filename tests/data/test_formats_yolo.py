@@ -5,30 +5,27 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from data_factory import GOOD_LABEL, make_dataset, tree_digest, write_image
 
 from yoloz.data import DatasetError
 from yoloz.data.formats import yolo
 from yoloz.data.formats.yolo import label_path_for, load_data_config, scan_split
-
-GOOD = GOOD_LABEL
 
 
 def scan(data_yaml: Path, split: str = "train", **kwargs):
     return scan_split(load_data_config(data_yaml), split, progress=False, **kwargs)
 
 
-def test_valid_dataset_and_backgrounds(tmp_path):
+def test_valid_dataset_and_backgrounds(tmp_path, good_label, make_dataset):
     data = make_dataset(
         tmp_path,
-        {"train/a": GOOD, "train/b": "", "train/c": None, "val/d": GOOD},
+        {"train/a": good_label, "train/b": "", "train/c": None, "val/d": good_label},
     )
     index = scan(data)
     s = index.summary
     assert (s.images, s.boxes, s.backgrounds, s.corrupt) == (3, 2, 2, 0)
     assert [p.name for p in index.image_files] == ["a.jpg", "b.jpg", "c.jpg"]
     assert index.shapes.tolist() == [[48, 64]] * 3
-    np.testing.assert_allclose(index.labels[0], np.loadtxt(GOOD.splitlines(), ndmin=2))
+    np.testing.assert_allclose(index.labels[0], np.loadtxt(good_label.splitlines(), ndmin=2))
     assert "3 images, 2 boxes, 2 backgrounds" in s.line()
 
 
@@ -47,8 +44,10 @@ def test_valid_dataset_and_backgrounds(tmp_path):
         ("-1 0.5 0.5 0.2 0.3\n", "not a non-negative integer"),
     ],
 )
-def test_each_label_defect_skips_the_image_with_a_warning(tmp_path, caplog, text, problem):
-    data = make_dataset(tmp_path, {"train/good": GOOD, "train/bad": GOOD + text})
+def test_each_label_defect_skips_the_image_with_a_warning(
+    tmp_path, caplog, text, problem, good_label, make_dataset
+):
+    data = make_dataset(tmp_path, {"train/good": good_label, "train/bad": good_label + text})
     with caplog.at_level(logging.WARNING):
         index = scan(data)
     assert index.summary.corrupt == 1 and index.summary.images == 1
@@ -57,15 +56,15 @@ def test_each_label_defect_skips_the_image_with_a_warning(tmp_path, caplog, text
     assert any(str(bad_label) in m and problem in m and "line 3" in m for m in messages), messages
 
 
-def test_small_overshoot_is_tolerated_and_clipped(tmp_path):
+def test_small_overshoot_is_tolerated_and_clipped(tmp_path, make_dataset):
     data = make_dataset(tmp_path, {"train/a": "0 0.9 0.5 0.2004 0.3\n"})
     index = scan(data)
     assert index.summary.corrupt == 0
     assert index.labels[0][0, 1] <= 1.0
 
 
-def test_duplicate_rows_are_dropped_and_counted(tmp_path, caplog):
-    data = make_dataset(tmp_path, {"train/a": GOOD + "0 0.5 0.5 0.2 0.3\n" + GOOD})
+def test_duplicate_rows_are_dropped_and_counted(tmp_path, caplog, good_label, make_dataset):
+    data = make_dataset(tmp_path, {"train/a": good_label + "0 0.5 0.5 0.2 0.3\n" + good_label})
     with caplog.at_level(logging.WARNING):
         index = scan(data)
     assert index.summary.duplicates_removed == 3
@@ -74,8 +73,8 @@ def test_duplicate_rows_are_dropped_and_counted(tmp_path, caplog):
 
 
 @pytest.mark.parametrize("defect", ["unreadable", "empty", "truncated"])
-def test_image_defects(tmp_path, caplog, defect):
-    data = make_dataset(tmp_path, {"train/good": GOOD, "train/bad": GOOD})
+def test_image_defects(tmp_path, caplog, defect, good_label, make_dataset, write_image):
+    data = make_dataset(tmp_path, {"train/good": good_label, "train/bad": good_label})
     bad = tmp_path / "images" / "train" / "bad.jpg"
     if defect == "unreadable":
         bad.write_bytes(b"this is not an image at all" * 10)
@@ -93,23 +92,23 @@ def test_image_defects(tmp_path, caplog, defect):
     )
 
 
-def test_truncated_png_is_rejected(tmp_path):
-    data = make_dataset(tmp_path, {"train/good": GOOD})
+def test_truncated_png_is_rejected(tmp_path, good_label, make_dataset, write_image):
+    data = make_dataset(tmp_path, {"train/good": good_label})
     png = tmp_path / "images" / "train" / "p.png"
     write_image(png, 100, 100)
     png.write_bytes(png.read_bytes()[:-40])
-    (tmp_path / "labels" / "train" / "p.txt").write_text(GOOD)
+    (tmp_path / "labels" / "train" / "p.txt").write_text(good_label)
     index = scan(data)
     assert index.summary.corrupt == 1
     assert [p.name for p in index.image_files] == ["good.jpg"]
 
 
-def test_mixed_defects_summary(tmp_path, caplog):
+def test_mixed_defects_summary(tmp_path, caplog, good_label, make_dataset):
     data = make_dataset(
         tmp_path,
         {
-            "train/ok1": GOOD,
-            "train/ok2": GOOD + GOOD,  # 2 duplicates
+            "train/ok1": good_label,
+            "train/ok2": good_label + good_label,  # 2 duplicates
             "train/bg1": None,
             "train/bg2": "\n\n",
             "train/cols": "0 0.5 0.5\n",
@@ -137,10 +136,10 @@ def test_mixed_defects_summary(tmp_path, caplog):
         ("nc_mismatch", "nc=3 but names lists 4"),
     ],
 )
-def test_hard_errors(tmp_path, setup, message):
+def test_hard_errors(tmp_path, setup, message, good_label, make_dataset):
     data = tmp_path / "data.yaml"
     if setup != "no_yaml":
-        data = make_dataset(tmp_path, {"train/a": GOOD, "val/b": GOOD})
+        data = make_dataset(tmp_path, {"train/a": good_label, "val/b": good_label})
     if setup == "missing_split":
         raw = yaml.safe_load(data.read_text())
         raw["val"] = "images/nowhere"
@@ -151,7 +150,7 @@ def test_hard_errors(tmp_path, setup, message):
     if setup == "no_labels":
         (tmp_path / "labels" / "train" / "a.txt").unlink()
     if setup == "bad_class":
-        (tmp_path / "labels" / "train" / "a.txt").write_text(GOOD + "7 0.5 0.5 0.1 0.1\n")
+        (tmp_path / "labels" / "train" / "a.txt").write_text(good_label + "7 0.5 0.5 0.1 0.1\n")
     if setup in ("no_names", "nc_mismatch"):
         raw = yaml.safe_load(data.read_text())
         if setup == "no_names":
@@ -167,10 +166,16 @@ def test_hard_errors(tmp_path, setup, message):
         assert "a.txt:3" in str(e.value)
 
 
-def test_dataset_folder_is_never_written(tmp_path):
+def test_dataset_folder_is_never_written(tmp_path, good_label, make_dataset, tree_digest):
     root = tmp_path / "ds"
     data = make_dataset(
-        root, {"train/a": GOOD + GOOD, "train/b": "0 0.5 x 1 1\n", "val/c": GOOD, "val/d": None}
+        root,
+        {
+            "train/a": good_label + good_label,
+            "train/b": "0 0.5 x 1 1\n",
+            "val/c": good_label,
+            "val/d": None,
+        },
     )
     (root / "images" / "train" / "broken.jpg").write_bytes(b"")
     before = tree_digest(root)
@@ -186,8 +191,8 @@ def test_dataset_folder_is_never_written(tmp_path):
     assert tree_digest(root) == before
 
 
-def test_scan_cache_is_used_and_invalidated(tmp_path, monkeypatch):
-    data = make_dataset(tmp_path, {"train/a": GOOD, "train/b": GOOD})
+def test_scan_cache_is_used_and_invalidated(tmp_path, monkeypatch, good_label, make_dataset):
+    data = make_dataset(tmp_path, {"train/a": good_label, "train/b": good_label})
     first = scan(data)
     calls = []
     real = yolo._scan_files
@@ -196,15 +201,15 @@ def test_scan_cache_is_used_and_invalidated(tmp_path, monkeypatch):
     assert calls == [] and again.summary.boxes == first.summary.boxes
     np.testing.assert_array_equal(again.labels[1], first.labels[1])
     label = tmp_path / "labels" / "train" / "b.txt"
-    label.write_text(GOOD + "3 0.5 0.5 0.3 0.3\n")
+    label.write_text(good_label + "3 0.5 0.5 0.3 0.3\n")
     changed = scan(data)
     assert calls == [1] and changed.summary.boxes == 5
     assert not any(p.suffix == ".npz" for p in tmp_path.rglob("*"))
 
 
-def test_names_map_list_files_and_label_paths(tmp_path):
+def test_names_map_list_files_and_label_paths(tmp_path, good_label, make_dataset):
     root = tmp_path / "ds"
-    make_dataset(root, {"train/a": GOOD, "train/b": GOOD})
+    make_dataset(root, {"train/a": good_label, "train/b": good_label})
     (root / "train.txt").write_text(
         "images/train/a.jpg\n./images/train/b.jpg\nimages/train/a.jpg\n"
     )
@@ -218,10 +223,10 @@ def test_names_map_list_files_and_label_paths(tmp_path):
     assert label_path_for(tmp_path / "flat" / "x.png") == tmp_path / "flat" / "x.txt"
 
 
-def test_exif_rotation_swaps_the_shape(tmp_path):
+def test_exif_rotation_swaps_the_shape(tmp_path, good_label, make_dataset):
     from PIL import Image
 
-    data = make_dataset(tmp_path, {"train/a": GOOD})
+    data = make_dataset(tmp_path, {"train/a": good_label})
     img = Image.fromarray(np.zeros((40, 90, 3), np.uint8))
     exif = Image.Exif()
     exif[0x0112] = 6

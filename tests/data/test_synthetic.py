@@ -3,9 +3,9 @@ import json
 import numpy as np
 import pytest
 
+from yoloz.classes import CONE_CLASSES
 from yoloz.data.formats.yolo import load_data_config, scan_split
 from yoloz.data.synthetic import (
-    CLASS_NAMES,
     ensure_synthetic_dataset,
     render_scene,
     split_assignment,
@@ -69,7 +69,7 @@ def test_ensure_generates_once_and_keys_on_parameters(tmp_path):
     info = json.loads((data.parent / "generator.json").read_text())
     assert info["num_images"] == 20 and sum(info["boxes_per_class"].values()) > 0
     config = load_data_config(data)
-    assert config.names == CLASS_NAMES
+    assert config.names == list(CONE_CLASSES)
     sizes = {s: scan_split(config, s, progress=False).summary.images for s in config.splits}
     assert sizes == {"train": 13, "val": 3, "test": 4}
     mtime = data.stat().st_mtime_ns

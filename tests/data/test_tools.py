@@ -1,3 +1,4 @@
+import functools
 import json
 import subprocess
 import sys
@@ -7,7 +8,6 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from data_factory import GOOD_LABEL, make_dataset, tree_digest, write_image
 
 from yoloz.data import DatasetError
 from yoloz.data.formats.convert import (
@@ -26,7 +26,13 @@ def read_labels(path: Path) -> np.ndarray:
     return np.loadtxt(path, ndmin=2)
 
 
-def fsoco_project(root: Path, n: int = 6) -> Path:
+@pytest.fixture()
+def fsoco_project(write_image):
+    """``fsoco_project(root, n=6)``: a small FSOCO-like project (Supervisely JSON)."""
+    return functools.partial(_fsoco_project, write_image)
+
+
+def _fsoco_project(write_image, root: Path, n: int = 6) -> Path:
     for i in range(n):
         team = root / f"team{i % 2}"
         write_image(team / "img" / f"f{i}.png", h=400, w=600, seed=i)
@@ -58,7 +64,7 @@ def fsoco_project(root: Path, n: int = 6) -> Path:
     return root
 
 
-def test_convert_fsoco(tmp_path):
+def test_convert_fsoco(tmp_path, fsoco_project, tree_digest):
     src = fsoco_project(tmp_path / "fsoco")
     before = tree_digest(src)
     data, report = convert_fsoco(src, tmp_path / "out")
@@ -73,7 +79,7 @@ def test_convert_fsoco(tmp_path):
     assert tree_digest(src) == before
 
 
-def test_convert_fsoco_watermark_removal(tmp_path):
+def test_convert_fsoco_watermark_removal(tmp_path, fsoco_project):
     src = fsoco_project(tmp_path / "fsoco", n=2)
     data, report = convert_fsoco(src, tmp_path / "out", remove_watermark=True, border=140)
     assert report.skipped["box inside the watermark border"] == 2
@@ -86,7 +92,13 @@ def test_convert_fsoco_watermark_removal(tmp_path):
     assert load_data_config(data).num_classes == 4
 
 
-def coco_file(tmp_path: Path, split: str) -> tuple[Path, Path]:
+@pytest.fixture()
+def coco_file(write_image):
+    """``coco_file(tmp_path, split)``: a COCO annotation file and its image folder."""
+    return functools.partial(_coco_file, write_image)
+
+
+def _coco_file(write_image, tmp_path: Path, split: str) -> tuple[Path, Path]:
     images = tmp_path / f"coco_{split}"
     write_image(images / "a.jpg", 100, 200)
     write_image(images / "b.jpg", 50, 50)
@@ -108,7 +120,7 @@ def coco_file(tmp_path: Path, split: str) -> tuple[Path, Path]:
     return path, images
 
 
-def test_convert_coco_two_splits(tmp_path):
+def test_convert_coco_two_splits(tmp_path, coco_file):
     out = tmp_path / "ds"
     for split in ("train", "val"):
         ann, images = coco_file(tmp_path, split)
@@ -126,9 +138,9 @@ def test_convert_coco_two_splits(tmp_path):
         convert_coco(ann, images, out, "val")
 
 
-def test_split_lists_leave_the_dataset_alone(tmp_path):
+def test_split_lists_leave_the_dataset_alone(tmp_path, good_label, make_dataset, tree_digest):
     root = tmp_path / "ds"
-    make_dataset(root, {f"all/i{k}": GOOD_LABEL for k in range(20)})
+    make_dataset(root, {f"all/i{k}": good_label for k in range(20)})
     before = tree_digest(root)
     data = split_image_lists(root / "images", tmp_path / "lists", ["a", "b", "c", "d"], seed=3)
     config = load_data_config(data)
@@ -146,10 +158,10 @@ def test_seeded_split_is_reproducible():
         seeded_split(5, 0, (0.5, 0.5, 0.5))
 
 
-def test_stats_report_and_plots(tmp_path):
+def test_stats_report_and_plots(tmp_path, good_label, make_dataset):
     root = tmp_path / "ds"
     data = make_dataset(
-        root, {"train/a": "0 0.5 0.5 0.1 0.2\n1 0.5 0.5 0.8 0.9\n", "val/b": GOOD_LABEL}
+        root, {"train/a": "0 0.5 0.5 0.1 0.2\n1 0.5 0.5 0.8 0.9\n", "val/b": good_label}
     )
     config = load_data_config(data)
     indexes = {s: scan_split(config, s, progress=False) for s in config.splits}

@@ -85,9 +85,7 @@ def test_conv_fuse_matches_batchnorm_in_eval():
     torch.testing.assert_close(conv(x), expected, rtol=1e-5, atol=1e-6)
 
 
-def test_detector_fuse_folds_every_batchnorm():
-    from model_helpers import n_config
-
+def test_detector_fuse_folds_every_batchnorm(n_config):
     from yoloz.models import build_model_from_config
 
     for backbone in ("cspdarknet", "resnet50", "densenet"):

@@ -1,21 +1,13 @@
-import importlib.util
 import json
 import math
 import sys
-from pathlib import Path
 
 import pytest
 
-TOOL = Path(__file__).resolve().parents[2] / "tools" / "bench_latency.py"
-
 
 @pytest.fixture(scope="module")
-def bench():
-    spec = importlib.util.spec_from_file_location("bench_latency", TOOL)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["bench_latency"] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
+def bench(load_tool):
+    return load_tool("bench_latency")
 
 
 def test_baselines_are_added_and_matched_by_scale(bench):
@@ -46,6 +38,14 @@ def test_small_run_prints_a_table_and_writes_json(bench, tmp_path, capsys):
 def test_bad_image_size_is_rejected(bench):
     with pytest.raises(SystemExit):
         bench.parse_args(["yolov5_n", "--img-size", "100"])
+
+
+def test_image_size_is_checked_against_the_models_configs(bench):
+    # study_xs_exclusive detects on P2-P4, yet its backbone still runs to P5: 32, not 16.
+    assert bench.input_multiple(["yolov5_n", "study_xs_exclusive"]) == 32
+    with pytest.raises(SystemExit):
+        bench.parse_args(["study_xs_exclusive", "--img-size", "48"])
+    assert bench.parse_args(["study_xs_exclusive", "--img-size", "64"]).img_size == 64
 
 
 def test_experiments_are_compared_with_the_preset_they_override(bench):

@@ -1,6 +1,5 @@
 import pytest
 import torch
-from model_helpers import n_config
 
 import yoloz
 from yoloz.models import build_model_from_config
@@ -17,7 +16,7 @@ def test_yolov5_s_gflops_at_640_match_the_published_value():
     assert model.training  # the mode is restored
 
 
-def test_gflops_scale_with_pixels_and_fusing_keeps_conv_flops():
+def test_gflops_scale_with_pixels_and_fusing_keeps_conv_flops(n_config):
     model = build_model_from_config(n_config(), num_classes=2).eval()
     small = count_gflops(model, 64)
     assert count_gflops(model, (128, 64)) == pytest.approx(2 * small, rel=1e-6)

@@ -97,20 +97,24 @@ class AutoAnchor(L.Callback):
         return self.dirpath / ANCHORS_FILE if self.dirpath is not None else None
 
     def settings(self, pl_module: L.LightningModule) -> dict[str, Any]:
-        """The fit's ``mode``, ``generations``, ``seed`` and ``anchor_t`` for ``pl_module``."""
+        """The fit's ``mode``, ``generations``, ``seed`` and ``anchor_t`` for ``pl_module``.
+
+        Unset arguments come from the module's hyperparameters (a `yoloz.module.YoloZModule`
+        stores every ``module`` and ``hyp`` key, completed by `yoloz.schema`).
+        """
         hparams = pl_module.hparams
         setting = self.autoanchor
         if setting is None:
-            setting = check_autoanchor(hparams.get("autoanchor", True))
+            setting = check_autoanchor(hparams["autoanchor"])
         generations = self.generations
         if generations is None:
-            generations = int(hparams.get("anchor_generations", 1000))
-        seed = self.seed if self.seed is not None else int(hparams.get("seed", 0))
+            generations = int(hparams["anchor_generations"])
+        seed = self.seed if self.seed is not None else int(hparams["seed"])
         return {
-            "mode": anchor_mode(setting, hparams.get("model", {})),
+            "mode": anchor_mode(setting, hparams["model"]),
             "generations": generations,
             "seed": seed,
-            "anchor_t": float(hparams.get("hyp", {}).get("anchor_t", 4.0)),
+            "anchor_t": float(hparams["hyp"]["anchor_t"]),
         }
 
     def fit_anchors(

@@ -10,6 +10,7 @@ import lightning as L
 import torch
 from torch import Tensor
 
+from yoloz.checkpoint import to_plain
 from yoloz.metrics import DetectionConfusionMatrix, SizeBinnedMAP
 from yoloz.metrics.size_binned_map import DEFAULT_AREA_EDGES
 from yoloz.ops import boxes_to_input
@@ -230,11 +231,12 @@ class SizeBinnedMAPCallback(L.Callback):
             )
 
     def plain_results(self, stage: str = "test") -> dict[str, Any]:
-        """The stage's results as JSON-ready floats and lists (per-class values by name)."""
+        """The stage's results as JSON-ready numbers and lists, per-class values also by name.
+
+        Tensors convert through `yoloz.checkpoint.to_plain`.
+        """
         results = self.results.get(stage, {})
-        out: dict[str, Any] = {}
-        for key, value in results.items():
-            out[key] = float(value) if value.numel() == 1 and value.ndim == 0 else value.tolist()
+        out: dict[str, Any] = to_plain(results)
         details = self.details.get(stage, {})
         names = details.get("class_names", [])
         if "ap50_per_class" in results and names:
@@ -245,7 +247,7 @@ class SizeBinnedMAPCallback(L.Callback):
                 for n, a50, a, g in zip(names, ap50, ap, details["num_gt_per_class"], strict=True)
             }
         if stage in self.confusion:
-            out["confusion_matrix"] = self.confusion[stage].tolist()
+            out["confusion_matrix"] = to_plain(self.confusion[stage])
         return out
 
 
@@ -283,8 +285,53 @@ def _to_input_frame(item: Mapping[str, Tensor], meta: Mapping[str, Any]) -> dict
     return out
 
 
-def _fmt(value: float) -> str:
-    """Three decimals, or "-" for COCO's -1 (no ground truth)."""
+def results_rows(results: Mapping[str, Any], details: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The rows of the test table: ``all``, ``subset`` (if the metric has one), one per class.
+
+    The printed table (`format_results_table`) and ``metrics.csv``
+    (`yoloz.tasks.test.metrics_rows`) format these rows.
+
+    Args:
+        results: :meth:`SizeBinnedMAP.compute` output.
+        details: :attr:`SizeBinnedMAP.details` after that compute.
+
+    Returns:
+        Rows with the keys ``class``, ``labels`` (ground-truth boxes), ``precision`` and
+        ``recall`` (at the best-F1 confidence), ``map50``, ``map50_<bin>`` per size bin and
+        ``map`` (IoU .50:.95), in that order. Values are floats as computed (COCO's -1: no
+        ground truth); precision and recall of single classes are None (not computed).
+    """
+    bins = list(details["bin_names"])
+    names = list(details["class_names"])
+    counts = [int(c) for c in torch.as_tensor(details["num_gt_per_class"]).tolist()]
+
+    def summary(label: str, suffix: str, labels: int) -> dict[str, Any]:
+        row: dict[str, Any] = {"class": label, "labels": labels}
+        for key in ("precision", "recall", "map50", *[f"map50_{b}" for b in bins], "map"):
+            row[key] = float(results[f"{key}{suffix}"])
+        return row
+
+    rows = [summary("all", "", sum(counts))]
+    subset = list(details.get("subset_indices", []))
+    if subset:
+        rows.append(summary("subset", "_subset", sum(counts[i] for i in subset)))
+    ap50 = torch.as_tensor(results["ap50_per_class"]).reshape(-1).tolist()
+    ap = torch.as_tensor(results["ap_per_class"]).reshape(-1).tolist()
+    per_bin = torch.as_tensor(details["ap50_per_class_bin"]).tolist()
+    for k, name in enumerate(names):
+        row = {"class": name, "labels": counts[k], "precision": None, "recall": None}
+        row["map50"] = ap50[k]
+        for b, bin_name in enumerate(bins):
+            row[f"map50_{bin_name}"] = per_bin[k][b]
+        row["map"] = ap[k]
+        rows.append(row)
+    return rows
+
+
+def _fmt(value: float | None) -> str:
+    """Three decimals, "-" for COCO's -1 (no ground truth), blank for a value not computed."""
+    if value is None:
+        return ""
     return "-" if value < 0 else f"{value:.3f}"
 
 
@@ -296,52 +343,27 @@ def format_results_table(results: Mapping[str, Tensor], details: Mapping[str, An
         details: :attr:`SizeBinnedMAP.details` after that compute.
 
     Returns:
-        A multi-line string; "-" marks values without ground truth.
+        The rows of `results_rows` as a multi-line string; "-" marks values without ground
+        truth.
     """
     bins = list(details["bin_names"])
     names = list(details["class_names"])
-    counts = details["num_gt_per_class"].tolist()
     header = ["class", "labels", "P", "R", "mAP50", *[f"mAP50-{b}" for b in bins], "mAP50-95"]
-    rows = [header]
-
-    def summary_row(label: str, suffix: str, n_labels: int) -> list[str]:
-        return [
-            label,
-            str(n_labels),
-            _fmt(float(results[f"precision{suffix}"])),
-            _fmt(float(results[f"recall{suffix}"])),
-            _fmt(float(results[f"map50{suffix}"])),
-            *[_fmt(float(results[f"map50_{b}{suffix}"])) for b in bins],
-            _fmt(float(results[f"map{suffix}"])),
-        ]
-
-    rows.append(summary_row("all", "", sum(counts)))
     subset = list(details.get("subset_indices", []))
-    if subset:
-        label = "subset (" + ", ".join(names[i] for i in subset) + ")"
-        rows.append(summary_row(label, "_subset", sum(counts[i] for i in subset)))
-    ap50 = results["ap50_per_class"].reshape(-1).tolist()
-    ap = results["ap_per_class"].reshape(-1).tolist()
-    per_bin = details["ap50_per_class_bin"].tolist()
-    for k, name in enumerate(names):
-        rows.append(
-            [
-                name,
-                str(counts[k]),
-                "",
-                "",
-                _fmt(ap50[k]),
-                *[_fmt(v) for v in per_bin[k]],
-                _fmt(ap[k]),
-            ]
-        )
-    widths = [max(len(r[c]) for r in rows) for c in range(len(header))]
+    subset_label = "subset (" + ", ".join(names[i] for i in subset) + ")"
+    table = [header]
+    for index, row in enumerate(results_rows(results, details)):
+        # The subset's row (second, when there is one) is labelled with its classes.
+        label = subset_label if index == 1 and subset else str(row["class"])
+        values = [value for key, value in row.items() if key not in ("class", "labels")]
+        table.append([label, str(row["labels"]), *[_fmt(value) for value in values]])
+    widths = [max(len(r[c]) for r in table) for c in range(len(header))]
     lines = [
         "  ".join(
             cell.ljust(w) if c == 0 else cell.rjust(w)
             for c, (cell, w) in enumerate(zip(r, widths, strict=True))
         )
-        for r in rows
+        for r in table
     ]
     title = f"Test results ({details['num_images']} images; P and R at the best-F1 confidence)"
     return "\n".join([title, *lines])

@@ -14,12 +14,14 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
 
-from yoloz.config import read_option
+from yoloz.checkpoint import to_plain
 from yoloz.data.augment import FilterCounts
 from yoloz.data.dataset import ImageFolderDataset, YoloDataset, collate
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import DataConfig, SplitIndex, load_data_config, scan_split
 from yoloz.data.synthetic import ensure_synthetic_dataset
+from yoloz.models.builder import size_divisibility
+from yoloz.schema import complete_hyp, hyp_defaults
 
 log = logging.getLogger(__name__)
 
@@ -27,22 +29,8 @@ SYNTHETIC = "synthetic"
 
 
 def default_hyp() -> dict[str, Any]:
-    """The packaged ``conf/hyp/scratch_low.yaml`` as a plain dict."""
-    return read_option("hyp", "scratch_low")
-
-
-def _plain(mapping: Mapping[str, Any] | None) -> dict[str, Any] | None:
-    """DictConfig or mapping -> plain dict (so it pickles into workers and checkpoints)."""
-    if mapping is None:
-        return None
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(mapping, DictConfig):
-            return OmegaConf.to_container(mapping, resolve=True)  # type: ignore[return-value]
-    except ImportError:  # pragma: no cover - omegaconf is a dependency
-        pass
-    return {str(k): _plain(v) if isinstance(v, Mapping) else v for k, v in mapping.items()}
+    """Every ``hyp`` key with its default (``conf/hyp/scratch_low.yaml``; `yoloz.schema`)."""
+    return hyp_defaults()
 
 
 def _distributed() -> bool:
@@ -143,14 +131,17 @@ class YoloDataModule(L.LightningDataModule):
         img_size: Network input size (multiple of ``stride``); training images are square.
         batch_size: Training batch size (per process under DDP).
         num_workers: Loader worker processes.
-        hyp: Hyperparameters (``conf/hyp`` keys); None loads ``scratch_low.yaml``.
+        hyp: Hyperparameters (``conf/hyp`` keys); missing keys, or all with None, take the
+            defaults of `yoloz.schema.complete_hyp` (``scratch_low.yaml``).
         val_batch_size: Evaluation batch size; default ``batch_size``.
         rect_val: Evaluate batches of similar aspect ratio at their stride-aligned shape instead
             of padding every image to a square.
         cache_images: Keep resized training images in memory.
         pin_memory: Pin batches when a CUDA device is present.
         persistent_workers: Keep workers alive between epochs (when ``num_workers > 0``).
-        stride: Largest model stride.
+        stride: The model's input multiple (`Detector.size_divisibility`; the commands pass
+            `yoloz.models.size_divisibility` of the run's model config); None: that of the
+            default model config. Letterboxed shapes are multiples of it.
         seed: Base seed of the augmentation randomness.
         predict_source: Folder, image, .txt list or glob-free path of images for prediction;
             default the test split (or val when there is no test split).
@@ -173,7 +164,7 @@ class YoloDataModule(L.LightningDataModule):
         cache_images: bool = False,
         pin_memory: bool = True,
         persistent_workers: bool = True,
-        stride: int = 32,
+        stride: int | None = None,
         seed: int = 0,
         predict_source: str | os.PathLike | None = None,
         synthetic: Mapping[str, Any] | None = None,
@@ -184,6 +175,7 @@ class YoloDataModule(L.LightningDataModule):
         super().__init__()
         if path is not None:
             data = path
+        stride = size_divisibility() if stride is None else int(stride)
         if img_size % stride:
             raise ValueError(f"img_size {img_size} must be a multiple of the stride {stride}")
         self.data = str(data)
@@ -191,7 +183,7 @@ class YoloDataModule(L.LightningDataModule):
         self.batch_size = int(batch_size)
         self.val_batch_size = int(val_batch_size or batch_size)
         self.num_workers = int(num_workers)
-        self.hyp = {**default_hyp(), **(_plain(hyp) or {})}
+        self.hyp = complete_hyp(hyp)
         self.rect_val = rect_val
         self.cache_images = cache_images
         self.pin_memory = pin_memory
@@ -199,7 +191,7 @@ class YoloDataModule(L.LightningDataModule):
         self.stride = int(stride)
         self.seed = int(seed)
         self.predict_source = None if predict_source is None else str(predict_source)
-        self.synthetic = _plain(synthetic) or {}
+        self.synthetic = to_plain(synthetic) or {}
         self.scan_cache = scan_cache
         self.progress = progress
         self._config: DataConfig | None = None
@@ -374,7 +366,7 @@ class YoloDataModule(L.LightningDataModule):
 
     def mosaic_active(self, epoch: int, max_epochs: int | None) -> bool:
         """Whether mosaic is used in ``epoch`` given ``hyp.close_mosaic`` and the epoch count."""
-        close = int(self.hyp.get("close_mosaic", 0) or 0)
+        close = int(self.hyp["close_mosaic"] or 0)
         if close <= 0 or max_epochs is None or max_epochs < 0:
             return True
         return epoch < max_epochs - close
@@ -411,6 +403,6 @@ class YoloDataModule(L.LightningDataModule):
         c = self.box_filter_counts()
         return (
             f"box filter: kept {c.kept}, dropped {c.outside} outside the crop, "
-            f"{c.small_side} below {self.hyp.get('min_box_side')} px, "
+            f"{c.small_side} below {self.hyp['min_box_side']} px, "
             f"{c.small_area_ratio} mostly cut off, {c.aspect} too thin"
         )

@@ -11,7 +11,7 @@ sensor noise and an occluding car nose vary per image. Boxes are the hull of the
 polygon clipped to the image; cones hidden by nearer cones or the car, or cut by the border to a
 sliver, are not labelled.
 
-Class ids: 0 yellow, 1 blue, 2 orange, 3 large_orange.
+Class ids follow `yoloz.classes.CONE_CLASSES`: 0 yellow, 1 blue, 2 orange, 3 large_orange.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from yoloz.classes import CONE_CLASSES
 from yoloz.data.formats.convert import seeded_split
 from yoloz.paths import cache_dir
 
@@ -39,8 +40,7 @@ log = logging.getLogger(__name__)
 
 GENERATOR_VERSION = 1
 """Bumped whenever the drawing changes; part of the cache key, so old datasets are rebuilt."""
-CLASS_NAMES = ["yellow", "blue", "orange", "large_orange"]
-YELLOW, BLUE, ORANGE, LARGE_ORANGE = range(4)
+YELLOW, BLUE, ORANGE, LARGE_ORANGE = range(len(CONE_CLASSES))
 SPLIT_FRACTIONS = (0.65, 0.15, 0.20)
 
 # Cone geometry in metres: height, base plate side, body width at the bottom and at the top.
@@ -654,28 +654,28 @@ def generate_dataset(
         (out / "images" / split).mkdir(parents=True, exist_ok=True)
         (out / "labels" / split).mkdir(parents=True, exist_ok=True)
     jobs = [(out, config, i, splits[i]) for i in range(config.num_images)]
-    counts = np.zeros(len(CLASS_NAMES), np.int64)
+    counts = np.zeros(len(CONE_CLASSES), np.int64)
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
             results = pool.map(_render_and_write, jobs, chunksize=8)
             for _, labels in tqdm(results, total=len(jobs), disable=not progress, desc="cones"):
-                counts += np.bincount(labels[:, 0].astype(int), minlength=len(CLASS_NAMES))
+                counts += np.bincount(labels[:, 0].astype(int), minlength=len(CONE_CLASSES))
     else:
         for job in tqdm(jobs, disable=not progress, desc="cones"):
             _, labels = _render_and_write(job)
-            counts += np.bincount(labels[:, 0].astype(int), minlength=len(CLASS_NAMES))
+            counts += np.bincount(labels[:, 0].astype(int), minlength=len(CONE_CLASSES))
     data = {
         "path": ".",
         "train": "images/train",
         "val": "images/val",
         "test": "images/test",
-        "names": list(CLASS_NAMES),
+        "names": list(CONE_CLASSES),
     }
     (out / "data.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
     info = {
         "generator_version": GENERATOR_VERSION,
         **asdict(config),
-        "boxes_per_class": dict(zip(CLASS_NAMES, counts.tolist(), strict=True)),
+        "boxes_per_class": dict(zip(CONE_CLASSES, counts.tolist(), strict=True)),
     }
     (out / "generator.json").write_text(json.dumps(info, indent=2) + "\n")
     return out / "data.yaml"

@@ -7,6 +7,7 @@ from yoloz.models.builder import (
     component_configs,
     list_models,
     model_config,
+    size_divisibility,
 )
 from yoloz.models.detector import Detector
 from yoloz.models.summary import model_summary
@@ -19,4 +20,5 @@ __all__ = [
     "list_models",
     "model_config",
     "model_summary",
+    "size_divisibility",
 ]

@@ -24,13 +24,12 @@ import inspect
 from collections.abc import Mapping
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf
-
+from yoloz.checkpoint import to_plain
 from yoloz.config import compose, config_options
 from yoloz.errors import ConfigError
 from yoloz.models.anchors import check_anchors_per_level, resolve_anchors
 from yoloz.models.detector import Detector
-from yoloz.models.levels import check_levels, input_levels
+from yoloz.models.levels import check_levels, input_levels, stride_of
 from yoloz.registry import BACKBONES, HEADS, NECKS, Registry
 
 MODEL_GROUP = "model"
@@ -94,7 +93,7 @@ def normalize_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
     Raises:
         ConfigError: For unknown keys, a missing component, bad levels or anchor counts.
     """
-    plain = to_plain(cfg)
+    plain = plain_mapping(cfg)
     unknown = sorted(set(plain) - set(CONFIG_KEYS))
     if unknown:
         raise ConfigError(
@@ -120,15 +119,35 @@ def normalize_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
     return config
 
 
-def to_plain(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """Converts a DictConfig or mapping into a plain, independent dict."""
-    if isinstance(cfg, DictConfig):
-        plain = OmegaConf.to_container(cfg, resolve=True)
-    elif isinstance(cfg, Mapping):
-        plain = copy.deepcopy(dict(cfg))
-    else:
+def plain_mapping(cfg: Mapping[str, Any]) -> dict[str, Any]:
+    """A config node (DictConfig or mapping) as a new plain dict (`yoloz.checkpoint.to_plain`).
+
+    Raises:
+        ConfigError: If ``cfg`` is not a mapping.
+    """
+    plain = to_plain(cfg)
+    if not isinstance(plain, dict):
         raise ConfigError(f"model config must be a mapping, got {type(cfg).__name__}")
-    return plain  # type: ignore[return-value]
+    return plain
+
+
+def size_divisibility(cfg: Mapping[str, Any] | None = None) -> int:
+    """The input multiple of the detector a model config builds, before it is built.
+
+    `Detector.size_divisibility` of ``build_model_from_config(cfg, ...)``: the stride of the
+    deepest backbone map the builder asks for (``input_levels(levels)``, always up to P5), so
+    32 for ``[2, 3, 4]`` as for ``[3, 4, 5]``. Data modules built before the model use it.
+
+    Args:
+        cfg: A model config (see the module docstring); only ``levels`` matters. None: the
+            default levels.
+
+    Raises:
+        ConfigError: For a non-mapping or invalid levels.
+    """
+    plain = plain_mapping(cfg if cfg is not None else {})
+    levels = check_levels(plain.get("levels", CONFIG_DEFAULTS["levels"]))
+    return stride_of(max(input_levels(levels)))
 
 
 def build_component(part: str, node: Mapping[str, Any], **provided: Any) -> Any:
@@ -196,14 +215,14 @@ def model_config(preset: str, **overrides: Any) -> dict[str, Any]:
         if part not in overrides:
             continue
         value = overrides[part]
-        node = {"name": value} if isinstance(value, str) else to_plain(value)
+        node = {"name": value} if isinstance(value, str) else plain_mapping(value)
         name = node.get("name")
         if name is not None and name in component_configs(part):
             group_overrides.append(f"{MODEL_GROUP}/{part}={name}")
             node.pop("name")
         component_updates[part] = node
     composed = compose(f"{MODEL_GROUP}/{preset}", group_overrides)
-    config = to_plain(composed[MODEL_GROUP])
+    config = plain_mapping(composed[MODEL_GROUP])
     for part, node in component_updates.items():
         if "name" in node:  # a registered component without a config file of its own
             config[part] = node

@@ -9,9 +9,7 @@ import torch
 from torch import nn
 
 from yoloz.models.blocks import Conv
-from yoloz.models.levels import MAX_LEVEL, stride_of
-
-INPUT_MULTIPLE = stride_of(MAX_LEVEL)
+from yoloz.models.levels import stride_of
 
 
 class Detector(nn.Module):
@@ -27,6 +25,7 @@ class Detector(nn.Module):
         levels: Detection levels, e.g. ``[3, 4, 5]``.
         strides: Their strides in pixels, ``2**level``.
         num_classes: Number of classes.
+        size_divisibility: The multiple input height and width must be (see the property).
     """
 
     def __init__(
@@ -45,7 +44,8 @@ class Detector(nn.Module):
         """Runs the model.
 
         Args:
-            x: Images ``[B, 3, H, W]``, float in 0..1, H and W multiples of 32.
+            x: Images ``[B, 3, H, W]``, float in 0..1, H and W multiples of
+                :attr:`size_divisibility`.
 
         Returns:
             In training mode the raw maps ``[B, A, H/s, W/s, 5 + nc]`` per level (level order);
@@ -58,13 +58,15 @@ class Detector(nn.Module):
         """Returns the raw maps ``[B, A, H/s, W/s, 5 + nc]`` per level, in any mode.
 
         Raises:
-            ValueError: If the input is not ``[B, 3, H, W]`` with H and W multiples of 32.
+            ValueError: If the input is not ``[B, 3, H, W]`` with H and W multiples of
+                :attr:`size_divisibility`.
         """
         if x.ndim != 4 or x.shape[1] != 3:
             raise ValueError(f"expected images [B, 3, H, W], got shape {list(x.shape)}")
-        if x.shape[-2] % INPUT_MULTIPLE or x.shape[-1] % INPUT_MULTIPLE:
+        multiple = self.size_divisibility
+        if x.shape[-2] % multiple or x.shape[-1] % multiple:
             raise ValueError(
-                f"image height and width must be multiples of {INPUT_MULTIPLE}, "
+                f"image height and width must be multiples of {multiple}, "
                 f"got {x.shape[-2]}x{x.shape[-1]}"
             )
         return self.head(self.neck(self.backbone(x)))
@@ -84,6 +86,21 @@ class Detector(nn.Module):
             if isinstance(module, Conv):
                 module.fuse()
         return self
+
+    @property
+    def size_divisibility(self) -> int:
+        """The multiple that input height and width must be: the stride of the deepest map.
+
+        Not the largest detection stride: the backbone always computes its maps up to the
+        deepest one it declares (P5, stride 32, with SPPF on it), and the neck's top-down path
+        starts there, even when no head sits on it (``levels=[2, 3, 4]``). An input of another
+        size gives maps whose upsampled and downsampled sizes differ by one, and the neck's
+        concatenations fail. Data modules letterbox to this multiple and commands check their
+        ``img_size`` against it; before a model exists, `yoloz.models.size_divisibility` gives
+        the same number from the model config.
+        """
+        deepest = max(max(self.backbone.out_channels), *self.levels)
+        return stride_of(deepest)
 
     @property
     def anchors(self) -> torch.Tensor:

@@ -15,10 +15,11 @@ from typing import Any
 import hydra
 import lightning as L
 from lightning.pytorch.callbacks import ModelCheckpoint
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, open_dict
 
 from yoloz.checkpoint import to_plain
 from yoloz.errors import USER_ERRORS, ConfigError
+from yoloz.models import size_divisibility
 from yoloz.module import YoloZModule
 
 log = logging.getLogger(__name__)
@@ -82,15 +83,28 @@ def per_device_batch(batch_size: int, world_size: int) -> int:
     return batch_size // world_size
 
 
-def build_datamodule(cfg: DictConfig, batch_size: int) -> L.LightningDataModule:
-    """Instantiates ``cfg.data`` with the run's image size, per-device batch, workers and hyp."""
+def build_datamodule(
+    cfg: DictConfig, batch_size: int, stride: int | None = None
+) -> L.LightningDataModule:
+    """Instantiates ``cfg.data`` with the run's image size, per-device batch, workers and hyp.
+
+    Args:
+        cfg: A config with ``data``, ``img_size``, ``workers``, ``hyp`` and, unless ``stride``
+            is given, ``model``.
+        batch_size: The per-device batch.
+        stride: The model's input multiple (`Detector.size_divisibility`); default: that of
+            ``cfg.model`` (`yoloz.models.size_divisibility`), as the model is not built yet.
+    """
+    if stride is None:
+        stride = size_divisibility(cfg.model)
     try:
         return hydra.utils.instantiate(
             cfg.data,
             img_size=cfg.img_size,
             batch_size=batch_size,
             num_workers=cfg.workers,
-            hyp=OmegaConf.to_container(cfg.hyp, resolve=True),
+            hyp=to_plain(cfg.hyp),
+            stride=stride,
             _convert_="all",
         )
     except hydra.errors.InstantiationException as exc:

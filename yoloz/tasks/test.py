@@ -19,7 +19,9 @@ import torch
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
+from yoloz.callbacks.map_callback import results_rows
 from yoloz.checkpoint import to_plain
+from yoloz.classes import CONE_CLASSES
 from yoloz.config import required
 from yoloz.errors import ConfigError
 from yoloz.tasks.build import build_datamodule, trainer_kwargs
@@ -38,7 +40,6 @@ METRICS_FILE = "metrics.csv"
 
 RUN_CONFIG = "config.yaml"
 
-SYNTHETIC_NAMES = ["yellow", "blue", "orange", "large_orange"]
 RESULTS_FILE = "results.json"
 
 
@@ -241,49 +242,23 @@ def write_coco_predictions(records: Sequence[Mapping[str, Any]], path: Path) -> 
     return path
 
 
-METRIC_COLUMNS = ("precision", "recall", "map50", "map50_small", "map50_medium", "map50_large")
-
-
 def metrics_rows(results: Mapping[str, Any], details: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The per-class table: ``all``, ``subset`` (if any), then one row per class.
+    """The rows of the printed test table (`yoloz.callbacks.map_callback.results_rows`) as CSV.
 
     Columns: ``class``, ``labels`` (ground-truth boxes), ``precision`` and ``recall`` (at the
     best-F1 confidence; summary rows only), ``map50``, ``map50_<bin>`` per size bin and
-    ``map`` (IoU .50:.95). COCO's -1 (no ground truth) is written as an empty cell.
+    ``map`` (IoU .50:.95). Values are rounded to 6 decimals; COCO's -1 (no ground truth) and
+    values not computed are written as empty cells.
     """
-    bins = list(details["bin_names"])
-    names = list(details["class_names"])
-    counts = [int(c) for c in torch.as_tensor(details["num_gt_per_class"]).tolist()]
 
-    def value(key: str) -> float | str:
-        number = float(results[key])
-        return "" if number < 0 else round(number, 6)
+    def cell(value: Any) -> Any:
+        if value is None or isinstance(value, str):
+            return "" if value is None else value
+        return "" if value < 0 else round(value, 6)
 
-    def summary(label: str, suffix: str, labels: int) -> dict[str, Any]:
-        row: dict[str, Any] = {"class": label, "labels": labels}
-        row["precision"] = value(f"precision{suffix}")
-        row["recall"] = value(f"recall{suffix}")
-        row["map50"] = value(f"map50{suffix}")
-        for b in bins:
-            row[f"map50_{b}"] = value(f"map50_{b}{suffix}")
-        row["map"] = value(f"map{suffix}")
-        return row
-
-    rows = [summary("all", "", sum(counts))]
-    subset = list(details.get("subset_indices", []))
-    if subset:
-        rows.append(summary("subset", "_subset", sum(counts[i] for i in subset)))
-    ap50 = torch.as_tensor(results["ap50_per_class"]).reshape(-1).tolist()
-    ap = torch.as_tensor(results["ap_per_class"]).reshape(-1).tolist()
-    per_bin = torch.as_tensor(details["ap50_per_class_bin"]).tolist()
-    for k, name in enumerate(names):
-        row = {"class": name, "labels": counts[k], "precision": "", "recall": ""}
-        row["map50"] = "" if ap50[k] < 0 else round(ap50[k], 6)
-        for b, bin_name in enumerate(bins):
-            row[f"map50_{bin_name}"] = "" if per_bin[k][b] < 0 else round(per_bin[k][b], 6)
-        row["map"] = "" if ap[k] < 0 else round(ap[k], 6)
-        rows.append(row)
-    return rows
+    return [
+        {key: cell(value) for key, value in row.items()} for row in results_rows(results, details)
+    ]
 
 
 def write_metrics_csv(results: Mapping[str, Any], details: Mapping[str, Any], path: Path) -> Path:
@@ -319,11 +294,11 @@ def data_node(cfg: DictConfig, ckpt: Path, class_names: Sequence[str]) -> tuple[
         ConfigError: If none applies.
     """
     if cfg.get("data") is not None:
-        return OmegaConf.to_container(cfg.data, resolve=True), "data=..."
+        return to_plain(cfg.data), "data=..."
     run_config = run_config_of(ckpt)
     if run_config and isinstance(run_config.get("data"), dict):
         return dict(run_config["data"]), str(ckpt.parent / RUN_CONFIG)
-    if list(class_names) == SYNTHETIC_NAMES:
+    if tuple(class_names) == CONE_CLASSES:  # the synthetic cones' classes
         return {"_target_": "yoloz.data.datamodule.YoloDataModule", "data": "synthetic"}, (
             "the synthetic cones (the checkpoint's classes)"
         )
@@ -333,13 +308,16 @@ def data_node(cfg: DictConfig, ckpt: Path, class_names: Sequence[str]) -> tuple[
 
 
 def build_test_datamodule(
-    node: Mapping[str, Any], img_size: int, batch_size: int, workers: int
+    node: Mapping[str, Any], img_size: int, batch_size: int, workers: int, stride: int
 ) -> Any:
-    """Instantiates a data module config for testing at ``img_size``."""
+    """Instantiates a data module config for testing at ``img_size``.
+
+    ``stride`` is the tested model's `~yoloz.models.Detector.size_divisibility`.
+    """
     data_cfg = OmegaConf.create(
         {"data": dict(node), "img_size": img_size, "workers": workers, "hyp": node.get("hyp") or {}}
     )
-    return build_datamodule(data_cfg, batch_size)
+    return build_datamodule(data_cfg, batch_size, stride=stride)
 
 
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
@@ -359,8 +337,9 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     module = load_module(ckpt)
     class_names = list(module.hparams.class_names)
     img_size = int(cfg.img_size or module.hparams.img_size)
-    if img_size % 32:
-        raise ConfigError(f"img_size must be a multiple of 32, got {img_size}")
+    multiple = int(module.eval_model.size_divisibility)
+    if img_size % multiple:
+        raise ConfigError(f"img_size must be a multiple of {multiple}, got {img_size}")
     for key in ("conf_thres", "iou_thres", "confusion_conf", "confusion_iou"):
         if not 0.0 <= float(cfg[key]) <= 1.0:
             raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
@@ -372,14 +351,11 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     )
     module.hparams.img_size = img_size
 
-    subset = resolve_class_subset(
-        OmegaConf.to_container(cfg.class_subset)
-        if OmegaConf.is_config(cfg.class_subset)
-        else cfg.class_subset,
-        class_names,
-    )
+    subset = resolve_class_subset(to_plain(cfg.class_subset), class_names)
     node, origin = data_node(cfg, ckpt, class_names)
-    datamodule = build_test_datamodule(node, img_size, int(cfg.batch_size), int(cfg.workers))
+    datamodule = build_test_datamodule(
+        node, img_size, int(cfg.batch_size), int(cfg.workers), stride=multiple
+    )
     datamodule.prepare_data()
     if list(datamodule.class_names) != class_names:
         raise ConfigError(

@@ -134,7 +134,7 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
     """
     if cfg.get("resume"):
         cfg = resolve_resume(cfg, cli_overrides)
-    resolved = to_plain(OmegaConf.to_container(cfg, resolve=True))
+    resolved = to_plain(cfg)
     out_dir = Path(resolved["paths"]["output_dir"])
     L.seed_everything(int(cfg.seed), workers=True)
 

@@ -17,16 +17,10 @@ import cv2
 import numpy as np
 import yaml
 
+from yoloz.classes import CONE_CLASSES, FSOCO_CLASSES
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import IMAGE_SUFFIXES, list_images
 
-FSOCO_CLASSES = {
-    "yellow_cone": 0,
-    "blue_cone": 1,
-    "orange_cone": 2,
-    "large_orange_cone": 3,
-}
-FSOCO_NAMES = ["yellow", "blue", "orange", "large_orange"]
 FSOCO_WATERMARK_PX = 140
 """Width of the watermark border around FSOCO images."""
 DEFAULT_FRACTIONS = (0.65, 0.15, 0.20)
@@ -192,7 +186,7 @@ def convert_fsoco(
         label.write_text(_yolo_rows(classes, box_arr, w, h))
         report.images += 1
         report.boxes += len(classes)
-    return _write_data_yaml(out_dir, FSOCO_NAMES, sorted(set(splits))), report
+    return _write_data_yaml(out_dir, CONE_CLASSES, sorted(set(splits))), report
 
 
 def _crop_boxes(

@@ -1,8 +1,14 @@
-"""A tiny detector and LightningModule following the Detector and module contracts."""
+"""Callback-test fixtures: a tiny detector and module following the Detector and module contracts.
+
+Also a loader of letterboxed images and the predictions the tiny module makes for them.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import lightning as L
+import pytest
 import torch
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
@@ -83,11 +89,11 @@ def collate(items: list[dict]) -> dict:
     }
 
 
-def loader(n: int = 12, batch_size: int = 4) -> DataLoader:
+def _loader(n: int = 12, batch_size: int = 4) -> DataLoader:
     return DataLoader(TinySet(n), batch_size=batch_size, collate_fn=collate)
 
 
-def fake_predictions(meta: dict) -> dict:
+def _fake_predictions(meta: dict) -> dict:
     """Jittered copies of the ground truth plus one false alarm, via the input frame."""
     g = torch.Generator().manual_seed(1000 + meta["image_id"])
     boxes = boxes_to_input(meta["boxes"], meta["ratio"], meta["pad"])
@@ -116,7 +122,7 @@ class TinyModule(L.LightningModule):
         return self.model
 
     def _step(self, batch: dict) -> dict:
-        preds = [fake_predictions(m) for m in batch["meta"]]
+        preds = [_fake_predictions(m) for m in batch["meta"]]
         target = [{"boxes": m["boxes"], "labels": m["labels"]} for m in batch["meta"]]
         return {"preds": preds, "target": target}
 
@@ -125,3 +131,21 @@ class TinyModule(L.LightningModule):
 
     def test_step(self, batch: dict, batch_idx: int) -> dict:
         return self._step(batch)
+
+
+@pytest.fixture()
+def tiny_module_class() -> type[TinyModule]:
+    """`TinyModule`: call it for a fresh module, or subclass it."""
+    return TinyModule
+
+
+@pytest.fixture()
+def tiny_loader() -> Callable[..., DataLoader]:
+    """``tiny_loader(n=12, batch_size=4)``: a loader of ``n`` 64 px letterboxed images."""
+    return _loader
+
+
+@pytest.fixture()
+def fake_predictions() -> Callable[[dict], dict]:
+    """``fake_predictions(meta)``: what `TinyModule` predicts for an image."""
+    return _fake_predictions

@@ -1,8 +1,11 @@
 # yoloz-detect: run a trained checkpoint on an image, a folder of images/videos, or a video.
 #   yoloz-detect ckpt=runs/train/<run>/best.ckpt source=path/to/images
 #   yoloz-detect ckpt=best.ckpt source=lap.mp4 conf_thres=0.4 device=cuda
+#   yoloz-detect ckpt=best.ckpt source=frames/ 'classes=[0,1]' save_conf=true save_crop=true
 # Outputs go to out_dir (default runs/detect/<date>_<time>): annotated images/videos,
-# labels/<name>.txt (YOLO rows with a confidence column) and detections.json.
+# labels/<name>.txt (YOLO label rows, 5 columns; a 6th with the confidence under save_conf),
+# crops/<class>/<name>.jpg under save_crop, and detections.json (file names, pixel boxes).
+# Webcams (source=0) and URLs are not supported: give files, folders, videos or a glob.
 defaults:
   - hydra: default
   - _self_
@@ -17,15 +20,20 @@ conf_thres: 0.25
 iou_thres: 0.45
 max_det: 1000
 agnostic_nms: false
+# Keep only these class indices, e.g. [0, 2] (null keeps all).
+classes: null
 # auto (CUDA when present, else CPU), cpu, cuda, cuda:N. half: float16 on a GPU.
 device: auto
 half: false
 
+# The names of YOLOv5's detect.py.
 save_images: true
 save_txt: true
+save_conf: false
+save_crop: false
 save_json: true
-show_labels: true
-show_conf: true
+hide_labels: false
+hide_conf: false
 # Box line width in pixels; null scales it with the image size.
 line_width: null
 

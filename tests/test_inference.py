@@ -263,3 +263,15 @@ def test_trainer_predict_equals_the_predictor(tmp_path):
         assert torch.allclose(got.boxes, want.boxes, atol=1e-4)
         assert torch.allclose(got.scores, want.scores, atol=1e-5)
         assert got.boxes[:, 2].max() <= 250 and got.boxes[:, 3].max() <= 100
+
+
+def test_label_rows_without_confidence_and_unsupported_sources():
+    det = torch.tensor([[10.0, 20.0, 30.0, 60.0, 0.9, 2.0]])
+    assert yolo_label_lines(det, (100, 200), conf=False) == [
+        "2 0.100000 0.400000 0.100000 0.400000"
+    ]
+    from yoloz.inference import list_sources
+
+    for source in ("0", "1", "http://host/video.mp4", "RTSP://cam/1"):
+        with pytest.raises(SourceError, match="not supported"):
+            list_sources(source)

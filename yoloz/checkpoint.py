@@ -282,3 +282,145 @@ def read_anchors_yaml(path: str | Path) -> np.ndarray:
     if anchors.ndim != 3 or anchors.shape[-1] != 2:
         raise ConfigError(f"{path}: anchors must be [levels][anchors][2], got {anchors.shape}")
     return anchors
+
+
+# ------------------------------------------------------------------- foreign pickles, inert
+
+
+class InertObject:
+    """Stand-in for a class of a foreign pickle: keeps its state and never runs its code.
+
+    `InertUnpickler` creates one subclass per pickled class (named like it, with
+    ``__module__`` set to the original module), so ``type(obj).__qualname__`` still tells what
+    the object was. Unpickling calls no constructor of the original class: the object gets
+    its state through `__setstate__` (``state`` holds the attributes, e.g. ``_modules`` and
+    ``_parameters`` of an ``nn.Module``) and any constructor arguments land in ``args``.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.args = args
+        self.kwargs = kwargs
+        self.state: dict[str, Any] = {}
+
+    def __setstate__(self, state: Any) -> None:
+        """Stores the pickled state (a dict, or a ``(dict, slots)`` pair) without using it."""
+        if isinstance(state, tuple) and len(state) == 2 and isinstance(state[0], dict | None):
+            merged = dict(state[0] or {})
+            merged.update(state[1] or {})
+            state = merged
+        self.__dict__.setdefault("args", ())
+        self.__dict__.setdefault("kwargs", {})
+        self.state = state if isinstance(state, dict) else {"value": state}
+
+    def __repr__(self) -> str:
+        return f"<inert {type(self).__module__}.{type(self).__qualname__}>"
+
+
+#: Globals a torch checkpoint needs to rebuild tensors, allowed by `InertUnpickler`.
+TORCH_REBUILD_GLOBALS = frozenset(
+    {
+        ("torch._utils", "_rebuild_tensor"),
+        ("torch._utils", "_rebuild_tensor_v2"),
+        ("torch._utils", "_rebuild_parameter"),
+        ("torch._utils", "_rebuild_parameter_with_state"),
+        ("collections", "OrderedDict"),
+        ("builtins", "set"),
+        ("builtins", "frozenset"),
+        ("__builtin__", "set"),
+        ("torch", "Size"),
+        ("_codecs", "encode"),  # bytes under pickle protocol 2 (str -> bytes, nothing else)
+    }
+)
+
+
+class InertUnpickler(pickle.Unpickler):
+    """A pickle reader that maps the classes of named modules to `InertObject` stand-ins.
+
+    It resolves only: torch's tensor rebuild functions, ``collections.OrderedDict``, ``set``,
+    ``torch.Size``, ``_codecs.encode``, torch dtypes (`TORCH_REBUILD_GLOBALS`); and, as inert
+    stand-ins, the classes of ``torch.nn`` and of the modules whose dotted name starts with
+    one of ``inert_prefixes``. Any other global (``os.system``, ``builtins.eval``, ...) raises
+    ``pickle.UnpicklingError`` before anything runs. Used through ``torch.load(...,
+    pickle_module=...)`` (`inert_load`), which supplies the storages.
+
+    Set `inert_prefixes` on a subclass (see `inert_load`).
+    """
+
+    inert_prefixes: tuple[str, ...] = ()
+    _stand_ins: dict[tuple[str, str], type] = {}
+
+    def find_class(self, module: str, name: str) -> Any:
+        """Resolves an allowed global or an inert stand-in; refuses everything else."""
+        if (module, name) in TORCH_REBUILD_GLOBALS:
+            return _resolve(module, name)
+        if module == "torch" and isinstance(getattr(torch, name, None), torch.dtype):
+            return getattr(torch, name)
+        if _has_prefix(module, ("torch.nn.modules", "torch.nn", *self.inert_prefixes)):
+            if not name.isidentifier():
+                raise pickle.UnpicklingError(f"refused global {module}.{name}")
+            key = (module, name)
+            if key not in InertUnpickler._stand_ins:
+                stand_in = type(name, (InertObject,), {"__module__": module})
+                InertUnpickler._stand_ins[key] = stand_in
+            return InertUnpickler._stand_ins[key]
+        raise pickle.UnpicklingError(f"refused global {module}.{name}")
+
+
+def _has_prefix(module: str, prefixes: Sequence[str]) -> bool:
+    return any(module == prefix or module.startswith(prefix + ".") for prefix in prefixes)
+
+
+def _resolve(module: str, name: str) -> Any:
+    import builtins
+    import collections
+
+    if module in ("builtins", "__builtin__"):
+        return getattr(builtins, name)
+    if module == "collections":
+        return getattr(collections, name)
+    if module == "_codecs":
+        import codecs
+
+        return codecs.encode
+    if module == "torch":
+        return getattr(torch, name)
+    return getattr(torch._utils, name)
+
+
+def inert_load(
+    path: str | Path, inert_prefixes: Sequence[str], map_location: str | torch.device = "cpu"
+) -> Any:
+    """Reads a torch file that pickles foreign classes, without importing or running them.
+
+    Args:
+        path: The file (torch's zip container).
+        inert_prefixes: Module prefixes whose classes become `InertObject` stand-ins (e.g.
+            ``("models", "utils")`` for a YOLOv5 checkpoint); ``torch.nn`` always does.
+        map_location: Where tensors are loaded.
+
+    Returns:
+        What the file holds, with stand-ins in place of the foreign objects.
+
+    Raises:
+        CheckpointError: If the file is not a torch zip archive, refers to any other global
+            (a pickle that could run code), or cannot be read.
+    """
+    import types
+
+    path = check_checkpoint_container(path)
+    unpickler = type("BoundInertUnpickler", (InertUnpickler,), {})
+    unpickler.inert_prefixes = tuple(inert_prefixes)
+    module = types.ModuleType("yoloz_inert_pickle")
+    module.Unpickler = unpickler  # type: ignore[attr-defined]
+    module.load = _refuse_legacy  # type: ignore[attr-defined]
+    module.__dict__["UnpicklingError"] = pickle.UnpicklingError
+    try:
+        return torch.load(path, map_location=map_location, weights_only=False, pickle_module=module)
+    except pickle.UnpicklingError as exc:
+        raise CheckpointError(f"{path}: refused to load ({exc})") from None
+    except (RuntimeError, EOFError, OSError, ValueError, AttributeError, TypeError) as exc:
+        raise CheckpointError(f"{path}: not a readable checkpoint ({exc})") from None
+
+
+def _refuse_legacy(*args: Any, **kwargs: Any) -> Any:
+    raise pickle.UnpicklingError("legacy (non-zip) torch files are not read")

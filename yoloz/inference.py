@@ -53,6 +53,10 @@ from yoloz.ops import (
 from yoloz.viz import class_colors, draw_detections
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv", ".webm")
+#: Source prefixes of streams and downloads, which detection does not read.
+URL_PREFIXES = ("http://", "https://", "rtsp://", "rtmp://", "rtp://", "udp://", "tcp://")
+#: YOLOv5's crop margins (``save_one_box``): the box grows by this factor and these pixels.
+CROP_GAIN, CROP_PAD = 1.02, 10
 #: Input long side for a model that does not say what it was trained at.
 DEFAULT_IMG_SIZE = 640
 #: Most images per forward pass of `Predictor.predict`.
@@ -472,9 +476,20 @@ def list_sources(source: str | os.PathLike) -> list[SourceItem]:
     (``a.jpg`` and ``a.png`` become ``a`` and ``a_png``) so no output file overwrites another.
 
     Raises:
-        SourceError: If the source does not exist, has an unsupported suffix or holds nothing.
+        SourceError: If the source does not exist, has an unsupported suffix or holds nothing,
+            or is a webcam index (``source=0``) or a URL/stream, which are not supported.
     """
     text = str(source)
+    if text.strip().isdigit():
+        raise SourceError(
+            f"source={text}: webcams are not supported; give an image, a folder, a video file "
+            "or a glob pattern"
+        )
+    if text.lower().startswith(URL_PREFIXES):
+        raise SourceError(
+            f"source={text}: URLs and streams are not supported; download the file and give "
+            "its path"
+        )
     path = Path(text).expanduser()
     if any(ch in text for ch in "*?["):
         root = Path(text).parent if not any(ch in str(Path(text).parent) for ch in "*?[") else None
@@ -556,30 +571,51 @@ def video_frames(
 # --------------------------------------------------------------------------- outputs
 
 
-def yolo_label_lines(detections: Detections | Tensor, shape: Sequence[int]) -> list[str]:
-    """YOLO-format rows ``class cx cy w h confidence`` normalised to an image of ``(h, w)``.
+def yolo_label_lines(
+    detections: Detections | Tensor, shape: Sequence[int], conf: bool = True
+) -> list[str]:
+    """YOLO-format rows ``class cx cy w h [confidence]`` normalised to an image of ``(h, w)``.
+
+    Without ``conf`` the rows have the 5 columns of a label file
+    (`yoloz.data.formats.yolo` reads them back as labels).
 
     Args:
         detections: `Detections`, or ``[n, 6]`` (x1, y1, x2, y2, confidence, class) pixels.
         shape: (h, w, ...) of the image.
+        conf: Append the confidence as a 6th column (YOLOv5's ``save_conf``).
     """
     rows = detections.to_tensor() if isinstance(detections, Detections) else detections
     h, w = float(shape[0]), float(shape[1])
     lines = []
-    for x1, y1, x2, y2, conf, cls in rows.tolist():
+    for x1, y1, x2, y2, score, cls in rows.tolist():
         cx, cy = (x1 + x2) / 2 / w, (y1 + y2) / 2 / h
         bw, bh = (x2 - x1) / w, (y2 - y1) / h
-        lines.append(f"{int(cls)} {cx:.6f} {cy:.6f} {bw:.6f} {bh:.6f} {conf:.5f}")
+        row = f"{int(cls)} {cx:.6f} {cy:.6f} {bw:.6f} {bh:.6f}"
+        lines.append(f"{row} {score:.5f}" if conf else row)
     return lines
 
 
 @dataclass
 class DetectOptions:
-    """What `run_detection` writes and how it draws."""
+    """What `run_detection` writes and how it draws (YOLOv5's ``detect.py`` options).
+
+    Attributes:
+        save_images: Annotated images and videos.
+        save_txt: ``labels/<name>.txt`` YOLO rows (5 columns, readable as labels).
+        save_conf: Add the confidence as a 6th column to those rows.
+        save_json: ``detections.json``.
+        save_crop: ``crops/<class>/<name>.jpg``: each box cut from the original image (grown
+            by 2 % and 10 px, as YOLOv5 does).
+        show_labels: Write class names on the boxes (YOLOv5's ``hide_labels`` inverted).
+        show_conf: Append the confidence to them (``hide_conf`` inverted).
+        line_width: Box line width in pixels (None scales it with the image).
+    """
 
     save_images: bool = True
     save_txt: bool = True
+    save_conf: bool = False
     save_json: bool = True
+    save_crop: bool = False
     show_labels: bool = True
     show_conf: bool = True
     line_width: int | None = None
@@ -621,18 +657,43 @@ class _DetectionWriter:
             bgr=True,
         )
 
-    def add(self, path: Path, frame: int | None, stem: str, det: Detections) -> None:
-        """Records one image's (or frame's) detections and writes its label file."""
+    def add(
+        self, path: Path, frame: int | None, stem: str, det: Detections, img: np.ndarray
+    ) -> None:
+        """Records one image's (or frame's) detections, writes its label file and crops."""
         self.summary.boxes += len(det)
         if self.options.save_txt:
             label = self.out_dir / "labels" / f"{stem}.txt"
             label.parent.mkdir(parents=True, exist_ok=True)
-            lines = yolo_label_lines(det, det.orig_shape)
+            lines = yolo_label_lines(det, det.orig_shape, conf=self.options.save_conf)
             label.write_text("\n".join(lines) + ("\n" if lines else ""))
             self.summary.outputs.append(label)
+        if self.options.save_crop:
+            self.crops(img, stem, det)
         record = det.to_dict()
         del record["path"]  # the source file, also for a video frame
-        self.records.append({"path": str(path), "frame": frame, **record})
+        self.records.append({"path": str(path), "file": path.name, "frame": frame, **record})
+
+    def crops(self, img: np.ndarray, stem: str, det: Detections) -> None:
+        """Writes each box of ``det`` cut from BGR ``img`` as ``crops/<class>/<stem>[_k].jpg``."""
+        height, width = img.shape[:2]
+        count: dict[str, int] = defaultdict(int)
+        for (x1, y1, x2, y2), name in zip(det.boxes.tolist(), det.names, strict=True):
+            cx, cy = (x1 + x2) / 2, (y1 + y2) / 2
+            half_w = ((x2 - x1) * CROP_GAIN + CROP_PAD) / 2
+            half_h = ((y2 - y1) * CROP_GAIN + CROP_PAD) / 2
+            left, right = max(int(cx - half_w), 0), min(int(cx + half_w), width)
+            top, bottom = max(int(cy - half_h), 0), min(int(cy + half_h), height)
+            if right <= left or bottom <= top:
+                continue
+            folder = self.out_dir / "crops" / _safe_name(name)
+            folder.mkdir(parents=True, exist_ok=True)
+            index = count[name]
+            count[name] += 1
+            target = folder / (f"{stem}.jpg" if index == 0 else f"{stem}_{index + 1}.jpg")
+            if not cv2.imwrite(str(target), img[top:bottom, left:right]):
+                raise SourceError(f"{target}: cannot be written")
+            self.summary.outputs.append(target)
 
     def image(self, item: SourceItem) -> None:
         """Detects in one image file and writes its outputs."""
@@ -644,7 +705,7 @@ class _DetectionWriter:
             if not cv2.imwrite(str(target), self.annotate(img, det)):
                 raise SourceError(f"{target}: cannot be written")
             self.summary.outputs.append(target)
-        self.add(item.path, None, item.stem, det)
+        self.add(item.path, None, item.stem, det, img)
 
     def video(self, item: SourceItem) -> None:
         """Detects in every frame of a video and writes the annotated video and labels."""
@@ -669,7 +730,7 @@ class _DetectionWriter:
                 self.summary.frames += 1
                 if writer is not None:
                     writer.write(self.annotate(frame, det))
-                self.add(item.path, index, f"{item.stem}_{index}", det)
+                self.add(item.path, index, f"{item.stem}_{index}", det, frame)
                 bar.update(1)
         finally:
             bar.close()
@@ -684,6 +745,12 @@ class _DetectionWriter:
         self.summary.outputs.append(path)
 
 
+def _safe_name(name: str) -> str:
+    """A class name usable as a folder name (path separators replaced)."""
+    cleaned = "".join("_" if ch in "/\\:" else ch for ch in str(name)).strip(". ")
+    return cleaned or "unnamed"
+
+
 def run_detection(
     predictor: Predictor,
     items: Sequence[SourceItem],
@@ -694,10 +761,11 @@ def run_detection(
     """Runs ``predictor`` over every image and video frame and writes the outputs.
 
     Writes into ``out_dir``: each image annotated under its own name, each video annotated as
-    ``<name>.mp4``, ``labels/<name>.txt`` per image or frame (YOLO rows with a confidence
-    column, normalised to the original image) and ``detections.json`` (boxes in original
-    pixels). Unreadable files are skipped with a warning (and listed in the summary) so one bad
-    file does not stop a folder; the caller decides how to exit.
+    ``<name>.mp4``, ``labels/<name>.txt`` per image or frame (YOLO rows normalised to the
+    original image, with a confidence column under ``save_conf``), ``crops/<class>/`` under
+    ``save_crop`` and ``detections.json`` (file names and boxes in original pixels).
+    Unreadable files are skipped with a warning (and listed in the summary) so one bad file
+    does not stop a folder; the caller decides how to exit.
 
     Args:
         predictor: The model wrapper (its class names label the outputs).

@@ -117,7 +117,9 @@ def test_yolo_label_lines_are_normalised():
 
 def test_detect_writes_images_labels_and_json(tiny_ckpt, cone_images, tmp_path):
     out = tmp_path / "out"
-    cfg = detect_cfg(ckpt=tiny_ckpt, source=cone_images, out_dir=out, conf_thres=0.001)
+    cfg = detect_cfg(
+        ckpt=tiny_ckpt, source=cone_images, out_dir=out, conf_thres=0.001, save_conf=True
+    )
     summary = detect(cfg)
     inputs = sorted(cone_images.glob("*.jpg"))
     assert summary.images == len(inputs) == 2 and summary.boxes > 0
@@ -125,6 +127,7 @@ def test_detect_writes_images_labels_and_json(tiny_ckpt, cone_images, tmp_path):
     assert document["class_names"] == CONE_NAMES
     assert document["conf_thres"] == 0.001 and document["model"] == "yolov5_n"
     assert [Path(r["path"]).name for r in document["images"]] == [p.name for p in inputs]
+    assert [r["file"] for r in document["images"]] == [p.name for p in inputs]
     for path, record in zip(inputs, document["images"], strict=True):
         original = cv2.imread(str(path))
         annotated = cv2.imread(str(out / path.name))
@@ -258,3 +261,50 @@ def test_command_line(tiny_ckpt, cone_images, tmp_path):
     assert done.returncode == 2
     assert done.stderr.strip().splitlines()[-1].startswith("error: ")
     assert "Traceback" not in done.stderr
+
+
+def test_yolov5_options(tiny_ckpt, cone_images, tmp_path):
+    from yoloz.data.formats.yolo import parse_label_file
+
+    inputs = sorted(cone_images.glob("*.jpg"))
+    common = {"ckpt": tiny_ckpt, "source": cone_images, "conf_thres": 0.001}
+    plain = detect(detect_cfg(**common, out_dir=tmp_path / "plain"))
+    # save_txt without save_conf: 5 columns, read back by our own label scanner.
+    for path in inputs:
+        label = tmp_path / "plain" / "labels" / f"{path.stem}.txt"
+        parsed = parse_label_file(label, len(CONE_NAMES))
+        assert parsed.problem is None and len(parsed.labels) > 0
+        assert {len(line.split()) for line in label.read_text().splitlines()} == {5}
+    records = json.loads((tmp_path / "plain" / "detections.json").read_text())["images"]
+    keep = sorted({d["class_id"] for r in records for d in r["detections"]})[:1] + [3]
+    out = tmp_path / "opts"
+    cfg = detect_cfg(
+        **common, out_dir=out, classes=keep, save_crop=True, hide_labels=True, line_width=1
+    )
+    summary = detect(cfg)
+    document = json.loads((out / "detections.json").read_text())
+    found = {d["class_id"] for r in document["images"] for d in r["detections"]}
+    assert found and found <= set(keep) and 0 < summary.boxes <= plain.boxes
+    assert document["classes"] == keep
+    crops = sorted((out / "crops").rglob("*.jpg"))
+    assert crops and {p.parent.name for p in crops} <= {CONE_NAMES[c] for c in keep}
+    assert len(crops) == summary.boxes
+    # hide_labels and line_width change the drawing.
+    assert not np.array_equal(
+        cv2.imread(str(out / inputs[0].name)), cv2.imread(str(tmp_path / "plain" / inputs[0].name))
+    )
+
+
+def test_webcam_urls_and_bad_classes_are_one_line_errors(tiny_ckpt, cone_images, tmp_path, capsys):
+    out = tmp_path / "o"
+    for source in ("0", "https://example.com/a.jpg", "rtsp://camera/stream"):
+        code, err = _run_reported(detect_cfg(ckpt=tiny_ckpt, source=source, out_dir=out), capsys)
+        assert code == 2 and "not supported" in _error_line(err), err
+    code, err = _run_reported(
+        detect_cfg(ckpt=tiny_ckpt, source=cone_images, out_dir=out, classes=[7]), capsys
+    )
+    assert code == 2 and "classes=[7] not in the model's 4 classes" in _error_line(err)
+    code, err = _run_reported(
+        detect_cfg(ckpt=tiny_ckpt, source=cone_images, out_dir=out, classes="[a]"), capsys
+    )
+    assert code == 2 and "classes must be class indices" in _error_line(err)

@@ -235,3 +235,65 @@ def test_exif_rotation_swaps_the_shape(tmp_path, good_label, make_dataset):
     index = scan(data)
     assert index.shapes.tolist() == [[90, 40]]
     assert cv2.imread(str(path)).shape[:2] == (90, 40)
+
+
+def test_polygon_rows_become_boxes_and_are_counted(tmp_path, caplog, good_label, make_dataset):
+    # A triangle and a quadrilateral (Roboflow's segmentation export), next to a box row.
+    polygons = "2 0.1 0.2 0.3 0.2 0.2 0.6\n3 0.5 0.5 0.9 0.4 0.8 0.9 0.6 0.7\n"
+    data = make_dataset(tmp_path, {"train/a": good_label + polygons, "train/b": good_label})
+    with caplog.at_level(logging.INFO):
+        index = scan(data)
+    assert (index.summary.corrupt, index.summary.polygons, index.summary.boxes) == (0, 2, 6)
+    np.testing.assert_allclose(
+        index.labels[0][-2:],
+        [[2, 0.2, 0.4, 0.2, 0.4], [3, 0.7, 0.65, 0.4, 0.5]],
+        atol=1e-6,
+    )
+    assert "2 polygons turned into boxes" in index.summary.line()
+    assert any("2 polygons turned into boxes" in r.getMessage() for r in caplog.records)
+    # An odd coordinate count is still a defect.
+    assert (
+        "expected 5 columns"
+        in yolo.parse_label_file(_label(tmp_path, "0 0.1 0.2 0.3 0.4 0.5 0.6 0.7\n"), 4).problem
+    )
+
+
+def _label(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "one.txt"
+    path.write_text(text)
+    return path
+
+
+def test_detect_save_txt_rows_read_back_as_labels(tmp_path):
+    import torch
+
+    from yoloz.inference import yolo_label_lines
+
+    det = torch.tensor([[10.0, 20.0, 30.0, 60.0, 0.9, 2.0]])
+    label = _label(tmp_path, "\n".join(yolo_label_lines(det, (100, 200), conf=False)) + "\n")
+    parsed = yolo.parse_label_file(label, 4)
+    assert parsed.problem is None
+    np.testing.assert_allclose(parsed.labels, [[2, 0.1, 0.4, 0.1, 0.4]], atol=1e-6)
+
+
+def test_relative_path_under_the_current_directory_as_in_yolov5(
+    tmp_path, monkeypatch, caplog, good_label, make_dataset
+):
+    make_dataset(tmp_path / "datasets" / "cones", {"train/a": good_label})
+    config_dir = tmp_path / "yolov5" / "data"
+    config_dir.mkdir(parents=True)
+    data = yaml.safe_load((tmp_path / "datasets" / "cones" / "data.yaml").read_text())
+    data["path"] = "../datasets/cones"  # YOLOv5 resolves it against its repository folder
+    (config_dir / "cones.yaml").write_text(yaml.safe_dump(data))
+    monkeypatch.chdir(tmp_path / "yolov5")
+    with caplog.at_level(logging.WARNING):
+        config = load_data_config(config_dir / "cones.yaml")
+    assert config.root == (tmp_path / "datasets" / "cones").resolve()
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and "current directory" in warnings[0]
+    # Beside the yaml wins when both exist, silently.
+    make_dataset((config_dir / "../datasets/cones").resolve(), {"train/b": good_label})
+    caplog.clear()
+    config = load_data_config(config_dir / "cones.yaml")
+    assert config.root == (config_dir / "../datasets/cones").resolve()
+    assert not [r for r in caplog.records if r.levelno == logging.WARNING]

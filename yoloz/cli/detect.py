@@ -9,8 +9,11 @@ Usage::
 Writes into ``out_dir`` (default ``runs/detect/<time>``): each image annotated with boxes in
 class colours (cones in their own colours, other datasets a fixed palette) under its own file
 name, each video annotated as ``<name>.mp4``, one YOLO-format ``labels/<name>.txt`` per image
-or video frame (``class cx cy w h confidence``, normalised to the original image) and
-``detections.json`` with every box in original-image pixels.
+or video frame (``class cx cy w h``, normalised to the original image; ``save_conf=true`` adds
+the confidence), ``crops/<class>/`` under ``save_crop=true`` and ``detections.json`` with the
+file names and every box in original-image pixels. YOLOv5's options keep their names:
+``classes=[0,2]``, ``save_txt``, ``save_conf``, ``save_crop``, ``hide_labels``, ``hide_conf``,
+``line_width``.
 
 The work is `yoloz.inference`'s (`Predictor`, `list_sources`, `run_detection`); this module
 only turns ``conf/detect.yaml`` into their arguments.
@@ -19,8 +22,9 @@ only turns ``conf/detect.yaml`` into their arguments.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, ListConfig
 
 from yoloz.cli.common import quiet_expected_warnings, report_errors
 from yoloz.config import required, run_hydra
@@ -61,15 +65,25 @@ def detect(cfg: DictConfig) -> DetectSummary:
         iou_thres=float(cfg.iou_thres),
         max_det=int(cfg.max_det),
         agnostic=bool(cfg.agnostic_nms),
+        classes=_classes(cfg.get("classes")),
     )
     options = DetectOptions(
         save_images=bool(cfg.save_images),
         save_txt=bool(cfg.save_txt),
+        save_conf=bool(cfg.save_conf),
         save_json=bool(cfg.save_json),
-        show_labels=bool(cfg.show_labels),
-        show_conf=bool(cfg.show_conf),
+        save_crop=bool(cfg.save_crop),
+        show_labels=not cfg.hide_labels,
+        show_conf=not cfg.hide_conf,
         line_width=int(cfg.line_width) if cfg.line_width else None,
     )
+    if predictor.classes is not None:
+        unknown = sorted(set(predictor.classes) - set(range(len(predictor.class_names))))
+        if unknown:
+            raise ConfigError(
+                f"classes={unknown} not in the model's {len(predictor.class_names)} classes "
+                f"(0..{len(predictor.class_names) - 1}: {', '.join(predictor.class_names)})"
+            )
     out_dir = Path(str(cfg.out_dir)).expanduser()
     extra = {
         "checkpoint": str(ckpt),
@@ -79,6 +93,7 @@ def detect(cfg: DictConfig) -> DetectSummary:
         "conf_thres": predictor.conf_thres,
         "iou_thres": predictor.iou_thres,
         "device": str(predictor.device),
+        "classes": predictor.classes,
     }
     summary = run_detection(predictor, items, out_dir, options, extra)
     frames = f", {summary.frames} video frames" if summary.frames else ""
@@ -88,6 +103,20 @@ def detect(cfg: DictConfig) -> DetectSummary:
         more = f" and {len(summary.unreadable) - 1} more" if len(summary.unreadable) > 1 else ""
         raise SourceError(f"{len(summary.unreadable)} file(s) could not be read: {first}{more}")
     return summary
+
+
+def _classes(value: Any) -> list[int] | None:
+    """The ``classes`` option as a list of indices (``0`` or ``[0, 2]``; null keeps all).
+
+    Raises:
+        ConfigError: For anything but integers.
+    """
+    if value is None:
+        return None
+    values = list(value) if isinstance(value, ListConfig | list | tuple) else [value]
+    if not values or not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        raise ConfigError(f"classes must be class indices, e.g. [0, 2], got {value}")
+    return [int(v) for v in values]
 
 
 @report_errors

@@ -11,14 +11,20 @@ from yoloz.models.builder import (
 )
 from yoloz.models.detector import Detector
 from yoloz.models.summary import model_summary
+from yoloz.models.transfer import init_from, load_matching
+from yoloz.models.yolov5_import import import_yolov5, read_yolov5
 
 __all__ = [
     "Detector",
     "build_model",
     "build_model_from_config",
     "component_configs",
+    "import_yolov5",
+    "init_from",
     "list_models",
+    "load_matching",
     "model_config",
     "model_summary",
+    "read_yolov5",
     "size_divisibility",
 ]

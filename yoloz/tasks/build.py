@@ -19,7 +19,7 @@ from omegaconf import DictConfig, open_dict
 
 from yoloz.checkpoint import to_plain
 from yoloz.errors import USER_ERRORS, ConfigError
-from yoloz.models import size_divisibility
+from yoloz.models import init_from, size_divisibility
 from yoloz.module import YoloZModule
 
 log = logging.getLogger(__name__)
@@ -122,8 +122,13 @@ def _cause(exc: BaseException) -> str:
 
 
 def build_module(cfg: DictConfig, datamodule: Any) -> YoloZModule:
-    """Builds the `YoloZModule` from the config and the data's classes."""
-    return YoloZModule(
+    """Builds the `YoloZModule` from the config and the data's classes.
+
+    With ``cfg.init_from`` (a yoloz ``.ckpt`` or an official YOLOv5 ``.pt``), the new model
+    starts from that file's weights (`yoloz.models.init_from`: tensors whose name and shape
+    match, anchors when the layouts match); the EMA starts from the same weights.
+    """
+    module = YoloZModule(
         model=to_plain(cfg.model),
         num_classes=int(datamodule.num_classes),
         class_names=list(datamodule.class_names),
@@ -134,6 +139,18 @@ def build_module(cfg: DictConfig, datamodule: Any) -> YoloZModule:
         seed=int(cfg.seed),
         **to_plain(cfg.module),
     )
+    source = cfg.get("init_from")
+    if source:
+        init_module_from(module, Path(str(source)).expanduser())
+    return module
+
+
+def init_module_from(module: YoloZModule, path: Path) -> None:
+    """Loads ``path``'s matching weights into the module's model and copies them to its EMA."""
+    init_from(module.model, path)  # logs what was loaded and skipped
+    if module.ema is not None:
+        module.ema.module.load_state_dict(module.model.state_dict())
+        module.ema.module.set_anchors(module.model.anchors.detach().clone())
 
 
 def best_checkpoint(trainer: L.Trainer) -> Path | None:

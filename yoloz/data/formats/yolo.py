@@ -2,17 +2,19 @@
 
 A dataset is described by a ``data.yaml``::
 
-    path: /data/cones          # root; relative paths are relative to this file's folder
+    path: /data/cones          # root; relative: to this file's folder (else, with a
+                               # warning, to the current directory, as in YOLOv5)
     train: images/train        # a folder, a .txt list of images, an image, or a list of these
     val: images/val
     test: images/test          # optional
     names: [yellow, blue, orange, large_orange]   # or {0: yellow, 1: blue, ...}
 
 Labels live where ``/images/`` is replaced by ``/labels/`` and the suffix by ``.txt``; each row
-is ``class cx cy w h`` normalised to [0, 1]. Scanning validates every file, reports per-file
-problems as warnings that name the file, and raises :class:`DatasetError` for problems that make
-the dataset unusable. Nothing is ever written next to the data: the scan cache lives in
-:func:`yoloz.paths.cache_dir`.
+is ``class cx cy w h`` normalised to [0, 1], or a polygon ``class x1 y1 x2 y2 x3 y3 ...``
+(segmentation exports), which becomes the box around its points, as in YOLOv5. Scanning
+validates every file, reports per-file problems as warnings that name the file, and raises
+:class:`DatasetError` for problems that make the dataset unusable. Nothing is ever written
+next to the data: the scan cache lives in :func:`yoloz.paths.cache_dir`.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff")
 SPLITS = ("train", "val", "test")
 COORD_TOLERANCE = 1e-3
 """Normalised coordinates may exceed [0, 1] by this much (rounding in converters); clipped."""
-SCAN_VERSION = 1
+SCAN_VERSION = 2  # 2: polygon rows become boxes
 """Bumped whenever the scan's rules change, so old cache files are ignored."""
 _EXIF_ORIENTATION = 0x0112
 
@@ -80,6 +82,7 @@ class ScanSummary:
         duplicates_removed: Duplicate label rows dropped.
         duplicate_images: Image paths listed more than once (kept once).
         corrupt: Images skipped because the image or its label file is broken.
+        polygons: Polygon rows (segments) turned into their bounding boxes.
         warnings: One message per problem, each naming its file.
     """
 
@@ -90,12 +93,14 @@ class ScanSummary:
     duplicates_removed: int = 0
     duplicate_images: int = 0
     corrupt: int = 0
+    polygons: int = 0
     warnings: list[str] = field(default_factory=list)
 
     def line(self) -> str:
-        """One-line human summary."""
+        """One-line human summary (polygon rows are named only when there were some)."""
+        polygons = f", {self.polygons} polygons turned into boxes" if self.polygons else ""
         return (
-            f"{self.split}: {self.images} images, {self.boxes} boxes, "
+            f"{self.split}: {self.images} images, {self.boxes} boxes{polygons}, "
             f"{self.backgrounds} backgrounds, {self.duplicates_removed} duplicate rows removed, "
             f"{self.duplicate_images} duplicate images removed, {self.corrupt} corrupt skipped"
         )
@@ -153,10 +158,7 @@ def load_data_config(path: str | os.PathLike) -> DataConfig:
     if "nc" in raw and int(raw["nc"]) != len(names):
         raise DatasetError(f"{yaml_path}: nc={raw['nc']} but names lists {len(names)} classes")
 
-    root = Path(str(raw.get("path") or ".")).expanduser()
-    if not root.is_absolute():
-        root = yaml_path.parent / root
-    root = root.resolve()
+    root = _dataset_root(raw.get("path"), yaml_path)
 
     if not raw.get("train"):
         raise DatasetError(f"{yaml_path}: no 'train' split given")
@@ -175,6 +177,30 @@ def load_data_config(path: str | os.PathLike) -> DataConfig:
             sources.append(source)
         splits[split] = sources
     return DataConfig(yaml_path=yaml_path, root=root, splits=splits, names=names)
+
+
+def _dataset_root(path: object, yaml_path: Path) -> Path:
+    """The dataset root of a ``data.yaml``'s ``path`` key (its folder when unset).
+
+    A relative ``path`` is taken relative to the yaml's folder; when nothing is there but the
+    path exists under the current directory, that one is used with a warning: YOLOv5 resolves
+    ``path`` against its own folder, where its users run it, so their files expect that.
+    """
+    root = Path(str(path or ".")).expanduser()
+    if root.is_absolute():
+        return root.resolve()
+    beside = (yaml_path.parent / root).resolve()
+    here = root.resolve()
+    if not beside.exists() and here.exists():
+        log.warning(
+            "%s: path %s does not exist beside the yaml; using %s (relative to the current "
+            "directory, as YOLOv5 does)",
+            yaml_path,
+            root,
+            here,
+        )
+        return here
+    return beside
 
 
 def _parse_names(names: object, yaml_path: Path) -> list[str]:
@@ -301,10 +327,13 @@ class LabelFile:
         missing: The file does not exist.
         problem: Why the file cannot be used, or None.
         bad_class: ``(line, class id)`` of the first class id >= num_classes, or None.
+        polygons: Rows that were polygons (``class x1 y1 x2 y2 x3 y3 ...``, as segmentation
+            exports such as Roboflow's write), turned into their bounding boxes.
     """
 
     labels: np.ndarray
     duplicates: int = 0
+    polygons: int = 0
     missing: bool = False
     problem: str | None = None
     bad_class: tuple[int, int] | None = None
@@ -329,14 +358,19 @@ def parse_label_file(path: Path, num_classes: int) -> LabelFile:
         return LabelFile(empty, problem=f"unreadable label file ({exc})")
     rows: list[list[float]] = []
     line_numbers: list[int] = []
+    polygons = 0
     for lineno, line in enumerate(text.splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
-        if len(parts) != 5:
+        is_polygon = len(parts) >= 7 and len(parts) % 2 == 1
+        if len(parts) != 5 and not is_polygon:
             return LabelFile(
                 empty,
-                problem=f"line {lineno}: expected 5 columns (class cx cy w h), found {len(parts)}",
+                problem=(
+                    f"line {lineno}: expected 5 columns (class cx cy w h) or a polygon (class "
+                    f"x1 y1 x2 y2 x3 y3 ...), found {len(parts)}"
+                ),
             )
         try:
             values = [float(p) for p in parts]
@@ -349,6 +383,9 @@ def parse_label_file(path: Path, num_classes: int) -> LabelFile:
             return LabelFile(
                 empty, problem=f"line {lineno}: class id {parts[0]!r} is not a non-negative integer"
             )
+        if is_polygon:
+            values = [values[0], *polygon_to_box(values[1:])]
+            polygons += 1
         rows.append(values)
         line_numbers.append(lineno)
     if not rows:
@@ -362,7 +399,22 @@ def parse_label_file(path: Path, num_classes: int) -> LabelFile:
     labels[:, 1:] = np.clip(labels[:, 1:], 0.0, 1.0)
     unique, first = np.unique(labels, axis=0, return_index=True)
     deduplicated = labels[np.sort(first)]
-    return LabelFile(deduplicated, duplicates=len(labels) - len(unique), bad_class=bad_class)
+    return LabelFile(
+        deduplicated,
+        duplicates=len(labels) - len(unique),
+        bad_class=bad_class,
+        polygons=polygons,
+    )
+
+
+def polygon_to_box(points: Sequence[float]) -> list[float]:
+    """The box ``[cx, cy, w, h]`` of a polygon ``[x1, y1, x2, y2, ...]``: min/max of its points.
+
+    YOLOv5 trains detection on segment labels the same way (the box around the points).
+    """
+    xy = np.asarray(points, np.float64).reshape(-1, 2)
+    (x1, y1), (x2, y2) = xy.min(0), xy.max(0)
+    return [(x1 + x2) / 2, (y1 + y2) / 2, x2 - x1, y2 - y1]
 
 
 def _is_float(text: str) -> bool:
@@ -504,6 +556,7 @@ def _scan_files(
                 summary.warnings.append(
                     f"{label_files[i]}: {label.duplicates} duplicate rows removed"
                 )
+            summary.polygons += label.polygons
             kept_images.append(images[i])
             shapes.append(shape)  # type: ignore[arg-type]
             labels.append(label.labels)

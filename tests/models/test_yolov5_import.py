@@ -1,0 +1,258 @@
+"""Importing YOLOv5 checkpoints: inert unpickling, the layer mapping, outputs equal the source."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+import yoloz
+from yoloz.checkpoint import inert_load
+from yoloz.errors import CheckpointError
+from yoloz.models import import_yolov5, init_from, read_yolov5
+from yoloz.models.yolov5_import import YOLOV5_LAYERS
+
+REFVENV_PYTHON = Path("/work/refvenv/bin/python")
+FIND_SPEC = "import importlib.util, sys; sys.exit(importlib.util.find_spec('yolov5') is None)"
+
+
+def _randomize(model: nn.Module, seed: int = 0) -> None:
+    """Random weights and BatchNorm statistics, so every tensor matters for the outputs."""
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for module in model.modules():
+            if isinstance(module, nn.BatchNorm2d):
+                module.running_mean.copy_(torch.randn(module.num_features, generator=generator))
+                module.running_var.copy_(torch.rand(module.num_features, generator=generator) + 0.5)
+                module.weight.copy_(torch.rand(module.num_features, generator=generator) + 0.5)
+                module.bias.copy_(torch.randn(module.num_features, generator=generator) * 0.1)
+
+
+def _yolov5_names(model: yoloz.models.Detector) -> dict[str, torch.Tensor]:
+    """Our tensors under YOLOv5's names (``model.<layer>.<same suffix>``)."""
+    state = {}
+    for key, value in model.state_dict().items():
+        if key in ("head.anchors", "head.stride"):
+            continue
+        for index, prefix in YOLOV5_LAYERS.items():
+            if key.startswith(prefix + "."):
+                state[f"model.{index}.{key[len(prefix) + 1 :]}"] = value.clone()
+    return state
+
+
+def _stand_in_modules() -> dict[str, types.ModuleType]:
+    """Modules ``models.yolo`` and ``models.common`` with classes named as ultralytics' are."""
+    common = types.ModuleType("models.common")
+    yolo = types.ModuleType("models.yolo")
+    package = types.ModuleType("models")
+    for name in ("Conv", "C3", "Bottleneck", "SPPF", "Concat"):
+        setattr(common, name, type(name, (nn.Module,), {"__module__": "models.common"}))
+    for name in ("Detect", "DetectionModel"):
+        setattr(yolo, name, type(name, (nn.Module,), {"__module__": "models.yolo"}))
+    package.common, package.yolo = common, yolo
+    return {"models": package, "models.common": common, "models.yolo": yolo}
+
+
+def _module_tree(
+    cls: type, state: dict[str, torch.Tensor], prefix: str, modules: dict[str, types.ModuleType]
+) -> nn.Module:
+    """An ``nn.Module`` of class ``cls`` holding the tensors under ``prefix``, nested as YOLOv5."""
+    root = cls()
+    for key, value in state.items():
+        if not key.startswith(prefix):
+            continue
+        *path, leaf = key[len(prefix) :].split(".")
+        node = root
+        for depth, part in enumerate(path):
+            if part not in node._modules:
+                child_name = path[depth + 1] if depth + 1 < len(path) else leaf
+                if part in ("conv", "cv1", "cv2", "cv3") and child_name in ("conv", "bn"):
+                    child = modules["models.common"].Conv()
+                elif part == "conv":
+                    child = nn.Conv2d(1, 1, 1, bias=False)
+                elif part == "bn":
+                    child = nn.BatchNorm2d(1)
+                elif part == "m":
+                    child = nn.Sequential()
+                elif part.isdigit() and path[depth - 1] == "m" and child_name == "cv1":
+                    child = modules["models.common"].Bottleneck()
+                else:
+                    child = nn.Conv2d(1, 1, 1, bias=False)
+                if isinstance(child, modules["models.common"].Conv):
+                    child.act = nn.SiLU()
+                node.add_module(part, child)
+            node = node._modules[part]
+        if isinstance(node, nn.BatchNorm2d) and leaf == "num_batches_tracked":
+            node.num_batches_tracked = value
+        elif leaf in ("weight", "bias"):
+            node._parameters[leaf] = nn.Parameter(value, requires_grad=True)
+        else:
+            node._buffers[leaf] = value
+    return root
+
+
+def write_yolov5_file(path: Path, model: yoloz.models.Detector, monkeypatch) -> None:
+    """Saves ``model``'s weights as YOLOv5 saves a checkpoint: ``{'model': Model, ...}``."""
+    state = _yolov5_names(model)
+    modules = _stand_in_modules()
+    common, yolo = modules["models.common"], modules["models.yolo"]
+    layers = nn.Sequential()
+    for index in range(25):
+        prefix = f"model.{index}."
+        if index == 24:
+            detect = _module_tree(yolo.Detect, state, prefix, modules)
+            strides = torch.tensor([8.0, 16.0, 32.0])
+            detect.register_buffer("anchors", model.anchors.detach() / strides.view(-1, 1, 1))
+            detect.stride, detect.nc, detect.na, detect.nl = strides, model.num_classes, 3, 3
+            detect.grid, detect.anchor_grid = [torch.empty(0)] * 3, [torch.empty(0)] * 3
+            layers.add_module(str(index), detect)
+        elif index in YOLOV5_LAYERS:
+            names = {key[len(prefix) :].split(".")[0] for key in state if key.startswith(prefix)}
+            cls = common.C3 if "cv3" in names else common.SPPF if index == 9 else common.Conv
+            layer = _module_tree(cls, state, prefix, modules)
+            if cls is common.SPPF:
+                layer.m = nn.MaxPool2d(5, 1, 2)
+            if cls is common.Conv:
+                layer.act = nn.SiLU()
+            layers.add_module(str(index), layer)
+        elif index in (11, 15):
+            layers.add_module(str(index), nn.Upsample(scale_factor=2.0, mode="nearest"))
+        else:
+            layers.add_module(str(index), common.Concat())
+    source = yolo.DetectionModel()
+    source.model = layers
+    source.names = [f"class{i}" for i in range(model.num_classes)]
+    source.stride = torch.tensor([8.0, 16.0, 32.0])
+    source.yaml = {"nc": model.num_classes, "depth_multiple": 0.33}
+    with monkeypatch.context() as patch:
+        for name, module in modules.items():
+            patch.setitem(sys.modules, name, module)
+        ckpt = {
+            "epoch": 12,
+            "best_fitness": np.float64(0.5),  # unstripped YOLOv5 runs keep these
+            "model": source,
+            "ema": source,
+            "updates": 100,
+            "optimizer": None,
+            "opt": {"weights": "yolov5n.pt", "save_dir": Path("runs/train/exp"), "epochs": 3},
+        }
+        torch.save(ckpt, path)
+
+
+@pytest.fixture(scope="module")
+def source_model() -> yoloz.models.Detector:
+    model = yoloz.build_model("yolov5_n", num_classes=3)
+    _randomize(model)
+    model.set_anchors(model.anchors * 1.25)
+    return model.eval()
+
+
+def test_synthetic_yolov5_file_imports_with_equal_outputs(tmp_path, monkeypatch, source_model):
+    path = tmp_path / "yolov5n.pt"
+    write_yolov5_file(path, source_model, monkeypatch)
+    info = read_yolov5(path)
+    assert (info.preset, info.num_classes, info.epoch) == ("yolov5_n", 3, 12)
+    assert info.names == ["class0", "class1", "class2"]
+    imported = import_yolov5(path)
+    assert imported.config["name"] == "yolov5_n"
+    assert torch.allclose(imported.anchors, source_model.anchors)
+    images = torch.rand(2, 3, 64, 96, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        assert torch.allclose(imported(images), source_model(images), atol=1e-5)
+
+
+def test_reading_never_imports_the_pickled_modules(tmp_path, monkeypatch, source_model):
+    path = tmp_path / "yolov5n.pt"
+    write_yolov5_file(path, source_model, monkeypatch)
+    ckpt = inert_load(path, ("models", "numpy", "pathlib"))
+    model = ckpt["model"]
+    assert type(model).__module__ == "models.yolo" and not isinstance(model, nn.Module)
+    assert "models.yolo" not in sys.modules
+
+
+def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
+    marker = tmp_path / "ran"
+
+    class Exploit:
+        def __reduce__(self):
+            return (os.system, (f"touch {marker}",))
+
+    path = tmp_path / "evil.pt"
+    torch.save({"model": Exploit(), "epoch": -1}, path)
+    with pytest.raises(CheckpointError, match="refused"):
+        import_yolov5(path)
+    with pytest.raises(CheckpointError, match="refused"):
+        init_from(yoloz.build_model("yolov5_n", num_classes=3), path)
+    assert not marker.exists()
+
+
+def test_not_a_yolov5_model_is_a_clear_error(tmp_path):
+    path = tmp_path / "other.pt"
+    torch.save({"model": nn.Sequential(nn.Conv2d(3, 8, 3))}, path)
+    with pytest.raises(CheckpointError, match="not a YOLOv5 checkpoint"):
+        import_yolov5(path)
+
+
+REFERENCE_SCRIPT = """
+import pathlib, sys, torch, yolov5
+from yolov5.models.yolo import Model
+torch.manual_seed(0)
+model = Model(str(pathlib.Path(yolov5.__file__).parent / "models" / "yolov5n.yaml"), nc=3)
+for m in model.modules():
+    if isinstance(m, torch.nn.BatchNorm2d):
+        m.running_mean.normal_(); m.running_var.uniform_(0.5, 1.5)
+model.eval()
+x = torch.rand(1, 3, 64, 64)
+with torch.no_grad():
+    y = model(x)[0]
+out = pathlib.Path(sys.argv[1])
+torch.save({"model": model, "epoch": -1, "ema": None}, out / "yolov5n.pt")
+torch.save({"x": x, "y": y}, out / "io.pt")
+"""
+
+
+def _reference_available() -> bool:
+    if not REFVENV_PYTHON.is_file():
+        return False
+    probe = [str(REFVENV_PYTHON), "-c", FIND_SPEC]
+    try:
+        return subprocess.run(probe, capture_output=True, timeout=60).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def test_reference_yolov5_checkpoint_imports_with_equal_outputs(tmp_path):
+    if not _reference_available():
+        pytest.skip("the yolov5 reference package is not installed in /work/refvenv")
+    script = tmp_path / "make_reference.py"
+    script.write_text(REFERENCE_SCRIPT)
+    subprocess.run(
+        [str(REFVENV_PYTHON), str(script), str(tmp_path)],
+        check=True,
+        capture_output=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    reference = torch.load(tmp_path / "io.pt", weights_only=True)
+    model = import_yolov5(tmp_path / "yolov5n.pt")
+    assert (model.config["name"], model.num_classes) == ("yolov5_n", 3)
+    with torch.no_grad():
+        assert torch.allclose(model(reference["x"]), reference["y"], atol=1e-4)
+
+
+def test_init_from_a_yolov5_file(tmp_path, monkeypatch):
+    source = yoloz.build_model("yolov5_n", num_classes=80).eval()
+    path = tmp_path / "yolov5n.pt"
+    write_yolov5_file(path, source, monkeypatch)
+    model = yoloz.build_model("yolov5_n", num_classes=2)
+    report = init_from(model, path)
+    assert report.kind == "YOLOv5 yolov5_n" and report.anchors and len(report.skipped) == 6
+    key = "neck.bottom_up.p5.cv3.conv.weight"
+    assert torch.equal(model.state_dict()[key], source.state_dict()[key])

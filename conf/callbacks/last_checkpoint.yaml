@@ -1,7 +1,7 @@
 # Also overwrites last.ckpt every `ckpt_every_n_steps` optimiser steps, so a run killed
 # mid-epoch resumes from a recent step (resume=<run>/last.ckpt or resume=last).
 last_checkpoint:
-  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  _target_: yoloz.callbacks.RunCheckpoint
   dirpath: ${paths.output_dir}
   filename: last
   monitor: null

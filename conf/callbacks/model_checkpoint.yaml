@@ -1,6 +1,6 @@
 # best.ckpt: the best val mAP@0.5 so far; also (re)writes last.ckpt after every validation.
 model_checkpoint:
-  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  _target_: yoloz.callbacks.RunCheckpoint
   dirpath: ${paths.output_dir}
   filename: best
   monitor: val/map50

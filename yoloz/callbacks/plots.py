@@ -117,6 +117,10 @@ def plot_map_by_size(
     return _save(fig, path)
 
 
+#: Largest matrix side (classes + background) whose cells are annotated with their values.
+CELL_TEXT_MAX = 16
+
+
 def plot_confusion_matrix(
     matrix: Tensor | np.ndarray,
     class_names: Sequence[str],
@@ -138,16 +142,29 @@ def plot_confusion_matrix(
     labels = [*class_names, "background"]
     values = counts / np.maximum(counts.sum(0, keepdims=True), 1) if normalize else counts
     n = len(labels)
-    fig, ax = _figure((1.2 * n + 3, 1.0 * n + 2.5))
+    # Bounded size (at most 14 x 12 inches): cell values are written up to CELL_TEXT_MAX
+    # classes, tick labels shrink beyond 20 classes.
+    fig, ax = _figure((min(1.2 * n + 3, 14.0), min(1.0 * n + 2.5, 12.0)))
     image = ax.imshow(values, cmap="Blues", vmin=0, vmax=1 if normalize else None)
     fig.colorbar(image, ax=ax, fraction=0.046, pad=0.04)
-    for i in range(n):
-        for j in range(n):
-            text = f"{values[i, j]:.2f}" if normalize else f"{int(counts[i, j])}"
-            colour = "white" if values[i, j] > (0.5 if normalize else values.max() / 2) else "black"
-            ax.text(j, i, text, ha="center", va="center", fontsize=8, color=colour)
-    ax.set_xticks(range(n), labels, rotation=45, ha="right")
-    ax.set_yticks(range(n), labels)
+    if n <= CELL_TEXT_MAX:
+        for i in range(n):
+            for j in range(n):
+                text = f"{values[i, j]:.2f}" if normalize else f"{int(counts[i, j])}"
+                dark = values[i, j] > (0.5 if normalize else values.max() / 2)
+                ax.text(
+                    j,
+                    i,
+                    text,
+                    ha="center",
+                    va="center",
+                    fontsize=8,
+                    color="white" if dark else "black",
+                )
+    tick_size = 8 if n <= 20 else max(3, int(160 / n))
+    rotation, align = (45, "right") if n <= 20 else (90, "center")
+    ax.set_xticks(range(n), labels, rotation=rotation, ha=align, fontsize=tick_size)
+    ax.set_yticks(range(n), labels, fontsize=tick_size)
     ax.set(xlabel="True", ylabel="Predicted")
     ax.set_title("Confusion matrix" + (" (column-normalised)" if normalize else ""))
     return _save(fig, path)

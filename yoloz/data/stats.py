@@ -206,3 +206,56 @@ def write_report(
         "correlogram": plot_correlogram(all_xywh, out_dir / "labels_correlogram.png"),
         "sizes": plot_size_bins(stats, names, out_dir / "size_bins.png", edges),
     }
+
+
+def plot_labels(
+    stats: SplitStats, names: Sequence[str], path: Path, edges: Sequence[float] = (32, 96)
+) -> Path:
+    """YOLOv5's ``labels`` figure for one split: class counts, box sizes, x/y and w/h.
+
+    Four panels of a fixed size (readable and bounded at 80 classes: class names are shown
+    up to 30 classes, indices beyond): instances per class; the histogram of box sizes
+    (sqrt of the area in original pixels, the size-bin ``edges`` marked); 2-D histograms of the
+    normalised centres and of the normalised widths and heights.
+
+    Args:
+        stats: The split's boxes (`split_stats`).
+        names: Class names, index = class id.
+        path: The PNG to write.
+        edges: Size-bin edges as side lengths in pixels.
+
+    Returns:
+        ``path``.
+    """
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(9, 7), dpi=100)
+    ax = axes[0, 0]
+    counts = np.bincount(stats.classes, minlength=len(names))[: len(names)]
+    ax.bar(np.arange(len(names)), counts, color="tab:blue")
+    if len(names) <= 30:
+        ax.set_xticks(np.arange(len(names)), names, rotation=90 if len(names) > 8 else 20)
+    else:
+        ax.set_xlabel("class id")
+    ax.tick_params(labelsize=7)
+    ax.set_ylabel("instances")
+    ax.set_title(f"{stats.split}: {len(stats.classes)} boxes in {stats.images} images")
+    ax = axes[0, 1]
+    side = np.sqrt(np.prod(stats.wh_px, axis=1)) if len(stats.wh_px) else np.zeros(0)
+    ax.hist(side, bins=50, color="tab:blue")
+    for edge in edges:
+        ax.axvline(edge, color="tab:red", linestyle="--", linewidth=1)
+    ax.set_xlabel("sqrt(box area), original px")
+    ax.set_title("box sizes (small | medium | large)")
+    for ax, (i, j), (xl, yl) in (
+        (axes[1, 0], (0, 1), ("x", "y")),
+        (axes[1, 1], (2, 3), ("width", "height")),
+    ):
+        if len(stats.xywh):
+            ax.hist2d(stats.xywh[:, i], stats.xywh[:, j], bins=50, cmap="Blues", cmin=1)
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path

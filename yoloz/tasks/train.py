@@ -8,16 +8,21 @@ best checkpoint (`yoloz.tasks.test.run_test`), so a run folder ends with ``resul
 from __future__ import annotations
 
 import logging
+import shutil
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import lightning as L
 import yaml
-from lightning.pytorch.callbacks import Callback
+from lightning.fabric.utilities.rank_zero import rank_zero_only
+from lightning.pytorch.callbacks import Callback, ProgressBar
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from yoloz.callbacks import AutoAnchor, LatencyCallback
+from yoloz.callbacks.csv_history import CSVHistory
+from yoloz.callbacks.interrupt import InterruptCheckpoint
+from yoloz.callbacks.progress import EpochProgressBar
 from yoloz.checkpoint import load_checkpoint_file, to_plain
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.module import YoloZModule
@@ -121,8 +126,96 @@ class RunFolderCallback(Callback):
             path.write_text(yaml.safe_dump(self.config, sort_keys=False))
 
 
+@rank_zero_only
+def say(line: str) -> None:
+    """Prints one line of the run's own output (global rank 0 only)."""
+    print(line, flush=True)
+
+
+def remove_stray_run_folder(run_dir: Path) -> None:
+    """Removes the folder Hydra made for a resumed run, which continues in ``run_dir``.
+
+    Only a folder that holds nothing but Hydra's own files (``.hydra/``, ``*.log``) is removed.
+    """
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return
+    stray = Path(str(HydraConfig.get().runtime.output_dir)).resolve()
+    if stray == run_dir.resolve() or not stray.is_dir():
+        return
+    if all(p.name == ".hydra" or p.suffix == ".log" for p in stray.iterdir()):
+        shutil.rmtree(stray, ignore_errors=True)
+
+
+def describe_data(data: Mapping[str, Any]) -> str:
+    """The dataset of a ``data`` config node, in a few words."""
+    if data.get("data") == "synthetic":
+        images = (data.get("synthetic") or {}).get("num_images")
+        return f"synthetic cones ({images} images)" if images else "synthetic cones"
+    return str(data.get("path") or data.get("data") or data.get("_target_"))
+
+
+def describe_run(cfg: DictConfig, trainer: L.Trainer, out_dir: Path) -> list[str]:
+    """The first lines of a run: model, image size, epochs, device, dataset, output folder."""
+    epochs = trainer.max_epochs if not trainer.fast_dev_run else "fast_dev_run"
+    processes = int(trainer.num_devices) * int(trainer.num_nodes)
+    device = str(trainer.strategy.root_device)
+    if processes > 1:
+        device += f" ({processes} processes)"
+    return [
+        f"model: {cfg.model.get('name')}, image size {cfg.img_size}, batch {cfg.batch_size}, "
+        f"epochs {epochs}",
+        f"device: {device}, precision {trainer.precision}",
+        f"data: {describe_data(to_plain(cfg.data))}",
+        f"run folder: {out_dir}",
+    ]
+
+
+def resume_command(ckpt: Path) -> str:
+    """The command that continues a run from ``ckpt``."""
+    return f"yoloz-train resume={ckpt}"
+
+
+def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -> list[Any]:
+    """The configured callbacks plus the run's own.
+
+    The run's own: config and anchors files, the CSV history, the interrupt checkpoint and,
+    with the progress bar enabled and none configured, `EpochProgressBar`.
+    """
+    callbacks = instantiate_group(cfg.get("callbacks"))
+    callbacks.append(RunFolderCallback(out_dir, resolved))
+    callbacks.append(AutoAnchor(dirpath=out_dir))
+    callbacks.append(CSVHistory())
+    callbacks.append(InterruptCheckpoint(dirpath=out_dir))
+    wants_bar = bool(cfg.trainer.get("enable_progress_bar", True))
+    if wants_bar and not any(isinstance(c, ProgressBar) for c in callbacks):
+        callbacks.append(EpochProgressBar())
+    return callbacks
+
+
+def after_fit_test_settings(cfg: DictConfig) -> tuple[Any, int, int]:
+    """The trainer config, latency images and warm-up of the test after fit.
+
+    ``trainer.fast_dev_run`` shrinks the test as it shrinks the fit: as many test batches as
+    fit batches (1 for ``true``), 2 timed latency images after 1 warm-up image.
+    """
+    trainer_cfg = cfg.trainer
+    images = int(cfg.get("latency_images", 100))
+    warmup = int(cfg.get("latency_warmup", 10))
+    fast = trainer_cfg.get("fast_dev_run")
+    if fast:
+        batches = 1 if fast is True else int(fast)
+        trainer_cfg = OmegaConf.merge(trainer_cfg, {"limit_test_batches": batches})
+        images, warmup = min(images, 2), min(warmup, 1)
+    return trainer_cfg, images, warmup
+
+
 def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
     """Trains with a composed config, then tests the best checkpoint.
+
+    A run stopped by Ctrl-C or SIGTERM saves ``last.ckpt`` (`InterruptCheckpoint`) and prints
+    the ``yoloz-train resume=...`` command before it exits.
 
     Args:
         cfg: The composed ``train`` config (``paths.output_dir`` resolvable).
@@ -136,13 +229,15 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
         cfg = resolve_resume(cfg, cli_overrides)
     resolved = to_plain(cfg)
     out_dir = Path(resolved["paths"]["output_dir"])
-    L.seed_everything(int(cfg.seed), workers=True)
+    if cfg.get("resume"):
+        remove_stray_run_folder(out_dir)
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
-    callbacks = instantiate_group(cfg.get("callbacks"))
-    callbacks.append(RunFolderCallback(out_dir, resolved))
-    callbacks.append(AutoAnchor(dirpath=out_dir))
+    callbacks = run_callbacks(cfg, out_dir, resolved)
     loggers = instantiate_group(cfg.get("logger"))
     trainer = build_trainer(cfg, callbacks, loggers)
+    for line in describe_run(cfg, trainer, out_dir):
+        say(line)
     processes = int(trainer.num_devices) * int(trainer.num_nodes)
     datamodule = build_datamodule(cfg, per_device_batch(int(cfg.batch_size), processes))
     datamodule.prepare_data()
@@ -150,7 +245,14 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
     module = build_module(cfg, datamodule)
 
     ckpt_path = cfg.get("resume") or None
-    trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
+    interrupt = next(c for c in callbacks if isinstance(c, InterruptCheckpoint))
+    try:
+        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
+    except (SystemExit, KeyboardInterrupt):
+        if interrupt.saved_path is not None:
+            say(f"interrupted: saved {interrupt.saved_path}; continue with:")
+            say(f"  {resume_command(interrupt.saved_path)}")
+        raise
 
     best = best_checkpoint(trainer)
     last = out_dir / "last.ckpt"
@@ -159,14 +261,16 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
         test_module = YoloZModule.load_from_checkpoint(best) if best is not None else module
         if best is None:
             log.warning("no best.ckpt (no validation ran): testing the final weights")
+        test_trainer, images, warmup = after_fit_test_settings(cfg)
         latency = LatencyCallback(
-            num_images=int(cfg.get("latency_images", 100)),
-            warmup=int(cfg.get("latency_warmup", 10)),
+            num_images=images,
+            warmup=warmup,
             channels_last=bool(cfg.get("latency_channels_last", False)),
         )
         results = run_test(
-            test_module, datamodule, cfg.trainer, out_dir, config=resolved, callbacks=[latency]
+            test_module, datamodule, test_trainer, out_dir, config=resolved, callbacks=[latency]
         )
+    say(f"Results saved to {out_dir}")
     return {
         "run_dir": str(out_dir),
         "best_ckpt": str(best) if best else None,

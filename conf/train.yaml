@@ -32,6 +32,10 @@ defaults:
 task_name: train
 tags: []
 seed: 0
+# What each job returns to a sweeper (hparams_search=optuna_lr maximises it): a metric that
+# best.ckpt is chosen by (val/map50: its best val mAP@0.5), or test/<key> of the test results
+# of best.ckpt (test/map50, test/map50_small, ...); null returns nothing.
+optimized_metric: val/map50
 
 # Training image size (square, multiple of 32) and the global batch (all devices together).
 img_size: 640
@@ -42,6 +46,9 @@ workers: ${yoloz.on_gpu:8,2}
 
 # resume: a last.ckpt path, or "last" for the newest run under paths.runs_dir.
 resume: null
+# init_from: start a new run from the weights of a yoloz .ckpt or an official YOLOv5 .pt
+# (yolov5s.pt ...): every tensor whose name and shape match is loaded, the rest is reported.
+init_from: null
 # Evaluate best.ckpt on the test split after fit and write results.json (with the batch-1
 # latency over `latency_images` test images after `latency_warmup` untimed ones, in the
 # channels-last memory format when `latency_channels_last`).

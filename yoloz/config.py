@@ -4,8 +4,10 @@ Every other part of yoloz asks this module: the model builder composes presets w
 :func:`compose`, `yoloz.schema` reads the packaged ``hyp`` and ``module`` defaults with
 :func:`read_config`, the commands run through :func:`run_hydra` and tools list a group with
 :func:`config_options`. :func:`register_schemas` stores `yoloz.schema`'s typed nodes in Hydra's
-ConfigStore, and :func:`check_overrides` turns a misspelled ``hyp.*``/``module.*`` override into
-one line (in :func:`compose` and :func:`run_hydra`, before Hydra composes).
+ConfigStore, and :func:`check_overrides` turns a misspelled ``hyp.*``/``module.*`` override, a
+misspelled top-level key (``img_sise=320``) or ``trainer.*`` key (``trainer.max_epoch=3``) into
+one line naming the close matches (in :func:`compose` and :func:`run_hydra`, before Hydra
+composes).
 
 The config tree ``conf/`` is installed as the package ``yoloz.conf`` (see pyproject.toml), so the
 same code finds it in editable and regular installs.
@@ -14,6 +16,7 @@ same code finds it in editable and regular installs.
 from __future__ import annotations
 
 import contextlib
+import functools
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from importlib import resources
@@ -180,6 +183,9 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
 
     Hydra would reject ``hyp.lr=0.02`` with a message of several lines, and a non-struct node
     would silently accept ``+hyp.mosiac=0``; here both are one line naming the close match.
+    Top-level keys (``img_sise=320``) and ``trainer.*`` keys (``trainer.max_epoch=3``) that are
+    changed (no ``+``) are checked against the config tree (`_tree_keys`): Hydra's own message
+    is several lines and suggests ``+key=``, which adds a key nothing reads.
     Overrides Hydra cannot parse, sweeps and interpolations are left to Hydra.
 
     Args:
@@ -188,12 +194,12 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
 
     Raises:
         ConfigError: ``unknown key hyp.mosiac; did you mean hyp.mosaic?``, or a value of the
-            wrong type (``hyp.lr0=abc: Value 'abc' of type 'str' could not be converted ...``).
+            wrong type (``hyp.lr0=abc: Value 'abc' of type 'str' could not be converted ...``),
+            or ``unknown key img_sise; did you mean img_size?``.
     """
     nodes = _schema_nodes(name)
-    if not nodes:
-        return
     from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
     from hydra.errors import HydraException
 
     from yoloz.errors import ConfigError
@@ -206,6 +212,8 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
         except HydraException:
             continue
         key = override.key_or_group
+        if override.package is None and override.type in (OverrideType.CHANGE, OverrideType.DEL):
+            _check_tree_key(name, key)
         if override.package is not None or key.partition(".")[0] not in nodes or "." not in key:
             continue
         check_key(key)
@@ -218,6 +226,91 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
         value = override.value()
         if not (isinstance(value, str) and "${" in value):
             check_value(key, value, text)
+
+
+#: Nodes whose direct keys `check_overrides` checks against every option file of their group.
+TREE_NODES = ("trainer",)
+
+
+def _is_global(text: str) -> bool:
+    """Whether an option file's header says ``# @package _global_``."""
+    for line in text.splitlines():
+        if not line.startswith("#"):
+            return False
+        if line.lstrip("# ").startswith("@package") and line.split()[-1] == "_global_":
+            return True
+    return False
+
+
+@functools.cache
+def _tree_keys(name: str) -> dict[str, frozenset[str]]:
+    """The keys a composed config ``name`` can have, read from the tree without composing.
+
+    ``""`` holds the top-level keys: those of the primary file, its defaults groups and schema
+    nodes, and the keys every ``# @package _global_`` option of those groups sets (the
+    ``experiment``/``hparams_search`` overlays); each of `TREE_NODES` holds the keys of every
+    option of its group and those the global overlays set below it.
+    """
+    try:
+        primary = read_config(name)
+    except FileNotFoundError:
+        return {}
+    top = {str(k) for k in primary if k != "defaults"} | set(_schema_nodes(name))
+    below: dict[str, set[str]] = {node: set() for node in TREE_NODES}
+    groups = []
+    for entry in primary.get("defaults") or []:
+        if not isinstance(entry, dict):
+            continue
+        for spec in entry:
+            group, _, package = str(spec).removeprefix("override ").partition("@")
+            top.add(package.split(".")[0] if package else group.split("/")[0])
+            groups.append(group)
+    for group in groups:
+        for option in config_options(group):
+            path = resources.files(CONFIG_MODULE).joinpath(*group.split("/"), f"{option}.yaml")
+            text = path.read_text()
+            values = yaml.safe_load(text) or {}
+            if _is_global(text):
+                top |= {str(k) for k in values if k != "defaults"}
+                for node in TREE_NODES:
+                    if isinstance(values.get(node), dict):
+                        below[node] |= {str(k) for k in values[node]}
+            elif group in below:
+                below[group] |= {str(k) for k in values if k != "defaults"}
+    return {"": frozenset(top), **{node: frozenset(keys) for node, keys in below.items()}}
+
+
+def _trainer_arguments() -> list[str]:
+    import inspect
+
+    from lightning.pytorch import Trainer
+
+    return [p for p in inspect.signature(Trainer.__init__).parameters if p != "self"]
+
+
+def _check_tree_key(name: str, key: str) -> None:
+    """Raises a one-line `ConfigError` for an unknown top-level or `TREE_NODES` key."""
+    from yoloz.errors import ConfigError
+    from yoloz.schema import unknown_key_error
+
+    known = _tree_keys(name)
+    root, _, rest = key.partition(".")
+    if not known or "/" in key or root == "hydra":
+        return
+    if root not in known[""]:
+        raise unknown_key_error("", root, sorted(known[""]))
+    if root not in known or not rest:
+        return
+    child = rest.split(".")[0]
+    if child in known[root]:
+        return
+    if root == "trainer" and child in _trainer_arguments():
+        raise ConfigError(
+            f"trainer.{child} is a Trainer argument that conf/trainer does not set: "
+            f"add it with +trainer.{child}=..."
+        )
+    choices = set(known[root]) | (set(_trainer_arguments()) if root == "trainer" else set())
+    raise unknown_key_error(root, child, sorted(choices))
 
 
 @contextlib.contextmanager

@@ -1,4 +1,5 @@
 import csv
+import importlib.util
 import json
 import os
 import signal
@@ -107,6 +108,10 @@ def test_every_experiment_composes_and_builds(option):
 
 @pytest.mark.parametrize("option", options("hparams_search"))
 def test_every_hparams_search_composes(option):
+    if option.startswith("optuna") and not importlib.util.find_spec(
+        "hydra_plugins.hydra_optuna_sweeper"
+    ):
+        pytest.skip("hydra-optuna-sweeper missing: pip install -e '.[sweeps]'")
     cfg = compose_train([f"hparams_search={option}"])
     assert str(cfg.hydra.mode) == "RunMode.MULTIRUN"
     assert cfg.hydra.sweeper.params
@@ -238,6 +243,8 @@ def test_fast_dev_run_through_compose(tmp_path):
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["model"] == "yolov5_n" and saved["config"]["img_size"] == 64
     assert (tmp_path / "config.yaml").is_file() and (tmp_path / "anchors.yaml").is_file()
+    # fast_dev_run shrinks the test after fit too (2 timed latency images; tests/tasks)
+    assert saved["latency"]["num_images"] == 2
 
 
 def test_run_folder_contents_then_resume(tmp_path):
@@ -266,6 +273,11 @@ def test_run_folder_contents_then_resume(tmp_path):
     anchors_before = load_checkpoint_file(tmp_path / "last.ckpt")["state_dict"][
         "model.head.anchors"
     ]
+    first_rows = (tmp_path / "metrics.csv").read_text().splitlines()[1:]
+    epochs = [r["epoch"] for r in csv.DictReader((tmp_path / "results.csv").open())]
+    assert epochs == ["0"] and (tmp_path / "results.png").is_file()
+    assert (tmp_path / "labels.png").is_file()
+    assert [(tmp_path / f"train_batch{i}.jpg").is_file() for i in range(4)] == [True] * 3 + [False]
 
     resumed = train_from_overrides(
         [f"resume={tmp_path / 'last.ckpt'}", "trainer.max_epochs=2", "test_after_fit=false"],
@@ -276,6 +288,18 @@ def test_run_folder_contents_then_resume(tmp_path):
     last = load_checkpoint_file(tmp_path / "last.ckpt")
     assert torch.equal(last["state_dict"]["model.head.anchors"], anchors_before)
     assert last["yoloz_state"]["iteration"] == 6
+    assert not (tmp_path / "ignored").exists()
+    # the resumed run appends to metrics.csv and results.csv: the first run's rows are kept, once
+    rows = list(csv.DictReader((tmp_path / "metrics.csv").open()))
+    assert len(rows) > len(first_rows)
+    val_epochs = [r["epoch"] for r in rows if r.get("val/map50") not in (None, "")]
+    assert val_epochs == ["0", "1"]
+    steps = [r["step"] for r in rows if r.get("train/loss") not in (None, "")]
+    assert len(steps) == len(set(steps)) == 6
+    results_rows = list(csv.DictReader((tmp_path / "results.csv").open()))
+    assert [r["epoch"] for r in results_rows] == ["0", "1"]
+    expected = {"train/box_loss", "val/obj_loss", "precision", "recall", "map50", "map"}
+    assert expected | {"map50_small", "lr/pg0", "lr/pg2"} <= set(results_rows[0])
 
 
 def test_resume_rejects_bad_checkpoints(tmp_path):
@@ -307,6 +331,49 @@ def run_cli(args: list[str], cwd: Path, **kwargs) -> subprocess.Popen:
         text=True,
         **kwargs,
     )
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("img_sise=320", "unknown key img_sise; did you mean img_size?"),
+        ("trainer.max_epoch=3", "unknown key trainer.max_epoch; did you mean trainer.max_epochs"),
+        (
+            "optimized_metrik=val/map",
+            "unknown key optimized_metrik; did you mean optimized_metric?",
+        ),
+        ("trainer.gradient_clip_val=1", "add it with +trainer.gradient_clip_val="),
+    ],
+)
+def test_misspelled_top_level_and_trainer_keys_name_close_matches(override, message):
+    with pytest.raises(ConfigError) as caught:
+        compose_config([*TINY, override], output_dir="unused")
+    assert message in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_known_top_level_and_trainer_keys_pass_the_key_check():
+    overlay_keys = ["tags=[a]", "trainer.sync_batchnorm=true", "init_from=null"]
+    cfg = compose_config(
+        [*TINY, "experiment=study_lr02", "trainer=ddp", "trainer.strategy.start_method=popen"]
+        + overlay_keys
+        + ["+trainer.gradient_clip_val=1", "+foo=1"],
+        output_dir="unused",
+    )
+    assert cfg.trainer.gradient_clip_val == 1 and cfg.foo == 1
+
+
+@pytest.mark.parametrize("override", ["img_sise=320", "trainer.max_epoch=3"])
+def test_cli_reports_hydra_level_mistakes_on_one_line(override, tmp_path):
+    proc = run_cli([override, f"hydra.run.dir={tmp_path / 'run'}"], tmp_path)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2, err
+    lines = [line for line in err.strip().splitlines() if not line.startswith("yoloz-train: ")]
+    assert (
+        len(lines) == 1
+        and lines[0].startswith("error: unknown key ")
+        and "did you mean" in lines[0]
+    )
+    assert not (tmp_path / "run").exists()
 
 
 def test_cli_reports_user_errors_on_one_line(tmp_path):
@@ -363,3 +430,39 @@ def test_sigkill_mid_epoch_then_resume_ends_like_an_uninterrupted_run(tmp_path):
     end_step, end_epoch, _ = steps_in(last)
     assert step_at_kill < ref_step and killed_mid_epoch
     assert (end_step, end_epoch) == (ref_step, ref_epoch)
+    # nothing lost, nothing twice: the per-epoch rows of both runs, and no stray run folder
+    assert not (tmp_path / "resume").exists()
+    for folder in ("ref", "killed"):
+        rows = list(csv.DictReader((tmp_path / folder / "metrics.csv").open()))
+        val_epochs = [r["epoch"] for r in rows if r.get("val/map50") not in (None, "")]
+        assert val_epochs == ["0", "1"], folder
+        steps = [r["step"] for r in rows if r.get("train/loss") not in (None, "")]
+        assert len(steps) == len(set(steps)) == ref_step, folder
+        results_rows = list(csv.DictReader((tmp_path / folder / "results.csv").open()))
+        assert [r["epoch"] for r in results_rows] == ["0", "1"], folder
+
+
+def test_sigint_before_the_first_step_checkpoint_saves_a_resumable_one(tmp_path):
+    common = [*TINY, "trainer.max_epochs=1", "ckpt_every_n_steps=1000", "test_after_fit=false"]
+    run_dir = tmp_path / "run"
+    victim = run_cli([*common, "trainer.limit_val_batches=1", f"hydra.run.dir={run_dir}"], tmp_path)
+    deadline = time.time() + 300
+    while time.time() < deadline and victim.poll() is None:
+        if (run_dir / "anchors.yaml").is_file():  # written at fit start, before the first step
+            time.sleep(0.3)
+            victim.send_signal(signal.SIGINT)
+            break
+        time.sleep(0.05)
+    out, err = victim.communicate(timeout=120)
+    assert victim.returncode != 0, "training ended before it could be interrupted"
+    last = run_dir / "last.ckpt"
+    assert last.is_file(), err[-2000:]
+    assert f"yoloz-train resume={last}" in out
+    assert steps_in(last)[0] < 7  # saved on the interruption, inside the first epoch
+    resumed = run_cli([f"resume={last}", f"hydra.run.dir={tmp_path / 'resume'}"], tmp_path)
+    out, err = resumed.communicate(timeout=300)
+    assert resumed.returncode == 0, err[-2000:]
+    assert steps_in(last)[0] == 7 and not steps_in(last)[2]  # the epoch (26 images / 4) is done
+    assert [r["epoch"] for r in csv.DictReader((run_dir / "results.csv").open())] == ["0"]
+    assert f"Results saved to {run_dir}" in out
+    assert not (tmp_path / "resume").exists()

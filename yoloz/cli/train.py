@@ -18,11 +18,20 @@ A run folder (``runs/train/<date>_<time>`` or, under ``--multirun``, one numbere
 job in ``runs/train/multirun/<date>_<time>``) holds ``config.yaml`` (the resolved config),
 ``anchors.yaml``, ``best.ckpt`` (best val mAP@0.5), ``last.ckpt``, ``metrics.csv`` and, after
 fit, ``results.json`` with the test results of ``best.ckpt`` (`yoloz.tasks.train.train`).
+
+Each job returns the metric named by ``optimized_metric`` (default ``val/map50``, the val
+mAP@0.5 of ``best.ckpt``; ``test/<key>`` reads the test results), so Hydra's Optuna sweeper can
+optimise it (``hparams_search=optuna_lr``). Under ``--multirun`` a failing job does not end the
+sweep: its one-line error and overrides go to ``failed.json`` in the sweep folder (and its job
+folder), and the job returns None, which the Optuna sweeper counts as a failed trial
+(`yoloz.cli.common.record_failed_job`). A single run prints the
+line and exits with status 2, as every command does.
 """
 
 from __future__ import annotations
 
 import datetime
+import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,15 +40,24 @@ from typing import Any
 from omegaconf import DictConfig, open_dict
 
 from yoloz.cli.common import (
+    fit_loader_workers_to_launcher,
+    is_multirun,
     normalise_overrides,
     quickstart_overrides,
     quiet_expected_warnings,
+    record_failed_job,
     report_errors,
 )
 from yoloz.config import compose, cuda_available, run_hydra
+from yoloz.errors import ConfigError
 from yoloz.tasks.train import train
 
+log = logging.getLogger(__name__)
+
 CONFIG_NAME = "train"
+
+#: Prefix of ``optimized_metric`` values read from the test results of ``best.ckpt``.
+TEST_PREFIX = "test/"
 
 
 def command_overrides(arguments: Sequence[str]) -> tuple[list[str], str | None]:
@@ -88,12 +106,74 @@ def train_from_overrides(
     return train(compose_config(overrides, output_dir), normalise_overrides(list(overrides)))
 
 
-@report_errors
-def _train_task(cfg: DictConfig) -> None:
+def optimized_metric(name: str | None, result: dict[str, Any]) -> float | None:
+    """The value of the metric a sweep optimises, from what `yoloz.tasks.train.train` returned.
+
+    Args:
+        name: ``optimized_metric`` of the config: the monitored metric of ``best.ckpt``
+            (``val/map50`` by default: its best value, stored in the checkpoint by
+            ``ModelCheckpoint``), ``test/<key>`` for a key of the test results of ``best.ckpt``
+            (``test/map50``, ``test/map50_small``, ...), or None for no metric.
+        result: The dict `yoloz.tasks.train.train` returned.
+
+    Returns:
+        The value as a float, or None when ``name`` is None or the run has no validated
+        checkpoint or no test (the Optuna sweeper counts None as a failed trial; NaN would
+        stop it).
+
+    Raises:
+        ConfigError: When ``name`` is neither the checkpoint's monitor nor a test result key.
+    """
+    if not name:
+        return None
+    name = str(name)
+    if name.startswith(TEST_PREFIX):
+        metrics = (result.get("results") or {}).get("metrics") or {}
+        if not metrics:
+            log.warning("optimized_metric=%s: no test results (test_after_fit=false?)", name)
+            return None
+        key = name[len(TEST_PREFIX) :]
+        value = metrics.get(key)
+        if not isinstance(value, (int, float)) or isinstance(value, bool):
+            numeric = sorted(k for k, v in metrics.items() if isinstance(v, (int, float)))
+            raise ConfigError(
+                f"optimized_metric={name}: no such test metric; the test results have "
+                + ", ".join(f"{TEST_PREFIX}{k}" for k in numeric)
+            )
+        return float(value)
+    best = result.get("best_ckpt")
+    if not best:
+        log.warning("optimized_metric=%s: no best.ckpt (no validation ran)", name)
+        return None
+    from yoloz.checkpoint import load_checkpoint_file
+
+    states = load_checkpoint_file(best).get("callbacks") or {}
+    monitors = []
+    for state in states.values():
+        if isinstance(state, dict) and state.get("monitor"):
+            monitors.append(str(state["monitor"]))
+            if state["monitor"] == name and state.get("best_model_score") is not None:
+                return float(state["best_model_score"])
+    raise ConfigError(
+        f"optimized_metric={name}: best.ckpt is chosen by {', '.join(monitors) or 'no metric'}; "
+        f"name that, or a test metric ({TEST_PREFIX}map50, {TEST_PREFIX}map50_small, ...)"
+    )
+
+
+def _train_and_measure(cfg: DictConfig, overrides: Sequence[str]) -> float | None:
+    result = train(cfg, overrides)
+    return optimized_metric(cfg.get("optimized_metric"), result)
+
+
+def _train_task(cfg: DictConfig) -> float | None:
     from hydra.core.hydra_config import HydraConfig
 
-    overrides = list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
-    train(cfg, overrides)
+    initialized = HydraConfig.initialized()
+    overrides = list(HydraConfig.get().overrides.task) if initialized else []
+    fit_loader_workers_to_launcher()
+    if initialized and is_multirun():
+        return record_failed_job(_train_and_measure)(cfg, overrides)
+    return report_errors(_train_and_measure)(cfg, overrides)
 
 
 def main() -> None:

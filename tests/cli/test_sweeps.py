@@ -1,0 +1,224 @@
+"""Sweeps on real launchers: Optuna, joblib, submitit's local executor, failed jobs.
+
+The plugins are the ``sweeps`` extra (``pip install -e ".[sweeps]"``); tests of a plugin that is
+not installed are skipped. Each sweep is two tiny jobs in a ``yoloz-train`` subprocess.
+"""
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+from hydra import compose, initialize_config_module
+
+from yoloz.cli.train import optimized_metric, train_from_overrides
+from yoloz.config import register_resolvers
+from yoloz.errors import ConfigError
+
+#: Two tiny jobs take well under a minute on two CPU cores.
+TINY = [
+    "experiment=none",
+    "model=yolov5_n",
+    "img_size=64",
+    "batch_size=4",
+    "nominal_batch_size=4",
+    "workers=0",
+    "data.synthetic.num_images=40",
+    "+data.progress=false",
+    "module.anchor_generations=20",
+    "module.warmup_min_iters=2",
+    "trainer.enable_progress_bar=false",
+    "trainer.enable_model_summary=false",
+    "trainer.max_epochs=1",
+    "trainer.limit_train_batches=2",
+    "trainer.limit_val_batches=1",
+    "latency_images=2",
+    "latency_warmup=1",
+]
+
+KNOBS = ("hyp.lr0", "hyp.momentum", "hyp.weight_decay", "hyp.mosaic")
+
+
+def plugin(name: str):
+    installed = importlib.util.find_spec(f"hydra_plugins.{name}") is not None
+    return pytest.mark.skipif(not installed, reason=f"{name} missing: pip install -e '.[sweeps]'")
+
+
+def sweep(tmp_path: Path, *args: str, timeout: int = 240) -> tuple[Path, str]:
+    """Runs ``yoloz-train --multirun`` in a subprocess; returns the sweep folder and stderr.
+
+    A key of ``args`` replaces its `TINY` override.
+    """
+    given = {a.partition("=")[0] for a in args}
+    base = [a for a in TINY if a.partition("=")[0] not in given]
+    sweep_dir = tmp_path / "sweep"
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    env.pop("YOLOZ_TRACEBACK", None)
+    proc = subprocess.run(
+        [sys.executable, "-m", "yoloz.cli.train", "-m", *base, *args],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return sweep_dir, proc.stderr
+
+
+def best_score(job_dir: Path) -> float:
+    ckpt = torch.load(job_dir / "best.ckpt", weights_only=True, map_location="cpu")
+    (state,) = [s for s in ckpt["callbacks"].values() if s.get("monitor") == "val/map50"]
+    return float(state["best_model_score"])
+
+
+def compose_hydra(overrides: list[str]):
+    register_resolvers()
+    with initialize_config_module("yoloz.conf", version_base="1.3"):
+        return compose(config_name="train", overrides=overrides, return_hydra_config=True)
+
+
+# ------------------------------------------------------------------------------ the metric
+
+
+def test_the_task_returns_the_val_map_of_best_ckpt_or_a_test_metric(tmp_path):
+    result = train_from_overrides(TINY, output_dir=tmp_path)
+    value = optimized_metric("val/map50", result)
+    assert value == pytest.approx(best_score(tmp_path))
+    assert optimized_metric("test/map50", result) == result["results"]["metrics"]["map50"]
+    assert optimized_metric(None, result) is None
+    with pytest.raises(ConfigError, match="best.ckpt is chosen by val/map50"):
+        optimized_metric("val/recall", result)
+    with pytest.raises(ConfigError, match="no such test metric.*test/map50"):
+        optimized_metric("test/map5O", result)
+    assert optimized_metric("val/map50", {**result, "best_ckpt": None}) is None
+
+
+def test_optimized_metric_is_a_top_level_key():
+    assert compose_hydra([]).optimized_metric == "val/map50"
+
+
+# ------------------------------------------------------------------------------ Optuna
+
+
+@plugin("hydra_optuna_sweeper")
+def test_optuna_lr_composes_with_the_four_knobs():
+    cfg = compose_hydra(["hparams_search=optuna_lr"])
+    assert cfg.hydra.sweeper._target_.endswith("OptunaSweeper")
+    assert cfg.hydra.sweeper.direction == "maximize"
+    assert set(cfg.hydra.sweeper.params) == set(KNOBS)
+
+
+@plugin("hydra_optuna_sweeper")
+def test_two_trial_optuna_sweep_optimises_the_returned_metric(tmp_path):
+    sweep_dir, _ = sweep(
+        tmp_path,
+        "hparams_search=optuna_lr",
+        "hydra.sweeper.n_trials=2",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+    )
+    jobs = sorted(p for p in sweep_dir.iterdir() if p.is_dir() and p.name.isdigit())
+    assert [p.name for p in jobs] == ["0", "1"]
+    scores = [best_score(job) for job in jobs]
+    found = yaml.safe_load((sweep_dir / "optimization_results.yaml").read_text())
+    assert found["best_value"] == pytest.approx(max(scores))
+    assert set(found["best_params"]) == set(KNOBS)
+    trial = yaml.safe_load((jobs[0] / "config.yaml").read_text())
+    assert 0.001 <= trial["hyp"]["lr0"] <= 0.05 and 0.0 <= trial["hyp"]["mosaic"] <= 1.0
+    assert not (sweep_dir / "failed.json").exists()
+
+
+@plugin("hydra_optuna_sweeper")
+def test_a_failed_trial_is_told_to_optuna_and_the_search_goes_on(tmp_path):
+    sweep_dir, _ = sweep(
+        tmp_path,
+        "hparams_search=optuna_lr",
+        "img_size=choice(65,64)",  # 65 fails (not a multiple of 32); the sampler's seed is 0
+        "hydra.sweeper.n_trials=3",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+    )
+    failed = json.loads((sweep_dir / "failed.json").read_text())
+    assert failed and all("img_size=65" in entry["overrides"] for entry in failed)
+    jobs = sorted(p.name for p in sweep_dir.iterdir() if p.is_dir() and p.name.isdigit())
+    done = [j for j in jobs if (sweep_dir / j / "results.json").is_file()]
+    assert jobs == ["0", "1", "2"] and sorted(done + [str(e["job"]) for e in failed]) == jobs
+    found = yaml.safe_load((sweep_dir / "optimization_results.yaml").read_text())
+    assert found["best_params"]["img_size"] == 64
+
+
+# ------------------------------------------------------------------------------ failed jobs
+
+
+def test_a_failing_job_is_recorded_and_the_sweep_goes_on(tmp_path):
+    sweep_dir, err = sweep(tmp_path, "img_size=65,64", f"hydra.sweep.dir={tmp_path / 'sweep'}")
+    (entry,) = json.loads((sweep_dir / "failed.json").read_text())
+    assert entry["job"] == 0 and "img_size=65" in entry["overrides"]
+    assert entry["error"].startswith("error: ") and "multiple of the stride 32" in entry["error"]
+    assert entry["status"] == 2 and "\n" not in entry["error"]
+    assert json.loads((sweep_dir / "0" / "failed.json").read_text()) == [entry]
+    assert (sweep_dir / "1" / "results.json").is_file()  # the next job ran
+    assert entry["error"] in err and "Traceback" not in err
+
+
+def test_a_single_run_still_ends_with_one_line_and_status_2(tmp_path):
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
+    env.pop("YOLOZ_TRACEBACK", None)
+    proc = subprocess.run(
+        [sys.executable, "-m", "yoloz.cli.train", *TINY, "img_size=65"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("error: ")
+    assert not list(tmp_path.rglob("failed.json"))
+
+
+# ------------------------------------------------------------------------------ launchers
+
+
+@plugin("hydra_joblib_launcher")
+def test_joblib_runs_two_jobs_with_loader_workers(tmp_path):
+    sweep_dir, _ = sweep(
+        tmp_path,
+        "hydra/launcher=parallel",
+        "workers=2",
+        "seed=0,1",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+    )
+    for job in ("0", "1"):
+        assert (sweep_dir / job / "results.json").is_file(), job
+        assert yaml.safe_load((sweep_dir / job / "config.yaml").read_text())["workers"] == 2
+    assert not (sweep_dir / "failed.json").exists()
+
+
+@plugin("hydra_submitit_launcher")
+def test_submitit_local_executor_runs_two_jobs(tmp_path):
+    sweep_dir, _ = sweep(
+        tmp_path,
+        "hydra/launcher=slurm_local",
+        "seed=0,1",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+    )
+    for job in ("0", "1"):
+        assert (sweep_dir / job / "results.json").is_file(), job
+    assert (sweep_dir / ".submitit").is_dir()
+
+
+@plugin("hydra_submitit_launcher")
+def test_slurm_launcher_runs_one_task_per_gpu_of_the_trainer():
+    cfg = compose_hydra(["hydra/launcher=slurm", "trainer=ddp", "trainer.devices=4"])
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("SlurmLauncher")
+    assert launcher.gpus_per_node == launcher.tasks_per_node == 4
+    assert launcher.nodes == 1 and launcher.timeout_min > 0 and launcher.mem_gb > 0
+    assert "partition" in launcher

@@ -19,7 +19,9 @@ from yoloz.errors import CheckpointError
 from yoloz.models import import_yolov5, init_from, read_yolov5
 from yoloz.models.yolov5_import import YOLOV5_LAYERS
 
-REFVENV_PYTHON = Path("/work/refvenv/bin/python")
+# A Python with the upstream `yolov5` package (e.g. the `ref/` environment of the README's latency
+# section); default: this interpreter.
+REFVENV_PYTHON = Path(os.environ.get("YOLOZ_REFERENCE_PYTHON", sys.executable))
 FIND_SPEC = "import importlib.util, sys; sys.exit(importlib.util.find_spec('yolov5') is None)"
 
 
@@ -230,7 +232,7 @@ def _reference_available() -> bool:
 
 def test_reference_yolov5_checkpoint_imports_with_equal_outputs(tmp_path):
     if not _reference_available():
-        pytest.skip("the yolov5 reference package is not installed in /work/refvenv")
+        pytest.skip(f"no yolov5 package for {REFVENV_PYTHON} (set YOLOZ_REFERENCE_PYTHON)")
     script = tmp_path / "make_reference.py"
     script.write_text(REFERENCE_SCRIPT)
     subprocess.run(

@@ -1,8 +1,10 @@
 # yoloz-test: evaluate a checkpoint on a dataset's test split (val when there is none).
 #   yoloz-test ckpt=runs/train/<run>/best.ckpt
 #   yoloz-test ckpt=best.ckpt data=path/to/data.yaml trainer=gpu
-# Writes into runs/test/<date>_<time>: results.json, predictions.json (COCO results format),
-# metrics.csv and the plots pr_curves.png, map50_by_size.png, confusion_matrix.png.
+# Writes into runs/test/<date>_<time>: results.json, predictions.json (COCO results format,
+# plus each image's path as "file_name"), metrics.csv and the plots pr_curves.png,
+# F1_curve.png, P_curve.png, R_curve.png, map50_by_size.png, confusion_matrix.png,
+# val_batch{0,1,2}_labels.jpg / _pred.jpg (plots=false: none of the plots).
 defaults:
   - _self_
   # No data group: the dataset of the checkpoint's training run (config.yaml next to it).

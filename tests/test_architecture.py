@@ -69,6 +69,8 @@ def test_the_command_picks_and_names_the_quickstart(on_gpu):
     machine, model = ("gpu", "yoloz_s") if on_gpu else ("cpu", "yoloz_n")
     assert extra == [f"experiment=quickstart_{machine}", f"model={model}"]
     assert f"experiment=quickstart_{machine}" in note
+    expected = "about 9 minutes on a 2-core CPU" if machine == "cpu" else "not yet measured"
+    assert f"expected duration {expected}" in note
     assert quickstart_overrides(["model=yolov5_n"], on_gpu)[0] == [
         f"experiment=quickstart_{machine}"
     ]

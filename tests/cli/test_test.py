@@ -88,6 +88,9 @@ def test_coco_predictions_format():
         {"image_id": 1, "category_id": 1, "bbox": [5.0, 5.0, 1.0, 2.0], "score": 0.9},
         {"image_id": 1, "category_id": 3, "bbox": [0.0, 0.0, 10.0, 20.0], "score": 0.2},
     ]
+    # The image's path rides along as "file_name" when the record knows it.
+    records[0]["file_name"] = "images/b.jpg"
+    assert [r.get("file_name") for r in coco_predictions(records)] == ["images/b.jpg"] * 2
 
 
 def test_metrics_rows_from_metric_output():
@@ -147,7 +150,7 @@ def test_yoloz_test_writes_every_file(trained_run, tmp_path, capsys):
     assert num_images >= 1 and len(predictions) > 0
     assert {p["image_id"] for p in predictions} <= set(range(num_images))
     for p in predictions[:50]:
-        assert set(p) == {"image_id", "category_id", "bbox", "score"}
+        assert set(p) == {"image_id", "category_id", "bbox", "score", "file_name"}
         assert 0 <= p["category_id"] < 4 and len(p["bbox"]) == 4 and p["bbox"][2] >= 0
     per_image = np.bincount([p["image_id"] for p in predictions])
     assert per_image.max() <= 300  # max_det of the evaluation NMS
@@ -158,8 +161,10 @@ def test_yoloz_test_writes_every_file(trained_run, tmp_path, capsys):
     assert float(rows[0]["map50"]) == pytest.approx(metrics["map50"], abs=1e-6)
     assert int(rows[0]["labels"]) == sum(v["num_gt"] for v in metrics["per_class"].values())
 
-    for name in ("pr_curves.png", "map50_by_size.png", "confusion_matrix.png"):
+    for name in ("pr_curves.png", "map50_by_size.png", "confusion_matrix.png", "F1_curve.png"):
         assert (out / name).read_bytes()[:8] == PNG_MAGIC, name
+    n_batches = min(3, len(list(out.glob("val_batch*_labels.jpg"))))
+    assert n_batches >= 1 and (out / "val_batch0_pred.jpg").is_file()
     assert set(on_disk["files"]) == {
         "results.json",
         "predictions.json",
@@ -167,6 +172,10 @@ def test_yoloz_test_writes_every_file(trained_run, tmp_path, capsys):
         "pr_curves.png",
         "map50_by_size.png",
         "confusion_matrix.png",
+        "F1_curve.png",
+        "P_curve.png",
+        "R_curve.png",
+        *(f"val_batch{i}_{kind}.jpg" for i in range(n_batches) for kind in ("labels", "pred")),
     }
 
 
@@ -302,6 +311,9 @@ def test_predictions_match_pycocotools(trained_run, tmp_path, monkeypatch):
         "categories": [{"id": i, "name": n} for i, n in enumerate(CONE_NAMES)],
     }
     gt.createIndex()
+    records = json.loads((out / "predictions.json").read_text())
+    paths = {str(p) for p in index.image_files}
+    assert records and all(r["file_name"] in paths for r in records)
     dt = gt.loadRes(str(out / "predictions.json"))
     evaluator = COCOeval(gt, dt, "bbox")
     evaluator.evaluate()

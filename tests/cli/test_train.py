@@ -245,6 +245,9 @@ def test_fast_dev_run_through_compose(tmp_path):
     assert (tmp_path / "config.yaml").is_file() and (tmp_path / "anchors.yaml").is_file()
     # fast_dev_run shrinks the test after fit too (2 timed latency images; tests/tasks)
     assert saved["latency"]["num_images"] == 2
+    # the test after fit writes YOLOv5's test plots beside results.json
+    for name in ("val_batch0_labels.jpg", "val_batch0_pred.jpg", "F1_curve.png", "R_curve.png"):
+        assert (tmp_path / name).is_file(), name
 
 
 def test_run_folder_contents_then_resume(tmp_path):

@@ -184,3 +184,32 @@ def test_report_is_byte_identical_between_runs(multirun, tmp_path, write_run, mo
     for name in OUTPUTS:
         if name.endswith(".png"):
             assert b"Software" not in before[name] and b"matplotlib" not in before[name]
+
+
+def test_failed_sweep_jobs_are_listed_once(tmp_path, write_run, model_cfg):
+    import json
+
+    sweep = tmp_path / "sweep"
+    write_run(sweep / "0", model_cfg("s"), 0.9, 0.8, 100.0)
+    entry = {
+        "job": 1,
+        "overrides": ["model=yoloz_s", "hyp.lr0=10"],
+        "status": 1,
+        "error": "error: loss is NaN | stop",
+        "job_dir": str(sweep / "1"),
+    }
+    rerun = {**entry, "job": 2, "job_dir": str(sweep / "0")}  # failed, then finished
+    (sweep / "1").mkdir()
+    (sweep / "failed.json").write_text(json.dumps([entry, rerun]))
+    (sweep / "1" / "failed.json").write_text(json.dumps([entry]))
+    (sweep / "2").mkdir()
+    (sweep / "2" / "failed.json").write_text("{not json")  # never breaks the report
+    report = build_report([sweep], tmp_path / "out")
+    assert [e["job"] for e in report.failed] == [1]
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "## Failed jobs" in text
+    assert "| 1 | model=yoloz_s hyp.lr0=10 | 1 | error: loss is NaN \\| stop |" in text
+    assert (
+        len(report.runs) == 1
+        and "Failed jobs" not in build_report([sweep / "0"], tmp_path / "o2").markdown
+    )

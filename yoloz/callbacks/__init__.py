@@ -10,6 +10,7 @@ from yoloz.callbacks.interrupt import InterruptCheckpoint
 from yoloz.callbacks.latency import LatencyCallback, format_latency
 from yoloz.callbacks.map_callback import SizeBinnedMAPCallback, format_results_table
 from yoloz.callbacks.plots import (
+    plot_confidence_curve,
     plot_confusion_matrix,
     plot_map_by_size,
     plot_pr_curves,
@@ -17,12 +18,14 @@ from yoloz.callbacks.plots import (
 )
 from yoloz.callbacks.progress import EpochProgressBar
 from yoloz.callbacks.results import ResultsCallback, plot_results, read_results
-from yoloz.callbacks.run_plots import LabelsPlot, TrainBatchPlot, batch_mosaic
+from yoloz.callbacks.run_plots import LabelsPlot, TestBatchPlot, TrainBatchPlot, batch_mosaic
+from yoloz.callbacks.summary import DetectorSummary
 
 __all__ = [
     "AutoAnchor",
     "CSVHistory",
     "CSVLogger",
+    "DetectorSummary",
     "EpochProgressBar",
     "InterruptCheckpoint",
     "LabelsPlot",
@@ -30,12 +33,14 @@ __all__ = [
     "ResultsCallback",
     "RunCheckpoint",
     "SizeBinnedMAPCallback",
+    "TestBatchPlot",
     "TrainBatchPlot",
     "batch_mosaic",
     "format_latency",
     "format_results_table",
     "plot_confusion_matrix",
     "plot_map_by_size",
+    "plot_confidence_curve",
     "plot_pr_curves",
     "plot_results",
     "read_results",

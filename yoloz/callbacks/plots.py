@@ -1,9 +1,10 @@
-"""Evaluation plots as PNG files: PR curves, mAP@0.5 by object size, confusion matrix.
+"""Evaluation plots as PNG files: PR and confidence curves, mAP@0.5 by size, confusion matrix.
 
-Inputs are what :class:`~yoloz.metrics.SizeBinnedMAP` and
-:class:`~yoloz.metrics.DetectionConfusionMatrix` compute, so the plots show exactly the
-reported numbers. Figures are built on matplotlib's ``Figure`` with the Agg canvas directly,
-so importing this module never changes the user's pyplot backend.
+The confidence curves are YOLOv5's F1_curve.png, P_curve.png and R_curve.png. Inputs are
+what :class:`~yoloz.metrics.SizeBinnedMAP` and :class:`~yoloz.metrics.DetectionConfusionMatrix`
+compute, so the plots show exactly the reported numbers. Figures are built on matplotlib's
+``Figure`` with the Agg canvas directly, so importing this module never changes the user's
+pyplot backend.
 """
 
 from __future__ import annotations
@@ -22,6 +23,14 @@ from yoloz.viz import class_colors, to_hex
 PR_CURVES_PNG = "pr_curves.png"
 MAP_BY_SIZE_PNG = "map50_by_size.png"
 CONFUSION_PNG = "confusion_matrix.png"
+#: Confidence curves: file name, details key and axis label (YOLOv5's names).
+CONFIDENCE_CURVES = {
+    "F1_curve": ("f1_conf", "F1"),
+    "P_curve": ("precision_conf", "Precision"),
+    "R_curve": ("recall_conf", "Recall"),
+}
+#: Classes named in a curve legend at most (more classes: only the mean is named).
+MAX_LEGEND_CLASSES = 20
 
 
 def _colours(class_names: Sequence[str]) -> list[str]:
@@ -64,6 +73,45 @@ def plot_pr_curves(details: Mapping[str, Any], path: str | Path) -> Path:
     ax.grid(alpha=0.3)
     if valid:
         ax.legend(loc="lower left", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_confidence_curve(details: Mapping[str, Any], kind: str, path: str | Path) -> Path:
+    """F1, precision or recall against the confidence threshold, per class and their mean.
+
+    Args:
+        details: :attr:`SizeBinnedMAP.details`: ``confidence_grid [T]``, the ``kind``'s curve
+            ``[K, T]`` (``f1_conf``, ``precision_conf`` or ``recall_conf``: COCO's IoU-0.5
+            matches), ``num_gt_per_class [K]``, ``class_names``.
+        kind: A key of `CONFIDENCE_CURVES`: ``"F1_curve"``, ``"P_curve"`` or ``"R_curve"``.
+        path: PNG file to write.
+
+    Returns:
+        The written path. Classes without ground truth are left out; the legend names the
+        classes only up to `MAX_LEGEND_CLASSES`. The mean curve's best point is in its label
+        (YOLOv5's "all classes 0.62 at 0.31").
+    """
+    key, label = CONFIDENCE_CURVES[kind]
+    grid = np.asarray(details["confidence_grid"], dtype=float)
+    curves = np.asarray(details[key], dtype=float)
+    names = list(details["class_names"])
+    valid = [k for k in range(len(names)) if int(details["num_gt_per_class"][k]) > 0]
+    colours = _colours(names)
+    fig, ax = _figure((7, 6))
+    named = len(valid) <= MAX_LEGEND_CLASSES
+    for k in valid:
+        ax.plot(grid, curves[k], lw=1, color=colours[k], label=names[k] if named else None)
+    if valid:
+        mean = curves[valid].mean(0)
+        best = int(np.argmax(mean)) if kind != "R_curve" else 0
+        text = f"all classes {mean[best]:.2f} at {grid[best]:.3f}"
+        ax.plot(grid, mean, lw=3, color="black", label=text)
+        ax.legend(loc="lower left" if kind != "P_curve" else "lower right", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no ground truth", ha="center", va="center", transform=ax.transAxes)
+    ax.set(xlabel="Confidence", ylabel=label, xlim=(0, 1), ylim=(0, 1.01))
+    ax.set_title(f"{label}-confidence at IoU 0.5")
+    ax.grid(alpha=0.3)
     return _save(fig, path)
 
 
@@ -176,20 +224,25 @@ def save_test_plots(
     confusion: Tensor | np.ndarray,
     out_dir: str | Path,
 ) -> dict[str, Path]:
-    """Writes the three test plots into ``out_dir`` (created if needed).
+    """Writes the test plots into ``out_dir`` (created if needed).
 
     Returns:
-        ``{"pr_curves": path, "map50_by_size": path, "confusion_matrix": path}``.
+        ``{"pr_curves": path, "map50_by_size": path, "confusion_matrix": path}`` and, when
+        ``details`` has the confidence curves, ``"F1_curve"``, ``"P_curve"``, ``"R_curve"``.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    return {
+    paths = {
         "pr_curves": plot_pr_curves(details, out / PR_CURVES_PNG),
         "map50_by_size": plot_map_by_size(results, details, out / MAP_BY_SIZE_PNG),
         "confusion_matrix": plot_confusion_matrix(
             confusion, details["class_names"], out / CONFUSION_PNG
         ),
     }
+    if "confidence_grid" in details:
+        for kind in CONFIDENCE_CURVES:
+            paths[kind] = plot_confidence_curve(details, kind, out / f"{kind}.png")
+    return paths
 
 
 def _figure(size: tuple[float, float]) -> tuple[Figure, Any]:

@@ -86,6 +86,11 @@ def _keys(overrides: Sequence[str]) -> set[str]:
     return {arg.partition("=")[0].lstrip("+~") for arg in overrides}
 
 
+#: The quickstart's expected duration per machine, as the README measured it (CPU: 8 min 52 s on
+#: an idle 2-core machine; the GPU quickstart has not been timed yet).
+QUICKSTART_DURATION = {"cpu": "about 9 minutes on a 2-core CPU", "gpu": "not yet measured"}
+
+
 def quickstart_overrides(overrides: Sequence[str], on_gpu: bool) -> tuple[list[str], str | None]:
     """The machine-sized quickstart choice for a ``yoloz-train`` command line.
 
@@ -101,8 +106,8 @@ def quickstart_overrides(overrides: Sequence[str], on_gpu: bool) -> tuple[list[s
         on_gpu: Whether a CUDA device is present.
 
     Returns:
-        The overrides to add (before the user's) and a line telling the choice (None when the
-        command line already chose).
+        The overrides to add (before the user's) and a line telling the choice and the
+        quickstart's expected duration (None when the command line already chose).
     """
     keys = _keys(overrides)
     if keys & set(NOT_QUICKSTART):
@@ -112,9 +117,13 @@ def quickstart_overrides(overrides: Sequence[str], on_gpu: bool) -> tuple[list[s
     if "model" not in keys:
         extra.append(f"model={model}")
     where = "a CUDA device" if on_gpu else "no CUDA device"
+    duration = QUICKSTART_DURATION[machine]
+    if "model" in keys:
+        duration += f" (measured with {model})"
     return extra, (
-        f"yoloz-train: {where}, so the quickstart: {' '.join(extra)} "
-        "(give experiment=... or model=... to choose; experiment=none is the plain recipe)"
+        f"yoloz-train: {where}, so the quickstart: {' '.join(extra)}, expected duration "
+        f"{duration} (give experiment=... or model=... to choose; experiment=none is the "
+        "plain recipe)"
     )
 
 

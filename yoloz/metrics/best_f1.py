@@ -15,7 +15,12 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["precision_recall_at_best_f1", "top_per_image_and_class", "true_positives_at_50"]
+__all__ = [
+    "confidence_curves",
+    "precision_recall_at_best_f1",
+    "top_per_image_and_class",
+    "true_positives_at_50",
+]
 
 
 def top_per_image_and_class(
@@ -158,10 +163,41 @@ def precision_recall_at_best_f1(
     thresholds = np.unique(scores[in_set])
     if thresholds.size == 0:
         return {f"{k}{suffix}": 0.0 for k in keys}
-    sum_p = np.zeros(thresholds.size)
-    sum_r = np.zeros(thresholds.size)
-    sum_f1 = np.zeros(thresholds.size)
-    for k in classes:
+    p, r, f1 = confidence_curves(scores, tp, labels, gt_per_class, classes, thresholds)
+    sum_p, sum_r, sum_f1 = p.sum(0), r.sum(0), f1.sum(0)
+    best = int(np.argmax(sum_f1))
+    n = classes.size
+    values = (sum_p[best] / n, sum_r[best] / n, sum_f1[best] / n, float(thresholds[best]))
+    return {f"{k}{suffix}": float(v) for k, v in zip(keys, values, strict=True)}
+
+
+def confidence_curves(
+    scores: np.ndarray,
+    tp: np.ndarray,
+    labels: np.ndarray,
+    gt_per_class: np.ndarray,
+    classes: np.ndarray,
+    thresholds: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Precision, recall and F1 of each class when detections below each threshold are dropped.
+
+    A detection counts at a threshold when its score is >= the threshold; precision is 0
+    where no detection counts, recall is 0 for a class without ground truth.
+
+    Args:
+        scores: ``[n]`` confidence of each detection.
+        tp: ``[n]`` whether each detection is a true positive (`true_positives_at_50`).
+        labels: ``[n]`` class of each detection.
+        gt_per_class: ``[num_classes]`` ground truth boxes per class.
+        classes: ``[K]`` class indices, one row each.
+        thresholds: ``[T]`` confidence thresholds.
+
+    Returns:
+        Precision, recall and F1, each ``[K, T]``.
+    """
+    shape = (len(classes), thresholds.size)
+    precision, recall, f1 = np.zeros(shape), np.zeros(shape), np.zeros(shape)
+    for row, k in enumerate(np.asarray(classes).tolist()):
         mine = labels == k
         order = np.argsort(-scores[mine], kind="stable")
         s_desc = scores[mine][order]
@@ -169,12 +205,7 @@ def precision_recall_at_best_f1(
         count = np.searchsorted(-s_desc, -thresholds, side="right")  # detections >= threshold
         hits = cum_tp[count]
         p = np.divide(hits, count, out=np.zeros(thresholds.size), where=count > 0)
-        r = hits / gt_per_class[k]
-        f1 = np.divide(2 * p * r, p + r, out=np.zeros(thresholds.size), where=(p + r) > 0)
-        sum_p += p
-        sum_r += r
-        sum_f1 += f1
-    best = int(np.argmax(sum_f1))
-    n = classes.size
-    values = (sum_p[best] / n, sum_r[best] / n, sum_f1[best] / n, float(thresholds[best]))
-    return {f"{k}{suffix}": float(v) for k, v in zip(keys, values, strict=True)}
+        r = hits / gt_per_class[k] if gt_per_class[k] > 0 else np.zeros(thresholds.size)
+        precision[row], recall[row] = p, r
+        f1[row] = np.divide(2 * p * r, p + r, out=np.zeros(thresholds.size), where=(p + r) > 0)
+    return precision, recall, f1

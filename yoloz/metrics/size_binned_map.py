@@ -13,6 +13,7 @@ from torchmetrics import Metric
 from torchmetrics.utilities.data import dim_zero_cat
 
 from yoloz.metrics.best_f1 import (
+    confidence_curves,
     precision_recall_at_best_f1,
     top_per_image_and_class,
     true_positives_at_50,
@@ -57,7 +58,10 @@ class SizeBinnedMAP(Metric):
 
     Precision, recall and F1 are taken at the single confidence threshold that maximises the
     F1 averaged over classes with ground truth, from COCO's matches at IoU 0.5 (area "all",
-    the ``max_detections`` best per image and class): see `yoloz.metrics.best_f1`.
+    the ``max_detections`` best per image and class): see `yoloz.metrics.best_f1`. The same
+    matches give :attr:`details`' confidence curves: ``confidence_grid [101]`` (0..1) and
+    ``precision_conf``, ``recall_conf``, ``f1_conf`` ``[num_classes, 101]``, each class's
+    figure when detections below the confidence are dropped (F1_curve.png and the like).
 
     States are flat lists of tensors with ``dist_reduce_fx="cat"`` plus per-image counts, so
     they gather across DDP processes (in rank order) and :meth:`compute` rebuilds the images.
@@ -235,6 +239,13 @@ class SizeBinnedMAP(Metric):
                 )
             )
         self.details = self._details(precision, scores, gt_per_class, num_images)
+        grid = np.linspace(0.0, 1.0, 101)
+        curves = confidence_curves(
+            det_scores[kept], tp[kept], det_labels[kept], gt_per_class, all_classes, grid
+        )
+        self.details["confidence_grid"] = torch.from_numpy(grid)
+        for key, curve in zip(("precision_conf", "recall_conf", "f1_conf"), curves, strict=True):
+            self.details[key] = torch.from_numpy(curve)
         return {
             k: torch.as_tensor(v, dtype=torch.float32) if not isinstance(v, Tensor) else v
             for k, v in out.items()

@@ -19,6 +19,10 @@ from typing import Any
 from yoloz.errors import YolozError
 
 RESULTS_FILE = "results.json"
+#: A sweep's record of its failed jobs (written by ``yoloz-train``'s sweep jobs): a JSON list of
+#: ``{"job", "overrides", "status", "error", "job_dir", "time"}``, in the sweep folder and alone
+#: in the failed job's folder.
+FAILED_FILE = "failed.json"
 
 # Figures taken from results.json ``metrics`` (all classes unless the name says ``subset``).
 # ``map50_small_input`` bins objects by their size in network-input pixels (newer files only).
@@ -110,6 +114,39 @@ def find_results(roots: Iterable[Path]) -> list[tuple[Path, Path]]:
         for path in paths:
             found.setdefault(path.resolve(), (root, path))
     return sorted(found.values(), key=lambda pair: pair[1].as_posix())
+
+
+def find_failed_jobs(roots: Iterable[Path]) -> list[dict[str, Any]]:
+    """Reads the failed jobs recorded in every ``failed.json`` at or below the roots.
+
+    A job appears in its sweep's file and in its own folder's: it is listed once (by job
+    folder). A job whose folder holds a ``results.json`` (rerun since, and finished) is not
+    listed. Unreadable files and entries are skipped; they never break the report.
+
+    Args:
+        roots: Folders (searched recursively) or files; missing roots are ignored here.
+
+    Returns:
+        The entries (``job``, ``overrides``, ``status``, ``error``, ``job_dir``), sorted by job
+        folder and job number.
+    """
+    found: dict[str, dict[str, Any]] = {}
+    for root in roots:
+        if not root.is_dir():
+            continue
+        for path in sorted(root.rglob(FAILED_FILE)):
+            try:
+                entries = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            for entry in entries if isinstance(entries, list) else []:
+                if not isinstance(entry, Mapping):
+                    continue
+                job_dir = str(entry.get("job_dir") or path.parent)
+                if (Path(job_dir) / RESULTS_FILE).is_file():
+                    continue
+                found.setdefault(str(Path(job_dir).resolve()), {**entry, "job_dir": job_dir})
+    return sorted(found.values(), key=lambda e: (e["job_dir"], str(e.get("job", ""))))
 
 
 def run_name(root: Path, path: Path) -> str:

@@ -5,7 +5,8 @@ Outputs in the report folder (all regenerated; the same runs give the same bytes
 ====================== ======================================================================
 ``results.csv``        one row per run (`yoloz.report.table.RESULTS_COLUMNS`)
 ``summary.csv``        per variant and scale: n, mean and std of every numeric column
-``report.md``          per scale: mean ± std, Δ to the baseline with its seed σ, verdicts
+``report.md``          per scale: mean ± std, Δ to the baseline with its seed σ, verdicts;
+                       then the sweeps' failed jobs (``failed.json``), if any
 ``ablation.md``        the study's table: figures and ratios to the baseline
 ``ablation.csv``       the same per variant and scale, with stds and run folders
 ``ablation_*.png``     bars, family, tradeoff and ratio plots (`yoloz.report.plots`)
@@ -16,11 +17,19 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from yoloz.report import plots
-from yoloz.report.collect import RESULTS_FILE, ReportError, Run, find_results, read_run
+from yoloz.report.collect import (
+    RESULTS_FILE,
+    ReportError,
+    Run,
+    find_failed_jobs,
+    find_results,
+    read_run,
+)
 from yoloz.report.table import (
     Row,
     ablation_csv,
@@ -55,6 +64,7 @@ class Report:
         use_subset: Whether the ablation table and plots use the class-subset metrics.
         files: The written files, in writing order.
         markdown: The text of ``report.md``.
+        failed: The failed sweep jobs found (`yoloz.report.collect.find_failed_jobs`).
     """
 
     runs: list[Run]
@@ -62,6 +72,31 @@ class Report:
     use_subset: bool
     files: list[Path]
     markdown: str
+    failed: list[dict[str, Any]] = field(default_factory=list)
+
+
+def failed_jobs_markdown(failed: Sequence[dict[str, Any]]) -> str:
+    """The "Failed jobs" section of ``report.md`` (empty text when none failed)."""
+    if not failed:
+        return ""
+
+    def cell(value: Any) -> str:
+        return str(value).replace("|", "\\|").replace("\n", " ")
+
+    lines = [
+        "## Failed jobs",
+        "",
+        f"{len(failed)} sweep job(s) failed and are not in the tables above.",
+        "",
+        "| job | overrides | status | error | folder |",
+        "|---|---|---|---|---|",
+    ]
+    for entry in failed:
+        overrides = " ".join(str(o) for o in entry.get("overrides") or [])
+        values = (entry.get("job", ""), overrides, entry.get("status", ""))
+        values += (entry.get("error", ""), entry.get("job_dir", ""))
+        lines.append("| " + " | ".join(cell(v) for v in values) + " |")
+    return "\n".join(lines) + "\n"
 
 
 def collect_runs(
@@ -124,7 +159,10 @@ def build_report(
     use_subset = prefer_subset and all(run.has_subset for run in runs)
     note = "class subset" if use_subset else "all classes"
     keys = ablation_keys(use_subset)
+    failed = find_failed_jobs(roots)
     markdown = report_markdown(rows)
+    if failed:
+        markdown = markdown.rstrip("\n") + "\n\n" + failed_jobs_markdown(failed)
     out.mkdir(parents=True, exist_ok=True)
     texts = {
         RESULTS_CSV: results_csv(runs),
@@ -144,4 +182,11 @@ def build_report(
     files.append(plots.plot_family(rows, out / FAMILY_PNG))
     files.append(plots.plot_tradeoff(rows, out / TRADEOFF_PNG, note, keys[1]))
     files.append(plots.plot_ratios(rows, out / RATIOS_PNG, keys))
-    return Report(runs=runs, rows=rows, use_subset=use_subset, files=files, markdown=markdown)
+    return Report(
+        runs=runs,
+        rows=rows,
+        use_subset=use_subset,
+        files=files,
+        markdown=markdown,
+        failed=failed,
+    )

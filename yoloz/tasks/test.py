@@ -46,13 +46,18 @@ RESULTS_FILE = "results.json"
 def default_test_callbacks(module: Any, out_dir: str | os.PathLike | None = None) -> list[Any]:
     """The size-binned mAP (table, plots in ``out_dir``) and batch-1 latency callbacks.
 
-    The study's class subset (yellow and blue) is reported when the dataset has both classes.
+    With ``out_dir``, also `~yoloz.callbacks.TestBatchPlot`: the first three test batches'
+    ``val_batch*_labels.jpg`` / ``val_batch*_pred.jpg``. The study's class subset (yellow and
+    blue) is reported when the dataset has both classes.
     """
-    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback
+    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback, TestBatchPlot
     from yoloz.evaluate import default_class_subset
 
     subset = default_class_subset(list(module.hparams.class_names))
-    return [SizeBinnedMAPCallback(class_subset=subset, plot_dir=out_dir), LatencyCallback()]
+    callbacks = [SizeBinnedMAPCallback(class_subset=subset, plot_dir=out_dir), LatencyCallback()]
+    if out_dir is not None:
+        callbacks.append(TestBatchPlot(out_dir))
+    return callbacks
 
 
 def run_test(
@@ -178,6 +183,7 @@ class TestOutputsCallback(L.Callback):
             self.records.append(
                 {
                     "image_id": int(meta["image_id"]),
+                    "file_name": str(meta.get("path", "")),
                     "boxes": pred["boxes"].detach().cpu().double(),
                     "scores": pred["scores"].detach().cpu().double(),
                     "labels": pred["labels"].detach().cpu().long(),
@@ -205,12 +211,17 @@ class TestOutputsCallback(L.Callback):
 def coco_predictions(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     """Detections in COCO results format, ordered by image id then decreasing score.
 
+    The file stays a COCO results list (what ``COCO.loadRes`` reads); each record also carries
+    ``"file_name"``, the image's path, when the record knows it: pycocotools ignores the extra
+    key, and a reader without the data set's index can still tell which image a box is on.
+
     Args:
-        records: Per image ``{"image_id", "boxes" [n, 4] xyxy, "scores" [n], "labels" [n]}``.
+        records: Per image ``{"image_id", "boxes" [n, 4] xyxy, "scores" [n], "labels" [n]}``
+            and optionally ``"file_name"`` (the image's path).
 
     Returns:
-        ``[{"image_id", "category_id", "bbox": [x, y, w, h], "score"}, ...]``; duplicate
-        image ids (DDP padding repeats images) are kept once.
+        ``[{"image_id", "category_id", "bbox": [x, y, w, h], "score"[, "file_name"]}, ...]``;
+        duplicate image ids (DDP padding repeats images) are kept once.
     """
     out: list[dict[str, Any]] = []
     seen: set[int] = set()
@@ -222,17 +233,19 @@ def coco_predictions(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any
         boxes = torch.as_tensor(record["boxes"]).reshape(-1, 4).tolist()
         scores = torch.as_tensor(record["scores"]).reshape(-1).tolist()
         labels = torch.as_tensor(record["labels"]).reshape(-1).tolist()
+        file_name = record.get("file_name")
         for (x1, y1, x2, y2), score, label in sorted(
             zip(boxes, scores, labels, strict=True), key=lambda t: -t[1]
         ):
-            out.append(
-                {
-                    "image_id": image_id,
-                    "category_id": int(label),
-                    "bbox": [round(x1, 3), round(y1, 3), round(x2 - x1, 3), round(y2 - y1, 3)],
-                    "score": round(float(score), 5),
-                }
-            )
+            row = {
+                "image_id": image_id,
+                "category_id": int(label),
+                "bbox": [round(x1, 3), round(y1, 3), round(x2 - x1, 3), round(y2 - y1, 3)],
+                "score": round(float(score), 5),
+            }
+            if file_name:
+                row["file_name"] = str(file_name)
+            out.append(row)
     return out
 
 
@@ -364,7 +377,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         )
     log.info("testing %s on %s", ckpt, origin)
     out_dir = Path(str(cfg.paths.output_dir))
-    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback
+    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback, TestBatchPlot
 
     map_callback = SizeBinnedMAPCallback(
         class_subset=subset,
@@ -380,6 +393,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         channels_last=bool(cfg.latency.channels_last),
     )
     outputs = TestOutputsCallback(out_dir, map_callback)
+    batch_plot = TestBatchPlot(out_dir, num_batches=3 if cfg.plots else 0)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     resolved["data"] = {
         **node,
@@ -393,9 +407,10 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         cfg.trainer,
         out_dir,
         config=resolved,
-        callbacks=[map_callback, latency_callback, outputs],
+        callbacks=[map_callback, latency_callback, outputs, batch_plot],
     )
-    results = add_test_details(results, outputs, ckpt, subset, out_dir)
+    extra = [p.name for p in batch_plot.paths]
+    results = add_test_details(results, outputs, ckpt, subset, out_dir, extra)
     print(summary_line(results, out_dir))
     return results
 
@@ -406,8 +421,14 @@ def add_test_details(
     ckpt: Path,
     subset: Sequence[str] | None,
     out_dir: Path,
+    extra_files: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Adds the checkpoint, class subset, image count and file list to ``results.json``."""
+    """Adds the checkpoint, class subset, image count and file list to ``results.json``.
+
+    The file list: ``results.json``, ``predictions.json``, ``metrics.csv``, the mAP
+    callback's plots (PR, F1/P/R-confidence curves, mAP by size, confusion matrix) and
+    ``extra_files`` (the ``val_batch*`` mosaics), those that exist.
+    """
     callback = outputs.map_callback
     results["checkpoint"] = str(ckpt)
     results["class_subset"] = list(subset) if subset else None
@@ -415,6 +436,7 @@ def add_test_details(
         results["num_images"] = int(callback.details["test"]["num_images"])
     files = [RESULTS_FILE, PREDICTIONS_FILE, METRICS_FILE]
     files += [Path(p).name for p in callback.plot_paths.values()]
+    files += list(extra_files)
     results["files"] = [
         name for name in files if (out_dir / name).is_file() or name == RESULTS_FILE
     ]

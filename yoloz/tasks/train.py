@@ -16,13 +16,14 @@ from typing import Any
 import lightning as L
 import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
-from lightning.pytorch.callbacks import Callback, ProgressBar
+from lightning.pytorch.callbacks import Callback, ModelSummary, ProgressBar
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from yoloz.callbacks import AutoAnchor, LatencyCallback
 from yoloz.callbacks.csv_history import CSVHistory
 from yoloz.callbacks.interrupt import InterruptCheckpoint
 from yoloz.callbacks.progress import EpochProgressBar
+from yoloz.callbacks.summary import DetectorSummary
 from yoloz.checkpoint import load_checkpoint_file, to_plain
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.module import YoloZModule
@@ -181,7 +182,9 @@ def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -
     """The configured callbacks plus the run's own.
 
     The run's own: config and anchors files, the CSV history, the interrupt checkpoint and,
-    with the progress bar enabled and none configured, `EpochProgressBar`.
+    with the progress bar enabled and none configured, `EpochProgressBar`; with the model
+    summary enabled and none configured, `DetectorSummary` (Lightning rejects a summary
+    callback under ``trainer.enable_model_summary=false``).
     """
     callbacks = instantiate_group(cfg.get("callbacks"))
     callbacks.append(RunFolderCallback(out_dir, resolved))
@@ -191,6 +194,9 @@ def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -
     wants_bar = bool(cfg.trainer.get("enable_progress_bar", True))
     if wants_bar and not any(isinstance(c, ProgressBar) for c in callbacks):
         callbacks.append(EpochProgressBar())
+    wants_summary = bool(cfg.trainer.get("enable_model_summary", True))
+    if wants_summary and not any(isinstance(c, ModelSummary) for c in callbacks):
+        callbacks.append(DetectorSummary())
     return callbacks
 
 

@@ -11,7 +11,8 @@ batch_size: ${oc.select:batch_size,16}
 num_workers: ${oc.select:workers,2}
 hyp: ${oc.select:hyp,null}
 rect_val: true
-cache_images: false
+cache_images: false  # false, ram or disk (resized train images; disk: in yoloz's cache dir)
+reduced_decode: false  # decode large train JPEGs at 1/2, 1/4 or 1/8 size (faster; README)
 pin_memory: true
 persistent_workers: true
 seed: ${oc.select:seed,0}

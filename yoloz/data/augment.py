@@ -264,6 +264,7 @@ def random_perspective(
     scale: float = 0.0,
     shear: float = 0.0,
     perspective: float = 0.0,
+    matrix: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, FilterCounts]:
     """Random affine/perspective warp of an image and its boxes, then the box filter.
 
@@ -278,13 +279,16 @@ def random_perspective(
         scale: See :func:`perspective_matrix`.
         shear: See :func:`perspective_matrix`.
         perspective: See :func:`perspective_matrix`.
+        matrix: The float64 [3, 3] warp, already drawn by :func:`perspective_matrix` with the
+            same arguments (nothing is drawn from ``rng`` then); None draws it here.
 
     Returns:
         Warped uint8 [H, W, 3], surviving labels float32 [m, 5] clipped to the image, counts.
     """
-    matrix, gain = perspective_matrix(
-        img.shape[:2], out_shape, rng, degrees, translate, scale, shear, perspective
-    )
+    if matrix is None:
+        matrix, _ = perspective_matrix(
+            img.shape[:2], out_shape, rng, degrees, translate, scale, shear, perspective
+        )
     h_out, w_out = out_shape
     border = (PAD_VALUE, PAD_VALUE, PAD_VALUE)
     if perspective:
@@ -298,6 +302,35 @@ def random_perspective(
     keep, counts = filter_boxes(warped, clipped, box_filter)
     kept = np.concatenate([labels[keep, :1], clipped[keep]], 1).astype(np.float32)
     return out, kept, counts
+
+
+def source_window(
+    matrix: np.ndarray, out_shape: tuple[int, int], margin: float = 3.0
+) -> tuple[float, float, float, float] | None:
+    """The part of the source image a warp by ``matrix`` into ``out_shape`` can read.
+
+    The output rectangle is mapped back through the inverse warp; its bounding box, widened by
+    ``margin`` pixels for the bilinear neighbours and OpenCV's fixed-point coordinates, holds
+    every source pixel that influences the output. A mosaic tile outside it need not be decoded.
+
+    Args:
+        matrix: float [3, 3] source -> output.
+        out_shape: Output (height, width).
+        margin: Pixels added on every side.
+
+    Returns:
+        (x1, y1, x2, y2) in source pixels, or None when the inverse warp is not bounded there
+        (a perspective whose horizon crosses the output).
+    """
+    h, w = out_shape
+    corners = np.array([[0, 0, 1], [w, 0, 1], [0, h, 1], [w, h, 1]], np.float64)
+    src = corners @ np.linalg.inv(matrix).T
+    if not (src[:, 2] > 1e-9).all() and not (src[:, 2] < -1e-9).all():
+        return None
+    xy = src[:, :2] / src[:, 2:3]
+    x1, y1 = xy.min(0) - margin
+    x2, y2 = xy.max(0) + margin
+    return float(x1), float(y1), float(x2), float(y2)
 
 
 # --------------------------------------------------------------------------- photometric
@@ -327,38 +360,45 @@ def augment_hsv(
     if not (hgain or sgain or vgain):
         return img
     gh, gs, gv = rng.uniform(-1, 1, 3) * (hgain, sgain, vgain) + 1
-    hue, sat, val = cv2.split(cv2.cvtColor(img, cv2.COLOR_BGR2HSV))
     ramp = np.arange(256, dtype=np.float64)
-    lut_h = ((ramp * gh) % 180).astype(np.uint8)
-    lut_s = np.clip(ramp * gs, 0, 255).astype(np.uint8)
-    lut_v = np.clip(ramp * gv, 0, 255).astype(np.uint8)
-    hsv = cv2.merge((cv2.LUT(hue, lut_h), cv2.LUT(sat, lut_s), cv2.LUT(val, lut_v)))
+    lut = np.empty((256, 1, 3), np.uint8)
+    lut[:, 0, 0] = (ramp * gh) % 180
+    lut[:, 0, 1] = np.clip(ramp * gs, 0, 255)
+    lut[:, 0, 2] = np.clip(ramp * gv, 0, 255)
+    # One 3-channel table lookup does what a split, three lookups and a merge would.
+    hsv = cv2.LUT(cv2.cvtColor(img, cv2.COLOR_BGR2HSV), lut)
     cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR, dst=img)
     return img
 
 
-def flip_horizontal(img: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def flip_horizontal(
+    img: np.ndarray, labels: np.ndarray, contiguous: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """Mirrors left-right.
 
     Args:
         img: uint8 [h, w, 3].
         labels: float32 [n, 5] (class, x1, y1, x2, y2) pixels.
+        contiguous: Return a contiguous copy; False returns a view, for a caller that copies
+            the image anyway (the training pipeline's final HWC -> CHW copy).
 
     Returns:
-        Flipped image (contiguous) and labels.
+        Flipped image and labels.
     """
     w = img.shape[1]
     out = labels.copy()
     out[:, 1], out[:, 3] = w - labels[:, 3], w - labels[:, 1]
-    return np.ascontiguousarray(img[:, ::-1]), out
+    return (cv2.flip(img, 1) if contiguous else img[:, ::-1]), out
 
 
-def flip_vertical(img: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mirrors top-bottom; same layout as :func:`flip_horizontal`."""
+def flip_vertical(
+    img: np.ndarray, labels: np.ndarray, contiguous: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mirrors top-bottom; same arguments as :func:`flip_horizontal`."""
     h = img.shape[0]
     out = labels.copy()
     out[:, 2], out[:, 4] = h - labels[:, 4], h - labels[:, 2]
-    return np.ascontiguousarray(img[::-1]), out
+    return (cv2.flip(img, 0) if contiguous else img[::-1]), out
 
 
 def mixup(

@@ -16,6 +16,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSamp
 
 from yoloz.checkpoint import to_plain
 from yoloz.data.augment import FilterCounts
+from yoloz.data.cache import cache_mode
 from yoloz.data.dataset import ImageFolderDataset, YoloDataset, collate
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import DataConfig, SplitIndex, load_data_config, scan_split
@@ -136,7 +137,13 @@ class YoloDataModule(L.LightningDataModule):
         val_batch_size: Evaluation batch size; default ``batch_size``.
         rect_val: Evaluate batches of similar aspect ratio at their stride-aligned shape instead
             of padding every image to a square.
-        cache_images: Keep resized training images in memory.
+        cache_images: Cache the resized training images: ``"ram"`` (or True), ``"disk"``
+            (``.npy`` files under ``yoloz.paths.cache_dir()/images``, never beside the data) or
+            False/None (decode every time); see `yoloz.data.cache`.
+        reduced_decode: Decode training JPEGs at a reduced size (libjpeg's DCT scaling) when
+            that still holds ``img_size``: much faster for images far larger than the network
+            input, same boxes, pixels that differ by the resampling. Default False (YOLOv5's
+            full decode).
         pin_memory: Pin batches when a CUDA device is present.
         persistent_workers: Keep workers alive between epochs (when ``num_workers > 0``).
         stride: The model's input multiple (`Detector.size_divisibility`; the commands pass
@@ -161,7 +168,7 @@ class YoloDataModule(L.LightningDataModule):
         hyp: Mapping[str, Any] | None = None,
         val_batch_size: int | None = None,
         rect_val: bool = True,
-        cache_images: bool = False,
+        cache_images: bool | str | None = False,
         pin_memory: bool = True,
         persistent_workers: bool = True,
         stride: int | None = None,
@@ -171,6 +178,7 @@ class YoloDataModule(L.LightningDataModule):
         scan_cache: bool = True,
         progress: bool = True,
         path: str | os.PathLike | None = None,
+        reduced_decode: bool = False,
     ) -> None:
         super().__init__()
         if path is not None:
@@ -185,7 +193,8 @@ class YoloDataModule(L.LightningDataModule):
         self.num_workers = int(num_workers)
         self.hyp = complete_hyp(hyp)
         self.rect_val = rect_val
-        self.cache_images = cache_images
+        self.cache_images = cache_mode(cache_images)
+        self.reduced_decode = bool(reduced_decode)
         self.pin_memory = pin_memory
         self.persistent_workers = persistent_workers
         self.stride = int(stride)
@@ -294,8 +303,9 @@ class YoloDataModule(L.LightningDataModule):
                 stride=self.stride,
                 rect=self.rect_val,
                 batch_size=self.val_batch_size,
-                cache_images=self.cache_images and split == "train",
+                cache_images=self.cache_images if split == "train" else None,
                 seed=self.seed,
+                reduced_decode=self.reduced_decode and split == "train",
             )
         self._datasets[split] = dataset
         return dataset

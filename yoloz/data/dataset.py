@@ -28,8 +28,11 @@ from yoloz.data.augment import (
     flip_vertical,
     letterbox,
     mixup,
+    perspective_matrix,
     random_perspective,
+    source_window,
 )
+from yoloz.data.cache import DiskImageCache, build_ram_cache, cache_mode
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import IMAGE_SUFFIXES, SplitIndex, list_images
 from yoloz.schema import complete_hyp
@@ -38,20 +41,55 @@ _COUNTER_SLOTS = 65
 """Rows of the shared drop counters: row 0 for the main process, 1.. for loader workers."""
 
 
-def read_image(path: Path) -> np.ndarray:
+_REDUCED_READ = {
+    1: cv2.IMREAD_COLOR,
+    2: cv2.IMREAD_REDUCED_COLOR_2,
+    4: cv2.IMREAD_REDUCED_COLOR_4,
+    8: cv2.IMREAD_REDUCED_COLOR_8,
+}
+"""OpenCV read mode per JPEG downscale factor (libjpeg's DCT scaling: 1/2, 1/4, 1/8)."""
+
+JPEG_SUFFIXES = (".jpg", ".jpeg")
+"""Files whose decoder can shrink while decoding (`read_image`'s ``reduce``)."""
+
+
+def read_image(path: Path, reduce: int = 1) -> np.ndarray:
     """Reads an image as uint8 [h, w, 3] BGR (EXIF orientation applied).
+
+    Args:
+        path: Image file.
+        reduce: 1, 2, 4 or 8: decode a JPEG at 1/reduce of its size (each side rounded up), as
+            libjpeg's DCT scaling does, which costs a fraction of a full decode.
 
     Raises:
         DatasetError: The file cannot be decoded.
     """
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = cv2.imread(str(path), _REDUCED_READ[reduce])
     if img is None:
         raise DatasetError(f"{path}: cannot be decoded (changed since the scan?)")
     return img
 
 
+def jpeg_reduction(shape: tuple[int, int], target: tuple[int, int]) -> int:
+    """The largest DCT downscale factor (1, 2, 4, 8) that keeps an image at least ``target``.
+
+    Args:
+        shape: (height, width) of the stored image.
+        target: (height, width) the image is resized to afterwards.
+
+    Returns:
+        The factor k with ceil(h / k) >= target height and ceil(w / k) >= target width, so the
+        reduced decode is only ever shrunk, never enlarged, to the target.
+    """
+    (h, w), (th, tw) = shape, target
+    for k in (8, 4, 2):
+        if -(-h // k) >= th and -(-w // k) >= tw:
+            return k
+    return 1
+
+
 def to_chw_rgb(img: np.ndarray) -> torch.Tensor:
-    """uint8 [h, w, 3] BGR -> uint8 tensor [3, h, w] RGB."""
+    """uint8 [h, w, 3] BGR (any strides, e.g. a flipped view) -> uint8 tensor [3, h, w] RGB."""
     return torch.from_numpy(np.ascontiguousarray(img[:, :, ::-1].transpose(2, 0, 1)))
 
 
@@ -120,8 +158,19 @@ class YoloDataset(Dataset):
         stride: Largest model stride.
         rect: Evaluation only: batch images of similar aspect ratio with per-batch shapes.
         batch_size: Batch size used to compute the rectangular shapes.
-        cache_images: Keep the resized images in memory (loaded at construction).
+        cache_images: Resized images cached at construction: ``"ram"`` (or True) in memory,
+            ``"disk"`` as ``.npy`` files in ``cache_root`` (`yoloz.data.cache`); None or False:
+            decoded at every use. Only the training pipeline reads the cache.
         seed: Base seed of the augmentation.
+        reduced_decode: Decode JPEGs at 1/2, 1/4 or 1/8 of their size (libjpeg's DCT scaling)
+            when that still holds ``img_size``, then resize as usual: much faster for large
+            images, the same boxes, pixels that differ by the resampling (README, Data loading
+            speed). False: the full decode YOLOv5 does.
+        cache_root: Folder of the disk cache; default ``yoloz.paths.cache_dir()/images``.
+
+    Raises:
+        DatasetError: ``cache_images`` is not one of the values above, the disk cache cannot be
+            written, or the RAM cache cannot fit into the available memory.
     """
 
     def __init__(
@@ -133,8 +182,10 @@ class YoloDataset(Dataset):
         stride: int = 32,
         rect: bool = False,
         batch_size: int = 16,
-        cache_images: bool = False,
+        cache_images: bool | str | None = None,
         seed: int = 0,
+        reduced_decode: bool = False,
+        cache_root: str | os.PathLike | None = None,
     ) -> None:
         if img_size % stride:
             raise ValueError(f"img_size {img_size} is not a multiple of the stride {stride}")
@@ -144,7 +195,13 @@ class YoloDataset(Dataset):
         self.hyp = complete_hyp(hyp)
         self.stride = stride
         self.seed = seed
+        self.reduced_decode = bool(reduced_decode)
+        self.cache_mode = cache_mode(cache_images)
         self.box_filter = BoxFilter.from_hyp(self.hyp)
+        self._mosaic_p = float(self.hyp["mosaic"])
+        self._mixup_p = float(self.hyp["mixup"])
+        self._hsv = (float(self.hyp["hsv_h"]), float(self.hyp["hsv_s"]), float(self.hyp["hsv_v"]))
+        self._flip_p = (float(self.hyp["flipud"]), float(self.hyp["fliplr"]))
         n = len(index)
         if rect and not augment:
             self.order, self.batch_shapes = rect_batch_shapes(
@@ -155,11 +212,20 @@ class YoloDataset(Dataset):
             self.batch_shapes = np.full((n, 2), img_size, np.int64)
         self._mosaic_on = torch.ones(1, dtype=torch.int64).share_memory_()
         self._drops = torch.zeros(_COUNTER_SLOTS, 5, dtype=torch.int64).share_memory_()
+        self._drops_view: tuple[int, np.ndarray] | None = None
         self._rng: np.random.Generator | None = None
         self._rng_key: tuple[int, int] | None = None
         self._cache: list[np.ndarray] | None = None
-        if cache_images:
-            self._cache = [self._load_resized(i, use_cache=False) for i in range(n)]
+        self._disk: DiskImageCache | None = None
+        what = f"{index.split} image cache"
+        if self.cache_mode == "ram":
+            self._cache = build_ram_cache(self.decode_resized, n, self._cached_bytes(), what)
+        elif self.cache_mode == "disk":
+            variant = f"{img_size}-{self._interpolation_name()}-" + (
+                "reduced" if self.reduced_decode else "full"
+            )
+            self._disk = DiskImageCache(index.image_files, variant, cache_root)
+            self._disk.fill(self.decode_resized, what)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -195,24 +261,69 @@ class YoloDataset(Dataset):
         return self._rng
 
     def _count(self, counts: FilterCounts) -> None:
+        # A numpy view of the shared counters (made once per process: a worker's tensor is its
+        # own handle on the shared memory) adds without a torch dispatch per sample.
+        pid = os.getpid()
+        if self._drops_view is None or self._drops_view[0] != pid:
+            self._drops_view = (pid, self._drops.numpy())
         info = get_worker_info()
         slot = 0 if info is None else 1 + info.id % (_COUNTER_SLOTS - 1)
-        self._drops[slot] += torch.from_numpy(counts.as_array())
+        self._drops_view[1][slot] += counts.as_array()
 
     # ----------------------------------------------------------------- loading
 
-    def _load_resized(self, i: int, use_cache: bool = True) -> np.ndarray:
-        """Image ``i`` resized so its long side is ``img_size``; uint8 [h, w, 3] BGR."""
-        if use_cache and self._cache is not None:
+    def _interpolation_name(self) -> str:
+        return "linear" if self.augment else "area"
+
+    def _target_size(self, h0: int, w0: int) -> tuple[int, int]:
+        """(width, height) of an h0 x w0 image with its long side at ``img_size``."""
+        r = self.img_size / max(h0, w0)
+        return max(1, round(w0 * r)), max(1, round(h0 * r))
+
+    def _cached_bytes(self) -> int:
+        sizes = [self._target_size(int(h), int(w)) for h, w in self.index.shapes]
+        return sum(3 * w * h for w, h in sizes)
+
+    def load_resized(self, i: int) -> np.ndarray:
+        """Image ``i`` resized so its long side is ``img_size`` (from the cache, if any).
+
+        Returns:
+            uint8 [h, w, 3] BGR; a cached image is shared, so it must not be modified.
+        """
+        if self._cache is not None:
             return self._cache[i]
-        img = read_image(self.index.image_files[i])
+        if self._disk is not None:
+            return self._disk.load(i, self.decode_resized)
+        return self.decode_resized(i)
+
+    def decode_resized(self, i: int) -> np.ndarray:
+        """Image ``i`` decoded and resized so its long side is ``img_size``; uint8 [h, w, 3].
+
+        Training resizes bilinearly (as YOLOv5); evaluation shrinks with area averaging. With
+        ``reduced_decode`` a JPEG is decoded at the smallest DCT scale that still holds the
+        target size, then resized to exactly the size a full decode would give.
+        """
+        path = self.index.image_files[i]
+        reduce = 1
+        if self.reduced_decode and path.suffix.lower() in JPEG_SUFFIXES:
+            h0, w0 = (int(v) for v in self.index.shapes[i])
+            size = self._target_size(h0, w0)
+            reduce = jpeg_reduction((h0, w0), (size[1], size[0]))
+        if reduce > 1:
+            img = read_image(path, reduce)
+            if img.shape[:2] == (-(-h0 // reduce), -(-w0 // reduce)):
+                if img.shape[:2] != (size[1], size[0]):
+                    img = cv2.resize(img, size, interpolation=self._interpolation(0.5))
+                return img
+        img = read_image(path)  # also when a reduced read disagrees with the scanned shape
         h0, w0 = img.shape[:2]
         r = self.img_size / max(h0, w0)
         if r != 1:
-            interpolation = cv2.INTER_LINEAR if (self.augment or r > 1) else cv2.INTER_AREA
-            size = (max(1, round(w0 * r)), max(1, round(h0 * r)))
-            img = cv2.resize(img, size, interpolation=interpolation)
+            img = cv2.resize(img, self._target_size(h0, w0), interpolation=self._interpolation(r))
         return img
+
+    def _interpolation(self, r: float) -> int:
+        return cv2.INTER_LINEAR if (self.augment or r > 1) else cv2.INTER_AREA
 
     def _pixel_labels(self, i: int, img: np.ndarray) -> np.ndarray:
         h, w = img.shape[:2]
@@ -248,47 +359,46 @@ class YoloDataset(Dataset):
 
     def _train_sample(self, i: int) -> dict[str, Any]:
         rng = self._generator()
-        hyp = self.hyp
-        use_mosaic = self.mosaic_enabled and rng.random() < float(hyp["mosaic"])
+        use_mosaic = self.mosaic_enabled and rng.random() < self._mosaic_p
         meta = self._base_meta(i)
         if use_mosaic:
             img, labels = self._mosaic(i, rng)
             meta.update(ratio=(1.0, 1.0), pad=(0, 0), mosaic=True)
-            if rng.random() < float(hyp["mixup"]):
+            if rng.random() < self._mixup_p:
                 other = int(rng.integers(len(self)))
                 img2, labels2 = self._mosaic(other, rng)
                 img, labels = mixup(img, labels, img2, labels2, rng)
         else:
             img, labels, ratio, pad = self._single(i, rng)
             meta.update(ratio=ratio, pad=pad, mosaic=False)
-        augment_hsv(
-            img,
-            rng,
-            float(hyp["hsv_h"]),
-            float(hyp["hsv_s"]),
-            float(hyp["hsv_v"]),
-        )
-        if rng.random() < float(hyp["flipud"]):
-            img, labels = flip_vertical(img, labels)
-        if rng.random() < float(hyp["fliplr"]):
-            img, labels = flip_horizontal(img, labels)
+        augment_hsv(img, rng, *self._hsv)
+        # Flips are views; the one copy is the HWC BGR -> CHW RGB conversion below.
+        if rng.random() < self._flip_p[0]:
+            img, labels = flip_vertical(img, labels, contiguous=False)
+        if rng.random() < self._flip_p[1]:
+            img, labels = flip_horizontal(img, labels, contiguous=False)
         return {"image": to_chw_rgb(img), "labels": labels, "meta": meta}
 
+    def _warp_ranges(self) -> dict[str, float]:
+        return {
+            k: float(self.hyp[k]) for k in ("degrees", "translate", "scale", "shear", "perspective")
+        }
+
     def _warp(
-        self, img: np.ndarray, labels: np.ndarray, rng: np.random.Generator
+        self,
+        img: np.ndarray,
+        labels: np.ndarray,
+        rng: np.random.Generator,
+        matrix: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        hyp = self.hyp
         out, kept, counts = random_perspective(
             img,
             labels,
             (self.img_size, self.img_size),
             rng,
             self.box_filter,
-            degrees=float(hyp["degrees"]),
-            translate=float(hyp["translate"]),
-            scale=float(hyp["scale"]),
-            shear=float(hyp["shear"]),
-            perspective=float(hyp["perspective"]),
+            matrix=matrix,
+            **self._warp_ranges(),
         )
         self._count(counts)
         return out, kept
@@ -296,7 +406,7 @@ class YoloDataset(Dataset):
     def _single(
         self, i: int, rng: np.random.Generator
     ) -> tuple[np.ndarray, np.ndarray, tuple[float, float], tuple[int, int]]:
-        resized = self._load_resized(i)
+        resized = self.load_resized(i)
         img, ratio, pad = letterbox(resized, self.img_size, scale_up=False)
         labels = self._pixel_labels(i, resized)
         labels[:, [1, 3]] = labels[:, [1, 3]] * ratio[0] + pad[0]
@@ -306,25 +416,49 @@ class YoloDataset(Dataset):
         img, labels = self._warp(img, labels, rng)
         return img, labels, total_ratio, pad
 
+    def _tile_shape(self, i: int) -> tuple[int, int]:
+        """(height, width) that `load_resized` gives for image ``i``, without decoding it."""
+        if self._cache is not None:
+            return self._cache[i].shape[:2]
+        h0, w0 = (int(v) for v in self.index.shapes[i])
+        w, h = self._target_size(h0, w0)
+        return h, w
+
     def _mosaic(self, i: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Four images around a random centre of a 2s x 2s canvas, warped to s x s."""
+        """Four images around a random centre of a 2s x 2s canvas, warped to s x s.
+
+        The warp is drawn before the tiles are read (the random draws keep their order), so a
+        tile that lies outside the part of the canvas the warp reads is not decoded: its
+        pixels could not reach the output, which is bit-identical either way.
+        """
         s = self.img_size
         xc, yc = (int(v) for v in rng.uniform(s / 2, 3 * s / 2, 2))
         tiles = [i, *rng.integers(0, len(self), 3).tolist()]
+        matrix, _ = perspective_matrix((2 * s, 2 * s), (s, s), rng, **self._warp_ranges())
+        window = source_window(matrix, (s, s))
         canvas = np.full((2 * s, 2 * s, 3), PAD_VALUE, np.uint8)
         all_labels = []
         for corner, tile in enumerate(tiles):
-            img = self._load_resized(int(tile))
-            h, w = img.shape[:2]
+            tile = int(tile)
+            h, w = self._tile_shape(tile)
             (x1a, y1a, x2a, y2a), (x1b, y1b, x2b, y2b) = _mosaic_regions(corner, xc, yc, w, h, s)
-            canvas[y1a:y2a, x1a:x2a] = img[y1b:y2b, x1b:x2b]
-            labels = self._pixel_labels(int(tile), img)
+            seen = window is None or (
+                x1a < window[2] and x2a > window[0] and y1a < window[3] and y2a > window[1]
+            )
+            if seen and x2a > x1a and y2a > y1a:
+                img = self.load_resized(tile)
+                if img.shape[:2] != (h, w):  # the file changed since the scan
+                    h, w = img.shape[:2]
+                    regions = _mosaic_regions(corner, xc, yc, w, h, s)
+                    (x1a, y1a, x2a, y2a), (x1b, y1b, x2b, y2b) = regions
+                canvas[y1a:y2a, x1a:x2a] = img[y1b:y2b, x1b:x2b]
+            labels = normalised_to_pixels(self.index.labels[tile], w, h)
             labels[:, [1, 3]] += x1a - x1b
             labels[:, [2, 4]] += y1a - y1b
             all_labels.append(labels)
         labels = np.concatenate(all_labels, 0)
         labels[:, 1:] = labels[:, 1:].clip(0, 2 * s)
-        return self._warp(canvas, labels, rng)
+        return self._warp(canvas, labels, rng, matrix)
 
 
 def _mosaic_regions(

@@ -37,6 +37,18 @@ hide_conf: false
 # Box line width in pixels; null scales it with the image size.
 line_width: null
 
+# Sliced inference (yoloz.slicing): tiles of `size` original pixels sharing `overlap` of their
+# side, each letterboxed to img_size, plus the whole image (`full`), merged by class-aware NMS
+# at `merge_iou` (null: iou_thres; `agnostic`: across classes). `slice=true` turns it on:
+#   yoloz-detect ckpt=best.ckpt source=frames/ slice=true slice.size=640 slice.overlap=0.2
+slice:
+  enabled: false
+  size: 640
+  overlap: 0.2
+  full: true
+  merge_iou: null
+  agnostic: false
+
 out_dir: ${paths.output_dir}
 paths:
   runs_dir: runs/detect

@@ -46,6 +46,18 @@ latency:
 
 plots: true
 
+# Sliced inference (yoloz.slicing) on each test image at its full resolution: tiles of `size`
+# original pixels sharing `overlap` of their side, each letterboxed to img_size, plus the whole
+# image (`full`), merged by class-aware NMS at `merge_iou` (null: iou_thres). Turned on by
+#   yoloz-test ckpt=best.ckpt slice=true slice.size=640 slice.overlap=0.2
+slice:
+  enabled: false
+  size: 640
+  overlap: 0.2
+  full: true
+  merge_iou: null
+  agnostic: false
+
 paths:
   runs_dir: runs/test
   output_dir: ${hydra:runtime.output_dir}

@@ -50,6 +50,7 @@ from yoloz.ops import (
     detections_to_original,
     non_max_suppression,
 )
+from yoloz.slicing import SliceOptions, predict_sliced, slice_options
 from yoloz.viz import class_colors, draw_detections
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v", ".mpg", ".mpeg", ".wmv", ".webm")
@@ -267,6 +268,9 @@ class Predictor:
         batch_size: Most images per forward pass.
         fuse: Fold BatchNorm into the convolutions (checkpoints only; a given model is never
             modified that way).
+        slice: Sliced inference (`yoloz.slicing`): a `~yoloz.slicing.SliceOptions`, a mapping
+            of its fields, or True for its defaults (640 px tiles, overlap 0.2, plus the whole
+            image); None or False runs each image whole.
 
     Raises:
         CheckpointError: If the checkpoint is missing, unsafe or not a yoloz checkpoint.
@@ -288,6 +292,7 @@ class Predictor:
         classes: Sequence[int] | None = None,
         batch_size: int = DEFAULT_BATCH_SIZE,
         fuse: bool = True,
+        slice: SliceOptions | Mapping[str, Any] | bool | None = None,
     ) -> None:
         from yoloz.evaluate import load_for_inference, resolve_device
 
@@ -333,6 +338,8 @@ class Predictor:
         self.multi_label = bool(multi_label)
         self.agnostic = bool(agnostic)
         self.classes = None if classes is None else [int(c) for c in classes]
+        #: Sliced inference of `predict` (None: each image whole).
+        self.slice: SliceOptions | None = slice_options(slice)
         self.batch_size = max(1, int(batch_size))
 
     @classmethod
@@ -372,12 +379,29 @@ class Predictor:
 
         Returns:
             One `Detections` for one image, a list (same order) for a list or batch; boxes in
-            the pixels of each original image.
+            the pixels of each original image. With `slice` set, each image is detected in
+            tiles and whole (`yoloz.slicing.predict_sliced`).
 
         Raises:
             SourceError: If a path cannot be read as an image.
             ValueError: If an array is not uint8 ``[h, w, 3]``.
         """
+        if self.slice is None:
+            return self.predict_unsliced(images, bgr=bgr)
+        batched = isinstance(images, list | tuple) or (
+            isinstance(images, np.ndarray) and images.ndim == 4
+        )
+        items = list(images) if batched else [images]
+        results = []
+        for item in items:
+            img_bgr, path = self._original(item, bgr)
+            results.append(predict_sliced(self, img_bgr, self.slice, path))
+        return results if batched else results[0]
+
+    def predict_unsliced(
+        self, images: ImageInput | Sequence[ImageInput], bgr: bool = False
+    ) -> Detections | list[Detections]:
+        """As `predict`, each image whole whatever `slice` says (the passes of slicing)."""
         batched = isinstance(images, list | tuple) or (
             isinstance(images, np.ndarray) and images.ndim == 4
         )
@@ -408,16 +432,17 @@ class Predictor:
                         results[i] = det
         return results if batched else results[0]  # type: ignore[return-value]
 
+    def _original(self, image: ImageInput, bgr: bool) -> tuple[np.ndarray, str | None]:
+        """One image as uint8 ``[h, w, 3]`` BGR, and its path when it was given as one."""
+        if isinstance(image, str | os.PathLike):
+            return read_image_bgr(Path(image)), str(image)
+        if type(image).__module__.startswith("PIL."):
+            image, bgr = np.asarray(image.convert("RGB")), False
+        return as_bgr(image, bgr), None
+
     def _sample(self, image: ImageInput, bgr: bool) -> dict[str, Any]:
         """One image as the prediction dataset's sample: letterboxed ``[3, H, W]`` and meta."""
-        path = None
-        if isinstance(image, str | os.PathLike):
-            path = str(image)
-            img_bgr = read_image_bgr(Path(image))
-        else:
-            if type(image).__module__.startswith("PIL."):
-                image, bgr = np.asarray(image.convert("RGB")), False
-            img_bgr = as_bgr(image, bgr)
+        img_bgr, path = self._original(image, bgr)
         # The data pipeline works on BGR (OpenCV's order); to_chw_rgb flips to the model's RGB.
         img, ratio, pad = letterbox(img_bgr, self.img_size, auto=True, stride=self.stride)
         meta = {"path": path, "orig_shape": tuple(img_bgr.shape[:2]), "ratio": ratio, "pad": pad}

@@ -39,11 +39,16 @@ DATA_FILE_OPTION = "yolo"
 
 DATA_FILE_KEY = "path"
 
+#: The sliced-inference node of ``yoloz-detect`` and ``yoloz-test`` (``slice=true``).
+SLICE_KEY = "slice"
+
 
 def normalise_overrides(overrides: Sequence[str]) -> list[str]:
     """Rewrites command-line conveniences into plain Hydra overrides.
 
     ``data=<path>.yaml`` (or any existing file) becomes ``data=yolo data.path=<absolute path>``;
+    ``slice=true`` / ``slice=false`` become ``slice.enabled=...`` (the switch of the sliced
+    inference node, which keeps its other keys settable: ``slice=true slice.size=320``);
     everything else passes through unchanged.
 
     Args:
@@ -59,6 +64,8 @@ def normalise_overrides(overrides: Sequence[str]) -> list[str]:
             path = Path(value).expanduser()
             out.append(f"data={DATA_FILE_OPTION}")
             out.append(f"data.{DATA_FILE_KEY}={_quote(str(path.resolve()))}")
+        elif sep and key == SLICE_KEY and value.strip().lower() in ("true", "false"):
+            out.append(f"{SLICE_KEY}.enabled={value.strip().lower()}")
         else:
             out.append(arg)
     return out

@@ -5,6 +5,7 @@ Usage::
     yoloz-detect ckpt=runs/train/.../best.ckpt source=street.jpg
     yoloz-detect ckpt=best.ckpt source=frames/ conf_thres=0.4 out_dir=detections/
     yoloz-detect ckpt=best.ckpt source=lap.mp4 trainer=gpu
+    yoloz-detect ckpt=best.ckpt source=frames/ slice=true slice.size=640 slice.overlap=0.2
 
 Writes into ``out_dir`` (default ``runs/detect/<time>``): each image annotated with boxes in
 class colours (cones in their own colours, other datasets a fixed palette) under its own file
@@ -13,7 +14,8 @@ or video frame (``class cx cy w h``, normalised to the original image; ``save_co
 the confidence), ``crops/<class>/`` under ``save_crop=true`` and ``detections.json`` with the
 file names and every box in original-image pixels. YOLOv5's options keep their names:
 ``classes=[0,2]``, ``save_txt``, ``save_conf``, ``save_crop``, ``hide_labels``, ``hide_conf``,
-``line_width``.
+``line_width``. ``slice=true`` detects in overlapping tiles of ``slice.size`` original pixels
+plus the whole image, merged by NMS (`yoloz.slicing`; the ``slice`` node of ``conf/detect.yaml``).
 
 The work is `yoloz.inference`'s (`Predictor`, `list_sources`, `run_detection`); this module
 only turns ``conf/detect.yaml`` into their arguments.
@@ -21,12 +23,13 @@ only turns ``conf/detect.yaml`` into their arguments.
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
 from omegaconf import DictConfig, ListConfig
 
-from yoloz.cli.common import quiet_expected_warnings, report_errors
+from yoloz.cli.common import normalise_overrides, quiet_expected_warnings, report_errors
 from yoloz.config import required, run_hydra
 from yoloz.errors import ConfigError
 from yoloz.inference import (
@@ -37,6 +40,7 @@ from yoloz.inference import (
     list_sources,
     run_detection,
 )
+from yoloz.slicing import describe, slice_options
 
 CONFIG_NAME = "detect"
 
@@ -56,6 +60,7 @@ def detect(cfg: DictConfig) -> DetectSummary:
         if not 0.0 <= float(cfg[key]) <= 1.0:
             raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
     items = list_sources(source)
+    slicing = slice_options(cfg.get("slice"))
     predictor = Predictor.from_checkpoint(
         ckpt,
         device=cfg.device,
@@ -66,6 +71,7 @@ def detect(cfg: DictConfig) -> DetectSummary:
         max_det=int(cfg.max_det),
         agnostic=bool(cfg.agnostic_nms),
         classes=_classes(cfg.get("classes")),
+        slice=slicing,
     )
     options = DetectOptions(
         save_images=bool(cfg.save_images),
@@ -94,7 +100,10 @@ def detect(cfg: DictConfig) -> DetectSummary:
         "iou_thres": predictor.iou_thres,
         "device": str(predictor.device),
         "classes": predictor.classes,
+        "slice": slicing.to_dict() if slicing is not None else None,
     }
+    if slicing is not None:
+        print(f"yoloz-detect: {describe(slicing)}")
     summary = run_detection(predictor, items, out_dir, options, extra)
     frames = f", {summary.frames} video frames" if summary.frames else ""
     print(f"{summary.images} images{frames}, {summary.boxes} detections -> {out_dir}")
@@ -127,4 +136,4 @@ def _detect_task(cfg: DictConfig) -> None:
 def main() -> None:
     """Console entry point of ``yoloz-detect``."""
     quiet_expected_warnings()
-    run_hydra(CONFIG_NAME, _detect_task)
+    run_hydra(CONFIG_NAME, _detect_task, normalise_overrides(sys.argv[1:]))

@@ -345,7 +345,12 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         DatasetError: If the dataset cannot be used.
     """
     from yoloz.evaluate import load_module, resolve_class_subset
+    from yoloz.slicing import slice_options
 
+    if slice_options(cfg.get("slice")) is not None:  # slice=true: yoloz.tasks.sliced_test
+        from yoloz.tasks.sliced_test import evaluate_sliced
+
+        return evaluate_sliced(cfg)
     ckpt = Path(str(required(cfg, "ckpt", "yoloz-test ckpt=PATH [data=...]"))).expanduser()
     module = load_module(ckpt)
     class_names = list(module.hparams.class_names)

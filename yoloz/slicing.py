@@ -1,0 +1,301 @@
+"""Sliced inference: a detector on overlapping tiles of an image and on the whole image.
+
+A far cone is a few pixels tall once a large image is letterboxed down to the network input.
+Running the same detector on tiles cut from the original image magnifies it by
+``original long side / tile side``; running it on the whole image as well keeps the large,
+near objects that no tile holds entirely. The candidates of every pass are shifted to the
+pixels of the image and merged by class-aware NMS::
+
+    from yoloz import Predictor
+
+    predictor = Predictor("best.ckpt", slice={"size": 640, "overlap": 0.2})
+    dets = predictor("frame_1280x768.jpg")  # tiles 640 px (6 of them) plus the whole image
+
+Each pass is one `yoloz.inference.Predictor` input, letterboxed as the predictor letterboxes any
+image (long side ``img_size``, stride-aligned padding) and reduced by the predictor's own NMS
+(thresholds, ``max_det``, ``multi_label``, ``classes``); tiles of the same letterboxed shape
+share forward passes. The merge keeps the predictor's best ``max_det`` boxes.
+
+Cost: ``len(tile_windows(h, w, size, overlap)) + full`` forward passes per image, e.g. 7 for a
+1280x768 image with 640 px tiles and 0.2 overlap (6 tiles and the whole image).
+"""
+
+from __future__ import annotations
+
+import difflib
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from torch import Tensor
+from torchvision.ops import batched_nms
+
+from yoloz.errors import ConfigError
+
+if TYPE_CHECKING:
+    from yoloz.inference import Detections, Predictor
+
+#: The switch of the config node (``slice.enabled``); not a field of `SliceOptions`.
+ENABLED_KEY = "enabled"
+
+
+@dataclass(frozen=True)
+class SliceOptions:
+    """How an image is cut into tiles and how their detections are merged.
+
+    Attributes:
+        size: Tile side in pixels of the original image (tiles are ``size`` x ``size``, cut
+            to the image where it is smaller). Each tile is letterboxed to the predictor's
+            ``img_size``, so the magnification against the whole image is
+            ``max(h, w) / size``.
+        overlap: Fraction of ``size`` that neighbouring tiles share at least, in [0, 1);
+            an object smaller than ``overlap * size`` lies whole in some tile.
+        full: Also run the whole image (for objects larger than a tile's overlap).
+        merge_iou: IoU above which the merge discards the lower-scoring of two boxes of one
+            class; None: the predictor's NMS IoU (``iou_thres``).
+        agnostic: Merge across classes (one box per object whatever its class).
+    """
+
+    size: int = 640
+    overlap: float = 0.2
+    full: bool = True
+    merge_iou: float | None = None
+    agnostic: bool = False
+
+    def __post_init__(self) -> None:
+        """Checks the values.
+
+        Raises:
+            ConfigError: For a size that is not a positive integer, an overlap outside [0, 1),
+                a merge IoU outside [0, 1] or a switch that is not a boolean.
+        """
+        if isinstance(self.size, bool) or not isinstance(self.size, int | np.integer):
+            raise ConfigError(f"slice.size must be a whole number of pixels, got {self.size!r}")
+        if self.size < 1:
+            raise ConfigError(f"slice.size must be at least 1 pixel, got {self.size}")
+        if not _is_number(self.overlap) or not 0.0 <= float(self.overlap) < 1.0:
+            raise ConfigError(f"slice.overlap must lie in [0, 1), got {self.overlap!r}")
+        if self.merge_iou is not None and (
+            not _is_number(self.merge_iou) or not 0.0 <= float(self.merge_iou) <= 1.0
+        ):
+            raise ConfigError(
+                f"slice.merge_iou must lie in [0, 1] or be null, got {self.merge_iou!r}"
+            )
+        for key in ("full", "agnostic"):
+            if not isinstance(getattr(self, key), bool):
+                raise ConfigError(f"slice.{key} must be true or false, got {getattr(self, key)!r}")
+        object.__setattr__(self, "size", int(self.size))
+        object.__setattr__(self, "overlap", float(self.overlap))
+        if self.merge_iou is not None:
+            object.__setattr__(self, "merge_iou", float(self.merge_iou))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The options as plain values (what ``results.json`` and ``detections.json`` record)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, int | float | np.number) and not isinstance(value, bool)
+
+
+def slice_options(value: SliceOptions | Mapping[str, Any] | bool | None) -> SliceOptions | None:
+    """The slicing a user asked for, or None for none.
+
+    Args:
+        value: None or False (no slicing); True (the defaults of `SliceOptions`); a
+            `SliceOptions`; or a mapping of its fields, optionally with ``enabled`` (the
+            config node of ``yoloz-detect`` / ``yoloz-test``: ``enabled: false`` turns slicing
+            off whatever the other keys say; a mapping without it slices).
+
+    Returns:
+        The options, or None when slicing is off.
+
+    Raises:
+        ConfigError: For an unknown key (naming the close match), a bad value or a value of
+            another type.
+    """
+    if value is None or value is False:
+        return None
+    if value is True:
+        return SliceOptions()
+    if isinstance(value, SliceOptions):
+        return value
+    if not isinstance(value, Mapping) and not _is_dict_config(value):
+        raise ConfigError(
+            f"slice must be true, false or a mapping of {_field_names()}, got {value!r}"
+        )
+    items = {str(k): _plain(v) for k, v in value.items()}
+    allowed = [*_field_names(), ENABLED_KEY]
+    for key in items:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f"; did you mean slice.{close[0]}?" if close else ""
+            raise ConfigError(f"unknown key slice.{key}{hint} (keys: {', '.join(allowed)})")
+    enabled = items.pop(ENABLED_KEY, True)
+    if not isinstance(enabled, bool):
+        raise ConfigError(f"slice.enabled must be true or false, got {enabled!r}")
+    return SliceOptions(**items) if enabled else None
+
+
+def _field_names() -> list[str]:
+    return [f.name for f in fields(SliceOptions)]
+
+
+def _is_dict_config(value: Any) -> bool:
+    return type(value).__name__ == "DictConfig" and hasattr(value, "items")
+
+
+def _plain(value: Any) -> Any:
+    """A config value as a plain Python value (OmegaConf nodes resolve to containers)."""
+    if type(value).__module__.startswith("omegaconf"):
+        from omegaconf import OmegaConf
+
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+def _starts(length: int, size: int, overlap: float) -> list[int]:
+    """Tile starts along one axis of ``length`` pixels: 0, step, 2 step, ..., ``length - size``.
+
+    ``step = floor(size * (1 - overlap))``, so neighbours share at least ``overlap * size``
+    pixels; the last tile is shifted back inside the image (sharing more).
+    """
+    if length <= size:
+        return [0]
+    step = max(1, int(size * (1.0 - overlap)))
+    return [*range(0, length - size, step), length - size]
+
+
+def tile_windows(
+    height: int, width: int, size: int, overlap: float = 0.2
+) -> list[tuple[int, int, int, int]]:
+    """The tiles covering an image of ``(height, width)`` pixels.
+
+    Tiles are ``size`` x ``size`` (cut to the image along an axis shorter than ``size``) and
+    lie inside the image: the last tile of a row or column is shifted back so that it ends on
+    the image's edge. Neighbours share at least ``overlap * size`` pixels.
+
+    Args:
+        height: Image height in pixels.
+        width: Image width in pixels.
+        size: Tile side in pixels.
+        overlap: Fraction of ``size`` shared by neighbouring tiles, in [0, 1).
+
+    Returns:
+        ``n`` windows ``(x1, y1, x2, y2)`` in image pixels (``x2``/``y2`` exclusive, as in
+        ``image[y1:y2, x1:x2]``), row by row from the top left; one window ``(0, 0, width,
+        height)`` when the image fits in a tile.
+
+    Raises:
+        ConfigError: For a bad ``size`` or ``overlap`` (as `SliceOptions` checks them).
+    """
+    options = SliceOptions(size=size, overlap=overlap)
+    size, overlap = options.size, options.overlap
+    tile_w, tile_h = min(size, int(width)), min(size, int(height))
+    return [
+        (x, y, x + tile_w, y + tile_h)
+        for y in _starts(int(height), size, overlap)
+        for x in _starts(int(width), size, overlap)
+    ]
+
+
+def merge_detections(
+    boxes: Tensor,
+    scores: Tensor,
+    labels: Tensor,
+    iou_thres: float,
+    max_det: int,
+    agnostic: bool = False,
+) -> Tensor:
+    """Indices of the candidates that survive class-aware NMS (``torchvision.ops.batched_nms``).
+
+    A candidate is dropped when a higher-scoring kept candidate of the same class (any class
+    with ``agnostic``) overlaps it by an IoU above ``iou_thres``.
+
+    Args:
+        boxes: ``[n, 4]`` xyxy in one frame (the original image's pixels).
+        scores: ``[n]`` confidences.
+        labels: ``[n]`` int64 class indices.
+        iou_thres: NMS IoU threshold.
+        max_det: Most indices returned.
+        agnostic: Suppress across classes.
+
+    Returns:
+        int64 ``[k]`` indices into the candidates, ``k <= max_det``, by decreasing score.
+    """
+    if boxes.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.int64, device=boxes.device)
+    groups = torch.zeros_like(labels) if agnostic else labels
+    keep = batched_nms(boxes.float(), scores.float(), groups.long(), float(iou_thres))
+    return keep[: int(max_det)]
+
+
+def predict_sliced(
+    predictor: Predictor, image_bgr: np.ndarray, options: SliceOptions, path: str | None = None
+) -> Detections:
+    """Sliced detection of one image: the tiles and (with ``options.full``) the whole image.
+
+    The passes run through ``predictor.predict_unsliced`` (one call, so tiles of the same
+    letterboxed shape share forward passes), their boxes are shifted by each tile's origin
+    and merged by `merge_detections` at ``options.merge_iou`` (default the predictor's
+    ``iou_thres``), class-aware unless ``options.agnostic`` or the predictor's ``agnostic``,
+    keeping the predictor's ``max_det`` best. An image that fits in one tile runs once (the
+    whole image), and a single pass is returned as the predictor gave it, unmerged: its
+    boxes equal those of the unsliced predictor exactly.
+
+    Args:
+        predictor: The `yoloz.inference.Predictor` (its model, letterbox and NMS settings).
+        image_bgr: uint8 ``[h, w, 3]`` BGR image.
+        options: Tiling and merging.
+        path: The image's file, recorded in the result.
+
+    Returns:
+        `Detections` in the pixels of ``image_bgr``, by decreasing score.
+    """
+    from yoloz.inference import Detections
+
+    height, width = image_bgr.shape[:2]
+    windows = tile_windows(height, width, options.size, options.overlap)
+    if windows == [(0, 0, width, height)]:
+        windows = []  # the only tile is the whole image
+    crops = [image_bgr[y1:y2, x1:x2] for x1, y1, x2, y2 in windows]
+    origins = [(x1, y1) for x1, y1, _, _ in windows]
+    if options.full or not windows:
+        crops.insert(0, image_bgr)
+        origins.insert(0, (0, 0))
+    parts = predictor.predict_unsliced(crops, bgr=True)
+    if len(parts) == 1:
+        (single,) = parts
+        single.path = path
+        return single
+    boxes = torch.cat(
+        [
+            part.boxes.float().reshape(-1, 4) + torch.tensor([x, y, x, y], dtype=torch.float32)
+            for part, (x, y) in zip(parts, origins, strict=True)
+        ]
+    )
+    scores = torch.cat([part.scores.float().reshape(-1) for part in parts])
+    labels = torch.cat([part.labels.long().reshape(-1) for part in parts])
+    names = [name for part in parts for name in part.names]
+    iou = predictor.iou_thres if options.merge_iou is None else options.merge_iou
+    keep = merge_detections(
+        boxes, scores, labels, iou, predictor.max_det, options.agnostic or predictor.agnostic
+    )
+    return Detections(
+        boxes=boxes[keep],
+        scores=scores[keep],
+        labels=labels[keep],
+        names=[names[i] for i in keep.tolist()],
+        orig_shape=(int(height), int(width)),
+        path=path,
+    )
+
+
+def describe(options: SliceOptions | None) -> str:
+    """One line for a command's output: the tiling, or "no slicing"."""
+    if options is None:
+        return "no slicing"
+    text = f"sliced: {options.size} px tiles, overlap {options.overlap:g}"
+    return text + (", plus the whole image" if options.full else ", tiles only")

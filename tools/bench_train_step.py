@@ -13,15 +13,29 @@ Usage::
 Prints one row per model (median over the timed steps) and, with ``--json``, writes them.
 CPU figures depend heavily on other load on the machine: the CPU time per image is printed
 too, which is less sensitive to sharing than the wall time.
+
+With ``--reference`` (needs the ``yolov5`` package, see the README's Models -> CPU latency), every
+``yolov5_<scale>`` model also gets the upstream YOLOv5 v7.0 training step beside it: the model
+built from its own YAML, its ``ComputeLoss`` (gains rescaled as its train.py does), its
+``smart_optimizer`` SGD, gradient clipping and ``ModelEMA``, on the same images and targets. The
+two steps alternate (ours, theirs; theirs, ours; ...) and the row gives the median of the
+per-round ratios of step time, so a change in the machine's load affects both alike::
+
+    python tools/bench_train_step.py --models yolov5_s --img-size 320 --batch 8 --reference
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
+import logging
+import math
 import statistics
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
@@ -59,22 +73,23 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def bench(name: str, img_size: int, batch: int, steps: int, warmup: int, device: str) -> dict:
-    """Times ``steps`` training steps of one preset after ``warmup`` untimed ones."""
-    dev = torch.device(device)
+def batch_data(batch: int, img_size: int, dev: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The same random uint8 images [B, 3, S, S] and targets [N, 6] for every model."""
+    generator = torch.Generator().manual_seed(0)
+    images = torch.randint(0, 256, (batch, 3, img_size, img_size), generator=generator)
+    return images.to(dev, torch.uint8), random_targets(batch, 20, generator).to(dev)
+
+
+def our_step(name: str, img_size: int, batch: int, dev: torch.device) -> tuple[Callable, int]:
+    """One yoloz training step of a preset as a callable, and the model's parameter count."""
     module = YoloZModule(model_config(name), NUM_CLASSES, ["a", "b", "c", "d"], HYP, img_size)
     module = module.to(dev).train()
     model = module.model
     loss_fn = module.build_loss().to(dev)
     optimizer = build_optimizer(model, HYP, batch_size=batch, nominal_batch=batch)
-    generator = torch.Generator().manual_seed(0)
-    images = torch.randint(0, 256, (batch, 3, img_size, img_size), generator=generator)
-    images = images.to(dev, torch.uint8)
-    targets = random_targets(batch, 20, generator).to(dev)
-    walls, cpus = [], []
-    for i in range(warmup + steps):
-        sync(dev)
-        wall, cpu = time.perf_counter(), time.process_time()
+    images, targets = batch_data(batch, img_size, dev)
+
+    def step() -> None:
         x = images.float() / 255.0
         loss, _ = loss_fn(model(x), targets)
         loss.backward()
@@ -82,23 +97,126 @@ def bench(name: str, img_size: int, batch: int, steps: int, warmup: int, device:
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
         module.update_ema()
-        sync(dev)
+
+    return step, sum(p.numel() for p in model.parameters())
+
+
+@contextlib.contextmanager
+def quiet_upstream() -> Iterator[None]:
+    """Hides the layer tables and messages the upstream package prints while it builds."""
+    logging.disable(logging.INFO)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            yield
+    finally:
+        logging.disable(logging.NOTSET)
+
+
+def reference_step(name: str, img_size: int, batch: int, dev: torch.device) -> tuple[Callable, int]:
+    """The upstream YOLOv5 v7.0 training step of a ``yolov5_<scale>`` preset (see --reference).
+
+    Raises:
+        SystemExit: when the ``yolov5`` package is not installed.
+    """
+    try:
+        import yolov5  # noqa: PLC0415  (optional, only for this comparison)
+        from yolov5.models.yolo import Model  # noqa: PLC0415
+        from yolov5.utils.loss import ComputeLoss  # noqa: PLC0415
+        from yolov5.utils.torch_utils import ModelEMA, smart_optimizer  # noqa: PLC0415
+    except ImportError as error:
+        raise SystemExit(
+            f"--reference needs the upstream implementation: pip install yolov5 ({error})"
+        ) from error
+    scale = name.rsplit("_", 1)[-1]
+    config = Path(yolov5.__file__).parent / "models" / f"yolov5{scale}.yaml"
+    with quiet_upstream():
+        model = Model(str(config), ch=3, nc=NUM_CLASSES).to(dev).train()
+        levels = model.model[-1].nl
+        model.hyp = {
+            **HYP,
+            "box": HYP["box"] * 3 / levels,
+            "cls": HYP["cls"] * NUM_CLASSES / 80 * 3 / levels,
+            "obj": HYP["obj"] * (img_size / 640) ** 2 * 3 / levels,
+            "cls_pw": 1.0,
+            "obj_pw": 1.0,
+            "fl_gamma": 0.0,
+            "label_smoothing": 0.0,
+        }
+        loss_fn = ComputeLoss(model)
+        optimizer = smart_optimizer(model, "SGD", HYP["lr0"], HYP["momentum"], HYP["weight_decay"])
+        ema = ModelEMA(model)
+    images, targets = batch_data(batch, img_size, dev)
+
+    def step() -> None:
+        x = images.float() / 255.0
+        loss, _ = loss_fn(model(x), targets)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm=10.0)
+        optimizer.step()
+        optimizer.zero_grad()
+        ema.update(model)
+
+    return step, sum(p.numel() for p in model.parameters())
+
+
+def timed(step: Callable[[], None], dev: torch.device) -> tuple[float, float]:
+    """Wall and CPU seconds of one call of ``step``."""
+    sync(dev)
+    wall, cpu = time.perf_counter(), time.process_time()
+    step()
+    sync(dev)
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def bench(
+    name: str,
+    img_size: int,
+    batch: int,
+    steps: int,
+    warmup: int,
+    device: str,
+    reference: bool = False,
+) -> dict:
+    """Times ``steps`` training steps of one preset after ``warmup`` untimed ones.
+
+    With ``reference`` (``yolov5_*`` presets) the upstream step runs alternately with ours and
+    the row adds ``reference_step_s`` and ``reference_ratio`` (median of per-round ratios).
+    """
+    dev = torch.device(device)
+    ours, params = our_step(name, img_size, batch, dev)
+    theirs = None
+    if reference and name.startswith("yolov5_"):
+        theirs, _ = reference_step(name, img_size, batch, dev)
+    walls, cpus, ref_walls, ratios = [], [], [], []
+    for i in range(warmup + steps):
+        if theirs is not None and i % 2:
+            ref_wall, _ = timed(theirs, dev)
+            wall, cpu = timed(ours, dev)
+        else:
+            wall, cpu = timed(ours, dev)
+            ref_wall = timed(theirs, dev)[0] if theirs is not None else math.nan
         if i >= warmup:
-            walls.append(time.perf_counter() - wall)
-            cpus.append(time.process_time() - cpu)
+            walls.append(wall)
+            cpus.append(cpu)
+            ref_walls.append(ref_wall)
+            ratios.append(wall / ref_wall)
     step_s = statistics.median(walls)
-    return {
+    row = {
         "model": name,
         "img_size": img_size,
         "batch": batch,
         "device": str(dev),
         "threads": torch.get_num_threads(),
-        "params": sum(p.numel() for p in model.parameters()),
+        "params": params,
         "step_s": step_s,
         "images_per_s": batch / step_s,
         "cpu_s_per_image": statistics.median(cpus) / batch,
         "steps": steps,
     }
+    if theirs is not None:
+        row["reference_step_s"] = statistics.median(ref_walls)
+        row["reference_ratio"] = statistics.median(ratios)
+    return row
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -111,18 +229,35 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--json", type=Path, default=None, help="write the rows here")
+    parser.add_argument(
+        "--reference",
+        action="store_true",
+        help="time the upstream YOLOv5 step beside every yolov5_* model (alternating)",
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     rows = []
-    print(f"{'model':10} {'img':>5} {'batch':>5} {'step s':>8} {'img/s':>7} {'cpu s/img':>9}")
+    header = f"{'model':10} {'img':>5} {'batch':>5} {'step s':>8} {'img/s':>7} {'cpu s/img':>9}"
+    if args.reference:
+        header += f" {'YOLOv5 step s':>13} {'ratio to YOLOv5':>15}"
+    print(header)
     for name in args.models:
-        row = bench(name, args.img_size, args.batch, args.steps, args.warmup, args.device)
+        row = bench(
+            name, args.img_size, args.batch, args.steps, args.warmup, args.device, args.reference
+        )
         rows.append(row)
-        print(
+        line = (
             f"{row['model']:10} {row['img_size']:>5} {row['batch']:>5} {row['step_s']:>8.2f} "
-            f"{row['images_per_s']:>7.2f} {row['cpu_s_per_image']:>9.2f}",
-            flush=True,
+            f"{row['images_per_s']:>7.2f} {row['cpu_s_per_image']:>9.2f}"
+        )
+        if "reference_ratio" in row:
+            line += f" {row['reference_step_s']:>13.2f} {row['reference_ratio']:>15.3f}"
+        print(line, flush=True)
+    if args.reference:
+        print(
+            "ratio: median over the timed steps of (our step time / YOLOv5's step time), the two "
+            "steps alternating in one process"
         )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

@@ -12,3 +12,13 @@ def compare_detections(load_tool) -> ModuleType:
 def cpu_study(load_tool) -> ModuleType:
     load_tool("bench_latency")  # cpu_study imports it as a sibling script
     return load_tool("cpu_study")
+
+
+@pytest.fixture(scope="session")
+def bench_dataloader(load_tool) -> ModuleType:
+    return load_tool("bench_dataloader")
+
+
+@pytest.fixture(scope="session")
+def bench_train_step(load_tool) -> ModuleType:
+    return load_tool("bench_train_step")

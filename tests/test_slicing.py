@@ -318,35 +318,40 @@ def make_test_cfg(**values):
         return compose(config_name="test", overrides=overrides)
 
 
-def on_disk_metrics(folder: Path) -> dict:
-    return json.loads((folder / "results.json").read_text())["metrics"]
-
-
 FAST = {"latency.num_images": 2, "latency.warmup": 1, "workers": 0, "plots": False}
 
 
-def test_yoloz_test_sliced_has_the_keys_of_the_plain_test(tiny_run, tmp_path, capsys):
+def test_yoloz_test_sliced_has_the_keys_of_the_plain_test(tiny_run, tmp_path):
     from yoloz.tasks.test import evaluate
 
     common = {"ckpt": tiny_run["ckpt"], "data": "yolo", "data.path": tiny_run["data"], **FAST}
     plain = evaluate(make_test_cfg(**common, **{"paths.output_dir": tmp_path / "plain"}))
-    sliced = evaluate(
-        make_test_cfg(
-            **common,
-            **{"slice.enabled": True, "slice.size": 128, "paths.output_dir": tmp_path / "sliced"},
-        )
+    out = tmp_path / "sliced"
+    done = subprocess.run(
+        [
+            "yoloz-test",
+            f"ckpt={tiny_run['ckpt']}",
+            f"data={tiny_run['data']}",
+            "slice=true",
+            "slice.size=128",
+            f"hydra.run.dir={out}",
+            *(f"{k}={v}" for k, v in FAST.items()),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
     )
-    assert sliced["metrics"] == on_disk_metrics(tmp_path / "sliced")
-    printed = capsys.readouterr().out
-    assert "yoloz-test: sliced: 128 px tiles" in printed and "Latency (sliced" in printed
-    on_disk = json.loads((tmp_path / "sliced" / "results.json").read_text())
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "yoloz-test: sliced: 128 px tiles" in done.stdout and "Latency (sliced" in done.stdout
+    assert "Test results" in done.stdout
+    on_disk = json.loads((out / "results.json").read_text())
     losses = {"loss", "box_loss", "obj_loss", "cls_loss"}  # the plain test's, of the batches
     assert set(on_disk["metrics"]) == set(plain["metrics"]) - losses
     assert on_disk["slice"]["size"] == 128 and plain.get("slice") is None
     assert on_disk["latency"]["passes_per_image"] == 7  # 6 tiles of 320x192 and the image
     assert on_disk["latency_ms"] > 0 and on_disk["num_images"] == plain["num_images"]
-    assert (tmp_path / "sliced" / "predictions.json").is_file()
-    assert (tmp_path / "sliced" / "metrics.csv").is_file()
+    assert on_disk["model"] == plain["model"] and on_disk["img_size"] == plain["img_size"]
+    assert (out / "predictions.json").is_file() and (out / "metrics.csv").is_file()
 
 
 def test_yoloz_test_sliced_errors_are_one_line(tiny_run, tmp_path, capsys):

@@ -232,24 +232,26 @@ def paired_ratios(
     """Times both sides on the same positions, alternating the order every round.
 
     Returns:
-        Per round: the ratio ours / theirs of the time per image, and each side's seconds per
-        image.
+        Per round: the ratio ours / theirs of the (wall) time per image, each side's seconds per
+        image, and the ratio of process CPU time per image (less sensitive to other load).
     """
-    ratios, ours_s, theirs_s = [], [], []
+    ratios, ours_s, theirs_s, cpu_ratios = [], [], [], []
     for r in range(rounds):
         order = [("ours", ours), ("theirs", theirs)]
         if r % 2:
             order.reverse()
-        seconds = {}
+        seconds, cpu = {}, {}
         for name, fn in order:
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             for p in positions:
                 fn(p)
             seconds[name] = (time.perf_counter() - start) / len(positions)
+            cpu[name] = (time.process_time() - start_cpu) / len(positions)
         ratios.append(seconds["ours"] / seconds["theirs"])
         ours_s.append(seconds["ours"])
         theirs_s.append(seconds["theirs"])
-    return ratios, ours_s, theirs_s
+        cpu_ratios.append(cpu["ours"] / max(cpu["theirs"], 1e-12))
+    return ratios, ours_s, theirs_s, cpu_ratios
 
 
 def decode_difference(ours: YoloDataset, ref: Any, count: int) -> dict[str, float]:
@@ -321,7 +323,7 @@ def reference(args: argparse.Namespace, data: Path) -> None:
         for p in positions[:4]:  # warm-up
             ours[p]
             ref[p]
-        ratios, ours_s, theirs_s = paired_ratios(
+        ratios, ours_s, theirs_s, cpu_ratios = paired_ratios(
             ours.__getitem__, ref.__getitem__, positions, args.rounds
         )
         q = statistics.quantiles(ratios, n=4) if len(ratios) > 1 else [ratios[0]] * 3
@@ -329,7 +331,7 @@ def reference(args: argparse.Namespace, data: Path) -> None:
         print(
             f"pipeline ratio yoloz / YOLOv5 (time per image): median {median:.3f}"
             f" (quartiles {q[0]:.3f}-{q[2]:.3f}) over {args.rounds} alternating rounds of "
-            f"{args.per_round} images"
+            f"{args.per_round} images; CPU-time ratio {statistics.median(cpu_ratios):.3f}"
         )
         print(
             f"        images {source.shapes[0][1]}x{source.shapes[0][0]} ({len(index)} train), "

@@ -159,6 +159,13 @@ def reference_step(name: str, img_size: int, batch: int, dev: torch.device) -> t
     return step, sum(p.numel() for p in model.parameters())
 
 
+def _quartiles(values: list[float]) -> tuple[float, float]:
+    if len(values) < 2:
+        return values[0], values[0]
+    q = statistics.quantiles(values, n=4)
+    return q[0], q[2]
+
+
 def timed(step: Callable[[], None], dev: torch.device) -> tuple[float, float]:
     """Wall and CPU seconds of one call of ``step``."""
     sync(dev)
@@ -187,19 +194,20 @@ def bench(
     theirs = None
     if reference and name.startswith("yolov5_"):
         theirs, _ = reference_step(name, img_size, batch, dev)
-    walls, cpus, ref_walls, ratios = [], [], [], []
+    walls, cpus, ref_walls, ratios, cpu_ratios = [], [], [], [], []
     for i in range(warmup + steps):
         if theirs is not None and i % 2:
-            ref_wall, _ = timed(theirs, dev)
+            ref_wall, ref_cpu = timed(theirs, dev)
             wall, cpu = timed(ours, dev)
         else:
             wall, cpu = timed(ours, dev)
-            ref_wall = timed(theirs, dev)[0] if theirs is not None else math.nan
+            ref_wall, ref_cpu = timed(theirs, dev) if theirs is not None else (math.nan, math.nan)
         if i >= warmup:
             walls.append(wall)
             cpus.append(cpu)
             ref_walls.append(ref_wall)
             ratios.append(wall / ref_wall)
+            cpu_ratios.append(cpu / ref_cpu)
     step_s = statistics.median(walls)
     row = {
         "model": name,
@@ -216,6 +224,8 @@ def bench(
     if theirs is not None:
         row["reference_step_s"] = statistics.median(ref_walls)
         row["reference_ratio"] = statistics.median(ratios)
+        row["reference_ratio_quartiles"] = _quartiles(ratios)
+        row["reference_cpu_ratio"] = statistics.median(cpu_ratios)
     return row
 
 
@@ -240,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     header = f"{'model':10} {'img':>5} {'batch':>5} {'step s':>8} {'img/s':>7} {'cpu s/img':>9}"
     if args.reference:
-        header += f" {'YOLOv5 step s':>13} {'ratio to YOLOv5':>15}"
+        header += f" {'YOLOv5 step s':>13} {'ratio to YOLOv5 (quartiles)':>27} {'CPU ratio':>9}"
     print(header)
     for name in args.models:
         row = bench(
@@ -252,12 +262,18 @@ def main(argv: list[str] | None = None) -> int:
             f"{row['images_per_s']:>7.2f} {row['cpu_s_per_image']:>9.2f}"
         )
         if "reference_ratio" in row:
-            line += f" {row['reference_step_s']:>13.2f} {row['reference_ratio']:>15.3f}"
+            q1, q3 = row["reference_ratio_quartiles"]
+            quartiles = f"{row['reference_ratio']:.3f} ({q1:.3f}-{q3:.3f})"
+            line += (
+                f" {row['reference_step_s']:>13.2f} {quartiles:>27}"
+                f" {row['reference_cpu_ratio']:>9.3f}"
+            )
         print(line, flush=True)
     if args.reference:
         print(
             "ratio: median over the timed steps of (our step time / YOLOv5's step time), the two "
-            "steps alternating in one process"
+            "steps alternating in one process; CPU ratio: the same with process CPU time, less "
+            "sensitive to other load on the machine"
         )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2))

@@ -22,11 +22,11 @@ def test_throughput_per_cache_and_the_data_wait_share(bench_dataloader, capsys):
 
 def test_paired_ratios_alternate_the_order(bench_dataloader):
     calls = []
-    ratios, ours, theirs = bench_dataloader.paired_ratios(
+    ratios, ours, theirs, cpu = bench_dataloader.paired_ratios(
         lambda p: calls.append("a"), lambda p: calls.append("b"), [0, 1], rounds=3
     )
     assert calls == ["a", "a", "b", "b", "b", "b", "a", "a", "a", "a", "b", "b"]
-    assert len(ratios) == len(ours) == len(theirs) == 3
+    assert len(ratios) == len(ours) == len(theirs) == len(cpu) == 3
 
 
 def test_reference_without_the_upstream_package_says_how_to_get_it(

@@ -1,6 +1,7 @@
 # yoloz-detect: run a trained checkpoint on an image, a folder of images/videos, or a video.
 #   yoloz-detect ckpt=runs/train/<run>/best.ckpt source=path/to/images
 #   yoloz-detect ckpt=best.ckpt source=lap.mp4 conf_thres=0.4 device=cuda
+#   yoloz-detect ckpt=runs/train/<run>/best_onnx source=frames/ backend=onnxruntime
 #   yoloz-detect ckpt=best.ckpt source=frames/ 'classes=[0,1]' save_conf=true save_crop=true
 # Outputs go to out_dir (default runs/detect/<date>_<time>): annotated images/videos,
 # labels/<name>.txt (YOLO label rows, 5 columns; a 6th with the confidence under save_conf),
@@ -11,7 +12,10 @@ defaults:
   - _self_
 
 task_name: detect
+# A yoloz-train checkpoint, or a yoloz-export folder/model file (then backend= picks its
+# runtime: onnxruntime | openvino | torchscript | tensorrt; auto: by the file).
 ckpt: ???
+backend: auto
 source: ???
 
 # Network input: the long side in pixels (multiple of 32); null uses the training image size.
@@ -39,7 +43,9 @@ line_width: null
 
 # Sliced inference (yoloz.slicing): tiles of `size` original pixels sharing `overlap` of their
 # side, each letterboxed to img_size, plus the whole image (`full`), merged by class-aware NMS
-# at `merge_iou` (null: iou_thres; `agnostic`: across classes). `slice=true` turns it on:
+# at `merge_iou` (null: iou_thres; `agnostic`: across classes). `drop_cut`: a tile's boxes that
+# touch its edges inside the image are dropped (the neighbour or the whole image has them).
+# `slice=true` turns it on:
 #   yoloz-detect ckpt=best.ckpt source=frames/ slice=true slice.size=640 slice.overlap=0.2
 slice:
   enabled: false
@@ -48,6 +54,7 @@ slice:
   full: true
   merge_iou: null
   agnostic: false
+  drop_cut: true
 
 out_dir: ${paths.output_dir}
 paths:

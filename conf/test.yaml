@@ -1,6 +1,7 @@
 # yoloz-test: evaluate a checkpoint on a dataset's test split (val when there is none).
 #   yoloz-test ckpt=runs/train/<run>/best.ckpt
 #   yoloz-test ckpt=best.ckpt data=path/to/data.yaml trainer=gpu
+#   yoloz-test backend=onnxruntime model_file=runs/train/<run>/best_onnx   # a yoloz-export
 # Writes into runs/test/<date>_<time>: results.json, predictions.json (COCO results format,
 # plus each image's path as "file_name"), metrics.csv and the plots pr_curves.png,
 # F1_curve.png, P_curve.png, R_curve.png, map50_by_size.png, confusion_matrix.png,
@@ -14,7 +15,12 @@ defaults:
   - hydra: default
 
 task_name: test
-ckpt: ???
+# A yoloz-train checkpoint (backend=torch), or model_file= of yoloz-export with its runtime.
+ckpt: null
+# torch | onnxruntime | openvino | torchscript | tensorrt (CUDA). An export is tested on the
+# dataset of the checkpoint it was exported from (its config.yaml), unless data= is given.
+backend: torch
+model_file: null
 
 # Network input size; null uses the checkpoint's training image size.
 img_size: null
@@ -48,7 +54,8 @@ plots: true
 
 # Sliced inference (yoloz.slicing) on each test image at its full resolution: tiles of `size`
 # original pixels sharing `overlap` of their side, each letterboxed to img_size, plus the whole
-# image (`full`), merged by class-aware NMS at `merge_iou` (null: iou_thres). Turned on by
+# image (`full`), merged by class-aware NMS at `merge_iou` (null: iou_thres); `drop_cut` drops
+# a tile's boxes that touch its edges inside the image. Turned on by
 #   yoloz-test ckpt=best.ckpt slice=true slice.size=640 slice.overlap=0.2
 slice:
   enabled: false
@@ -57,6 +64,7 @@ slice:
   full: true
   merge_iou: null
   agnostic: false
+  drop_cut: true
 
 paths:
   runs_dir: runs/test

@@ -141,6 +141,25 @@ def test_merging_removes_the_duplicates_of_overlapping_tiles():
     assert len(predict_sliced(predictor, img[:, :, ::-1].copy(), agnostic)) == 2
 
 
+def test_boxes_cut_by_a_tile_edge_are_dropped_when_the_whole_image_runs():
+    # x 310..350 crosses the right edge (320) of the first tile and lies whole in the second
+    # (256..576); the first tile's cut box (310..320) overlaps the whole box by IoU 0.25.
+    img = square(blank(), 310, 100, 40)
+    kwargs = {"class_names": ["a", "b"], "img_size": 320}
+    options = {"size": 320, "overlap": 0.2}
+    det = Predictor(BlobDetector(), slice=options, **kwargs)(img)
+    assert len(det) == 1
+    assert det.boxes[0].tolist() == pytest.approx([310, 100, 350, 140], abs=1.5)
+    kept = Predictor(BlobDetector(), slice={**options, "drop_cut": False}, **kwargs)(img)
+    assert len(kept) == 2 and [310, 100, 320, 140] in kept.boxes.round().tolist()
+    # Tiles only: the cut box stays (it may be all there is of a large object).
+    tiles = Predictor(BlobDetector(), slice={**options, "full": False}, **kwargs)(img)
+    assert len(tiles) == 2
+    # Boxes on the image's own edges are not cut.
+    edge = square(blank(), 0, 0, 40)
+    assert len(Predictor(BlobDetector(), slice=options, **kwargs)(edge)) == 1
+
+
 def test_merge_detections_is_class_aware_and_capped():
     boxes = torch.tensor([[0.0, 0, 10, 10], [1, 1, 10, 10], [0, 0, 10, 10], [50, 50, 60, 60]])
     scores = torch.tensor([0.9, 0.8, 0.7, 0.6])
@@ -221,6 +240,7 @@ def test_slice_options_from_values():
         ({"overlap": -0.1}, r"slice.overlap must lie in \[0, 1\)"),
         ({"merge_iou": 2}, r"slice.merge_iou must lie in \[0, 1\]"),
         ({"full": "yes"}, "slice.full must be true or false"),
+        ({"drop_cut": 1}, "slice.drop_cut must be true or false"),
         ({"sise": 320}, "unknown key slice.sise; did you mean slice.size"),
         ({"enabled": "maybe"}, "slice.enabled must be true or false"),
         ("yes", "slice must be true, false or a mapping"),

@@ -37,6 +37,9 @@ from yoloz.errors import ConfigError
 if TYPE_CHECKING:
     from yoloz.inference import Detections, Predictor
 
+#: Pixels (original image) from an inner tile edge within which a tile's box counts as cut.
+CUT_MARGIN = 2.0
+
 #: The switch of the config node (``slice.enabled``); not a field of `SliceOptions`.
 ENABLED_KEY = "enabled"
 
@@ -56,6 +59,11 @@ class SliceOptions:
         merge_iou: IoU above which the merge discards the lower-scoring of two boxes of one
             class; None: the predictor's NMS IoU (``iou_thres``).
         agnostic: Merge across classes (one box per object whatever its class).
+        drop_cut: With ``full``, drop a tile's boxes that touch one of the tile's edges inside
+            the image (within `CUT_MARGIN` pixels): they are objects the tile cuts, whose
+            whole box the merge would keep beside the cut one (their IoU is low). An object
+            smaller than the overlap lies whole in a neighbouring tile; a larger one is the
+            whole image's. Without ``full`` the cut boxes are kept (they may be all there is).
     """
 
     size: int = 640
@@ -63,6 +71,7 @@ class SliceOptions:
     full: bool = True
     merge_iou: float | None = None
     agnostic: bool = False
+    drop_cut: bool = True
 
     def __post_init__(self) -> None:
         """Checks the values.
@@ -83,7 +92,7 @@ class SliceOptions:
             raise ConfigError(
                 f"slice.merge_iou must lie in [0, 1] or be null, got {self.merge_iou!r}"
             )
-        for key in ("full", "agnostic"):
+        for key in ("full", "agnostic", "drop_cut"):
             if not isinstance(getattr(self, key), bool):
                 raise ConfigError(f"slice.{key} must be true or false, got {getattr(self, key)!r}")
         object.__setattr__(self, "size", int(self.size))
@@ -232,14 +241,42 @@ def merge_detections(
     return keep[: int(max_det)]
 
 
+def cut_by_window(
+    boxes: Tensor, window: tuple[int, int, int, int], shape: tuple[int, int]
+) -> Tensor:
+    """Which boxes of a tile touch one of its edges that lie inside the image.
+
+    Args:
+        boxes: ``[n, 4]`` xyxy in image pixels (a tile's boxes, shifted by its origin).
+        window: The tile ``(x1, y1, x2, y2)`` in image pixels.
+        shape: (height, width) of the image.
+
+    Returns:
+        bool ``[n]``: True for a box within `CUT_MARGIN` pixels of an inner edge.
+    """
+    x1, y1, x2, y2 = (float(v) for v in window)
+    height, width = float(shape[0]), float(shape[1])
+    cut = torch.zeros(boxes.shape[0], dtype=torch.bool)
+    if x1 > 0:
+        cut |= boxes[:, 0] <= x1 + CUT_MARGIN
+    if y1 > 0:
+        cut |= boxes[:, 1] <= y1 + CUT_MARGIN
+    if x2 < width:
+        cut |= boxes[:, 2] >= x2 - CUT_MARGIN
+    if y2 < height:
+        cut |= boxes[:, 3] >= y2 - CUT_MARGIN
+    return cut
+
+
 def predict_sliced(
     predictor: Predictor, image_bgr: np.ndarray, options: SliceOptions, path: str | None = None
 ) -> Detections:
     """Sliced detection of one image: the tiles and (with ``options.full``) the whole image.
 
     The passes run through ``predictor.predict_unsliced`` (one call, so tiles of the same
-    letterboxed shape share forward passes), their boxes are shifted by each tile's origin
-    and merged by `merge_detections` at ``options.merge_iou`` (default the predictor's
+    letterboxed shape share forward passes), their boxes are shifted by each tile's origin,
+    the boxes the tiles cut are dropped (``options.drop_cut``, with ``options.full``) and the
+    rest merged by `merge_detections` at ``options.merge_iou`` (default the predictor's
     ``iou_thres``), class-aware unless ``options.agnostic`` or the predictor's ``agnostic``,
     keeping the predictor's ``max_det`` best. An image that fits in one tile runs once (the
     whole image), and a single pass is returned as the predictor gave it, unmerged: its
@@ -270,15 +307,24 @@ def predict_sliced(
         (single,) = parts
         single.path = path
         return single
-    boxes = torch.cat(
-        [
-            part.boxes.float().reshape(-1, 4) + torch.tensor([x, y, x, y], dtype=torch.float32)
-            for part, (x, y) in zip(parts, origins, strict=True)
-        ]
-    )
-    scores = torch.cat([part.scores.float().reshape(-1) for part in parts])
-    labels = torch.cat([part.labels.long().reshape(-1) for part in parts])
-    names = [name for part in parts for name in part.names]
+    shifted = [
+        part.boxes.float().reshape(-1, 4) + torch.tensor([x, y, x, y], dtype=torch.float32)
+        for part, (x, y) in zip(parts, origins, strict=True)
+    ]
+    kept = [torch.ones(len(b), dtype=torch.bool) for b in shifted]
+    if options.full and options.drop_cut:
+        first = len(parts) - len(windows)  # the whole image comes first
+        for k, window in enumerate(windows, start=first):
+            kept[k] = ~cut_by_window(shifted[k], window, (height, width))
+    boxes = torch.cat([b[m] for b, m in zip(shifted, kept, strict=True)])
+    scores = torch.cat([p.scores.float().reshape(-1)[m] for p, m in zip(parts, kept, strict=True)])
+    labels = torch.cat([p.labels.long().reshape(-1)[m] for p, m in zip(parts, kept, strict=True)])
+    names = [
+        name
+        for part, mask in zip(parts, kept, strict=True)
+        for name, keep in zip(part.names, mask.tolist(), strict=True)
+        if keep
+    ]
     iou = predictor.iou_thres if options.merge_iou is None else options.merge_iou
     keep = merge_detections(
         boxes, scores, labels, iou, predictor.max_det, options.agnostic or predictor.agnostic

@@ -4,11 +4,12 @@ Every setting runs through `yoloz.Predictor` on the test images at their full re
 the evaluation NMS (score 0.001, IoU 0.6, at most 300 boxes, multi-label) and the same
 `yoloz.metrics.SizeBinnedMAP` as ``yoloz-test`` (size bins in original pixels). A setting is
 ``whole`` (the whole image letterboxed to the model's image size, what ``yoloz-test`` and
-``yoloz-detect`` do without ``slice``), ``whole@N`` (the whole image at input size N), or
-``T`` (sliced: tiles of T original pixels plus the whole image, as ``slice=true
-slice.size=T``), ``T:tiles`` (tiles only). Latency: batch 1, the fused model, one decoded
-image in memory to merged detections (letterbox, forward passes, NMS, merge), the settings
-timed round-robin image by image so that a change in the machine's load hits them alike.
+``yoloz-detect`` do without ``slice``), ``whole@N`` (the whole image at input size N), ``T``
+(sliced: tiles of T original pixels plus the whole image, as ``slice=true slice.size=T``),
+``T:tiles`` (tiles only) or ``T:keepcut`` (``slice.drop_cut=false``). Latency: batch 1, the
+fused model, one decoded image in memory to merged detections (letterbox, forward passes, NMS,
+merge), the settings timed round-robin image by image so that a change in the machine's load
+hits them alike.
 
 Example::
 
@@ -32,7 +33,7 @@ import torch
 from omegaconf import OmegaConf
 
 from yoloz.data.dataset import normalised_to_pixels
-from yoloz.errors import report_errors
+from yoloz.errors import ConfigError, report_errors
 from yoloz.evaluate import default_class_subset
 from yoloz.inference import Predictor, read_image_bgr
 from yoloz.metrics import SizeBinnedMAP
@@ -44,12 +45,17 @@ METRIC_KEYS = ("map50", "map50_small", "map50_medium", "map50_subset", "map50_sm
 
 
 def parse_setting(text: str, overlap: float, default_size: int) -> dict[str, Any]:
-    """``whole``, ``whole@N``, ``T`` or ``T:tiles`` as a setting dict."""
+    """``whole``, ``whole@N``, ``T``, ``T:tiles`` or ``T:keepcut`` as a setting dict."""
     if text.startswith("whole"):
         size = int(text.split("@", 1)[1]) if "@" in text else default_size
         return {"name": text, "img_size": size, "slice": None}
-    tile, _, mode = text.partition(":")
-    options = SliceOptions(size=int(tile), overlap=overlap, full=mode != "tiles")
+    tile, *modes = text.split(":")
+    unknown = set(modes) - {"tiles", "keepcut"}
+    if unknown or not tile.isdigit():
+        raise ConfigError(f"setting {text!r}: whole, whole@N, T, T:tiles or T:keepcut")
+    options = SliceOptions(
+        size=int(tile), overlap=overlap, full="tiles" not in modes, drop_cut="keepcut" not in modes
+    )
     return {"name": text, "img_size": default_size, "slice": options}
 
 

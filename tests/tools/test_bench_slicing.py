@@ -6,6 +6,7 @@ import torch
 import yaml
 
 from yoloz.classes import CONE_CLASSES
+from yoloz.errors import ConfigError
 from yoloz.slicing import SliceOptions
 
 
@@ -20,6 +21,9 @@ def test_settings_and_passes(bench_slicing):
     sliced = bench_slicing.parse_setting("640", 0.25, 320)
     assert sliced["slice"] == SliceOptions(size=640, overlap=0.25) and sliced["img_size"] == 320
     assert bench_slicing.parse_setting("640:tiles", 0.2, 320)["slice"].full is False
+    assert bench_slicing.parse_setting("640:keepcut", 0.2, 320)["slice"].drop_cut is False
+    with pytest.raises(ConfigError, match="whole, whole@N"):
+        bench_slicing.parse_setting("640:fast", 0.2, 320)
     assert bench_slicing.passes((768, 1280), SliceOptions(size=640)) == 7
     assert bench_slicing.passes((768, 1280), SliceOptions(size=640, full=False)) == 6
     assert bench_slicing.passes((768, 1280), SliceOptions(size=2000)) == 1

@@ -271,6 +271,10 @@ class Predictor:
         slice: Sliced inference (`yoloz.slicing`): a `~yoloz.slicing.SliceOptions`, a mapping
             of its fields, or True for its defaults (640 px tiles, overlap 0.2, plus the whole
             image); None or False runs each image whole.
+        backend: For a path: ``torch`` (a ``.ckpt``), or ``onnxruntime``, ``openvino``,
+            ``torchscript``, ``tensorrt`` for a ``yoloz-export`` folder or model file
+            (`yoloz.runtime.load_runtime`; None picks by the path: a checkpoint runs in torch,
+            an export in its format's runtime).
 
     Raises:
         CheckpointError: If the checkpoint is missing, unsafe or not a yoloz checkpoint.
@@ -293,6 +297,7 @@ class Predictor:
         batch_size: int = DEFAULT_BATCH_SIZE,
         fuse: bool = True,
         slice: SliceOptions | Mapping[str, Any] | bool | None = None,
+        backend: str | None = None,
     ) -> None:
         from yoloz.evaluate import load_for_inference, resolve_device
 
@@ -301,7 +306,18 @@ class Predictor:
                 raise ConfigError(f"{key} must lie in [0, 1], got {value}")
         self.checkpoint: Path | None = None
         hparams: Mapping[str, Any] = {}
-        if isinstance(model, str | os.PathLike):
+        if isinstance(model, str | os.PathLike) and uses_runtime(model, backend):
+            from yoloz.runtime import load_runtime
+
+            target = resolve_device("auto" if device is None else device)
+            model = load_runtime(model, backend, target)
+            target = model.device
+            hparams = {
+                "class_names": model.class_names,
+                "img_size": model.img_size,
+                "model": model.config,
+            }
+        elif isinstance(model, str | os.PathLike):
             self.checkpoint = Path(model).expanduser()
             target = resolve_device("auto" if device is None else device)
             module, model = load_for_inference(self.checkpoint, target, fuse=fuse)
@@ -332,6 +348,16 @@ class Predictor:
         self.stride = input_multiple(model, config)
         if self.img_size % self.stride:
             raise ConfigError(f"img_size must be a multiple of {self.stride}, got {self.img_size}")
+        #: The fixed ``(H, W)`` of an export without dynamic shapes: images are letterboxed into
+        #: it exactly (as YOLOv5 does for exported models); None: minimal padding.
+        self.fixed_hw: tuple[int, int] | None = getattr(model, "fixed_hw", None)
+        if self.fixed_hw is not None:
+            if img_size and int(img_size) != max(self.fixed_hw):
+                raise ConfigError(
+                    f"img_size={img_size}: this model was exported for {self.fixed_hw[0]}x"
+                    f"{self.fixed_hw[1]} inputs; leave img_size unset or export with dynamic=true"
+                )
+            self.img_size = max(self.fixed_hw)
         self.conf_thres = float(conf_thres)
         self.iou_thres = float(iou_thres)
         self.max_det = int(max_det)
@@ -444,9 +470,33 @@ class Predictor:
         """One image as the prediction dataset's sample: letterboxed ``[3, H, W]`` and meta."""
         img_bgr, path = self._original(image, bgr)
         # The data pipeline works on BGR (OpenCV's order); to_chw_rgb flips to the model's RGB.
-        img, ratio, pad = letterbox(img_bgr, self.img_size, auto=True, stride=self.stride)
+        if self.fixed_hw is not None:
+            img, ratio, pad = letterbox(img_bgr, self.fixed_hw, auto=False, stride=self.stride)
+        else:
+            img, ratio, pad = letterbox(img_bgr, self.img_size, auto=True, stride=self.stride)
         meta = {"path": path, "orig_shape": tuple(img_bgr.shape[:2]), "ratio": ratio, "pad": pad}
         return {"image": to_chw_rgb(img), "meta": meta}
+
+
+def uses_runtime(path: str | os.PathLike, backend: str | None) -> bool:
+    """Whether a model path is run by an export runtime rather than loaded as a checkpoint.
+
+    ``backend`` decides when given (``torch`` or None/``auto`` means: by the path); otherwise
+    an export folder (with ``metadata.yaml``) or an exported model file is a runtime's.
+
+    Raises:
+        ConfigError: For an unknown backend name.
+    """
+    from yoloz.export.metadata import METADATA_FILE, MODEL_FILES
+    from yoloz.runtime import BACKENDS
+
+    if backend not in (None, "", "auto") and backend not in BACKENDS:
+        raise ConfigError(f"unknown backend {backend!r}; one of {', '.join(BACKENDS)}")
+    if backend not in (None, "", "auto"):
+        return backend != "torch"
+    candidate = Path(path).expanduser()
+    suffixes = {Path(name).suffix for name in MODEL_FILES.values()}
+    return (candidate / METADATA_FILE).is_file() or candidate.suffix in suffixes | {".yaml"}
 
 
 def input_multiple(model: Any, config: Mapping[str, Any] | None = None) -> int:

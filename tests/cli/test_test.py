@@ -18,41 +18,6 @@ CONE_NAMES = list(CONE_CLASSES)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.fixture(scope="session")
-def trained_run(tmp_path_factory) -> Path:
-    """A one-epoch yolov5_n run at 64 px on 12 synthetic images: best.ckpt and config.yaml."""
-    from yoloz.cli.train import train_from_overrides
-    from yoloz.data.synthetic import SyntheticConfig, generate_dataset
-
-    root = tmp_path_factory.getbasetemp()
-    data_yaml = generate_dataset(
-        root / "test_cmd_data",
-        SyntheticConfig(num_images=12, width=320, height=192, seed=5),
-        1,
-        False,
-    )
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("YOLOZ_CACHE_DIR", str(root / "yoloz-cache"))
-        result = train_from_overrides(
-            [
-                "model=yolov5_n",
-                f"data={data_yaml}",
-                "img_size=64",
-                "batch_size=4",
-                "workers=0",
-                "trainer.max_epochs=1",
-                "module.anchor_generations=20",
-                "logger=none",
-                "test_after_fit=false",
-                "data.persistent_workers=false",
-            ],
-            output_dir=root / "test_cmd_run",
-        )
-    run_dir = Path(result["run_dir"])
-    assert (run_dir / "best.ckpt").is_file() and (run_dir / "config.yaml").is_file()
-    return run_dir
-
-
 def make_cfg(**values):
     register_resolvers()
     overrides = [f"{k}={v}" for k, v in values.items()]

@@ -20,6 +20,7 @@ from yoloz.ops import (
     EVAL_MULTI_LABEL,
     non_max_suppression,
 )
+from yoloz.runtime import RuntimeModel
 
 WHEN = ("start", "end")
 PHASES = ("preprocess", "inference", "nms", "total")
@@ -133,14 +134,19 @@ class LatencyCallback(L.Callback):
             }
             pl_module.log_dict(numbers, sync_dist=False, rank_zero_only=True)
 
-    def model_to_time(self, pl_module: L.LightningModule) -> nn.Module:
+    def model_to_time(self, pl_module: L.LightningModule) -> nn.Module | RuntimeModel:
         """The model the module evaluates (``eval_model``), or ``model`` with ``use_ema=False``.
+
+        An exported model (`yoloz.runtime.RuntimeModel`, as a `yoloz.runtime.RuntimeModule`
+        evaluates) is timed as it is: already fused, in its own precision.
 
         Raises:
             TypeError: the module does not offer that model as an ``nn.Module``.
         """
         name = "eval_model" if self.use_ema else "model"
         model = getattr(pl_module, name, None)
+        if isinstance(model, RuntimeModel):
+            return model
         if not isinstance(model, nn.Module):
             raise TypeError(
                 f"LatencyCallback times {type(pl_module).__name__}.{name}, which must be the "
@@ -150,33 +156,47 @@ class LatencyCallback(L.Callback):
 
     @torch.inference_mode(False)
     def measure(
-        self, model: nn.Module, images: Iterator[Tensor], device: torch.device | str
+        self,
+        model: nn.Module | RuntimeModel,
+        images: Iterator[Tensor],
+        device: torch.device | str,
     ) -> dict[str, Any]:
         """Runs the protocol on a model and an endless stream of uint8 ``[3, H, W]`` images.
 
         Args:
-            model: the detector (left untouched; a fused copy is timed).
+            model: the detector (left untouched; a fused copy is timed), or an exported
+                `yoloz.runtime.RuntimeModel` (timed as it is, in its own precision).
             images: uint8 images, letterboxed to the test size.
             device: where to run.
 
         Returns:
-            The flat results dict (ms figures, fps, params, gflops, device, precision, ...).
+            The flat results dict (ms figures, fps, params, gflops, device, precision,
+            backend, ...).
         """
         device = torch.device(device)
         on_gpu = device.type == "cuda"
-        half = bool(self.half and on_gpu)
-        timed = self._prepare(model, device, half)
-        batchnorm_layers = sum(
-            isinstance(m, nn.modules.batchnorm._BatchNorm) for m in timed.modules()
-        )
         first = next(images)
         size = (int(first.shape[-2]), int(first.shape[-1]))
-        params = sum(p.numel() for p in model.parameters())
-        gflops = _gflops(timed, size)
-        if half:
-            timed.half()
+        if isinstance(model, RuntimeModel):
+            timed, half = model, model.precision == "fp16"
+            batchnorm_layers = 0
+            params, gflops = int(model.metadata["params"]), float(model.metadata["gflops"])
+            precision, backend = model.precision, model.backend
+            on_gpu = model.device.type == "cuda"
+            device = model.device
+        else:
+            half = bool(self.half and on_gpu)
+            timed = self._prepare(model, device, half)
+            batchnorm_layers = sum(
+                isinstance(m, nn.modules.batchnorm._BatchNorm) for m in timed.modules()
+            )
+            params = sum(p.numel() for p in model.parameters())
+            gflops = _gflops(timed, size)
+            if half:
+                timed.half()
+            precision, backend = ("fp16" if half else "fp32"), "torch"
         sync: Callable[[], None] = (lambda: torch.cuda.synchronize(device)) if on_gpu else _no_op
-        dtype = torch.float16 if half else torch.float32
+        dtype = torch.float16 if half and backend == "torch" else torch.float32
         samples = {phase: [] for phase in PHASES}
         stream = _chain_first(first, images)
         with torch.no_grad():
@@ -186,7 +206,11 @@ class LatencyCallback(L.Callback):
                 if i >= self.warmup:
                     for phase, value in zip(PHASES, times, strict=True):
                         samples[phase].append(value)
-        return self._summarise(samples, params, gflops, size, device, half, batchnorm_layers)
+        results = self._summarise(samples, params, gflops, size, device, half, batchnorm_layers)
+        results.update(precision=precision, backend=backend)
+        if isinstance(model, RuntimeModel):
+            results.update(device=model.device_label(), memory_format="runtime", fused=True)
+        return results
 
     def _prepare(self, model: nn.Module, device: torch.device, half: bool) -> nn.Module:
         """A fused eval-mode copy on the device (fp32; halved after the FLOP count)."""
@@ -204,7 +228,7 @@ class LatencyCallback(L.Callback):
 
     def _time_one(
         self,
-        model: nn.Module,
+        model: nn.Module | RuntimeModel,
         image: Tensor,
         device: torch.device,
         dtype: torch.dtype,

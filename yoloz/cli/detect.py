@@ -5,6 +5,7 @@ Usage::
     yoloz-detect ckpt=runs/train/.../best.ckpt source=street.jpg
     yoloz-detect ckpt=best.ckpt source=frames/ conf_thres=0.4 out_dir=detections/
     yoloz-detect ckpt=best.ckpt source=lap.mp4 trainer=gpu
+    yoloz-detect ckpt=runs/train/.../best_onnx source=frames/ backend=onnxruntime
     yoloz-detect ckpt=best.ckpt source=frames/ slice=true slice.size=640 slice.overlap=0.2
 
 Writes into ``out_dir`` (default ``runs/detect/<time>``): each image annotated with boxes in
@@ -72,6 +73,7 @@ def detect(cfg: DictConfig) -> DetectSummary:
         agnostic=bool(cfg.agnostic_nms),
         classes=_classes(cfg.get("classes")),
         slice=slicing,
+        backend=None if cfg.get("backend") in (None, "auto") else str(cfg.backend),
     )
     options = DetectOptions(
         save_images=bool(cfg.save_images),

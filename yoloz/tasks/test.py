@@ -126,7 +126,13 @@ def run_test(
         if key.startswith("test/") and key.endswith("loss"):
             metrics[key.removeprefix("test/")] = to_plain_json(value)
     latency = to_plain_json(dict(latency_cb.results)) if latency_cb is not None else {}
-    summary = model_summary(module.eval_model, img_size=int(module.hparams.img_size))
+    from yoloz.runtime import is_runtime
+
+    if is_runtime(module.eval_model):
+        metadata = module.eval_model.metadata
+        summary = {"params": metadata["params"], "gflops": metadata["gflops"]}
+    else:
+        summary = model_summary(module.eval_model, img_size=int(module.hparams.img_size))
     results = {
         "model": module.hparams.model.get("name"),
         "params": int(summary["params"]),
@@ -140,7 +146,14 @@ def run_test(
         "latency_ms": latency.get("latency_ms"),
         "model_config": to_plain_json(dict(module.hparams.model)),
         "config": to_plain_json(dict(config)) if config is not None else None,
+        "backend": "torch",
     }
+    if is_runtime(module.eval_model):
+        results.update(
+            backend=module.eval_model.backend,
+            model_file=str(module.eval_model.path),
+            precision=module.eval_model.precision,
+        )
     if trainer.is_global_zero:
         out.mkdir(parents=True, exist_ok=True)
         (out / RESULTS_FILE).write_text(json.dumps(results, indent=2))
@@ -344,30 +357,26 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         ConfigError: For a bad setting or a dataset whose classes differ from the model's.
         DatasetError: If the dataset cannot be used.
     """
-    from yoloz.evaluate import load_module, resolve_class_subset
+    from yoloz.evaluate import resolve_class_subset
     from yoloz.slicing import slice_options
 
     if slice_options(cfg.get("slice")) is not None:  # slice=true: yoloz.tasks.sliced_test
         from yoloz.tasks.sliced_test import evaluate_sliced
 
         return evaluate_sliced(cfg)
-    ckpt = Path(str(required(cfg, "ckpt", "yoloz-test ckpt=PATH [data=...]"))).expanduser()
-    module = load_module(ckpt)
-    class_names = list(module.hparams.class_names)
-    img_size = int(cfg.img_size or module.hparams.img_size)
-    multiple = int(module.eval_model.size_divisibility)
-    if img_size % multiple:
-        raise ConfigError(f"img_size must be a multiple of {multiple}, got {img_size}")
     for key in ("conf_thres", "iou_thres", "confusion_conf", "confusion_iou"):
         if not 0.0 <= float(cfg[key]) <= 1.0:
             raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
-    module.hparams.eval_cfg.update(
-        conf_thres=float(cfg.conf_thres),
-        iou_thres=float(cfg.iou_thres),
-        max_det=int(cfg.max_det),
-        multi_label=bool(cfg.multi_label),
-    )
-    module.hparams.img_size = img_size
+    eval_cfg = {
+        "conf_thres": float(cfg.conf_thres),
+        "iou_thres": float(cfg.iou_thres),
+        "max_det": int(cfg.max_det),
+        "multi_label": bool(cfg.multi_label),
+    }
+    module, ckpt = tested_module(cfg, eval_cfg)
+    class_names = list(module.hparams.class_names)
+    img_size = int(module.hparams.img_size)
+    multiple = int(module.eval_model.size_divisibility)
 
     subset = resolve_class_subset(to_plain(cfg.class_subset), class_names)
     node, origin = data_node(cfg, ckpt, class_names)
@@ -418,6 +427,70 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     results = add_test_details(results, outputs, ckpt, subset, out_dir, extra)
     print(summary_line(results, out_dir))
     return results
+
+
+def tested_module(cfg: DictConfig, eval_cfg: Mapping[str, Any]) -> tuple[Any, Path]:
+    """The module ``yoloz-test`` tests, and the checkpoint whose run it belongs to.
+
+    ``backend=torch`` (default): the checkpoint's `YoloZModule`. Another backend (or a
+    ``model_file``): a `yoloz.runtime.RuntimeModule` of the export; its run (the dataset, the
+    ``config.yaml``) is that of the checkpoint it was exported from, else the export folder's.
+
+    Raises:
+        ConfigError: For a missing ``ckpt``/``model_file``, a bad image size or backend.
+        CheckpointError: If the checkpoint is not a yoloz checkpoint.
+    """
+    from yoloz.evaluate import load_module
+
+    backend = str(cfg.get("backend") or "torch")
+    model_file = cfg.get("model_file")
+    if model_file is not None:
+        return _runtime_module(cfg, str(model_file), backend, eval_cfg)
+    if backend != "torch":
+        raise ConfigError(
+            f"backend={backend} runs an exported model: pass model_file=PATH (from yoloz-export)"
+        )
+    ckpt = Path(str(required(cfg, "ckpt", "yoloz-test ckpt=PATH [data=...]"))).expanduser()
+    module = load_module(ckpt)
+    img_size = int(cfg.img_size or module.hparams.img_size)
+    _check_img_size(img_size, int(module.eval_model.size_divisibility))
+    module.hparams.eval_cfg.update(eval_cfg)
+    module.hparams.img_size = img_size
+    return module, ckpt
+
+
+def _runtime_module(
+    cfg: DictConfig, model_file: str, backend: str, eval_cfg: Mapping[str, Any]
+) -> tuple[Any, Path]:
+    """A `yoloz.runtime.RuntimeModule` of an export, on the trainer's device."""
+    from yoloz.runtime import RuntimeModule, load_runtime
+
+    if backend == "torch":
+        raise ConfigError(
+            "model_file= is an export: name its runtime, backend=onnxruntime|openvino|"
+            "torchscript|tensorrt (backend=torch tests ckpt=PATH)"
+        )
+    accelerator = str(cfg.trainer.get("accelerator", "cpu"))
+    device = {"auto": "auto", "gpu": "cuda", "cuda": "cuda"}.get(accelerator, "cpu")
+    runtime = load_runtime(model_file, backend, device)
+    img_size = int(cfg.img_size or runtime.img_size)
+    _check_img_size(img_size, runtime.size_divisibility)
+    fixed = runtime.fixed_hw
+    if fixed is not None and img_size > min(fixed):
+        raise ConfigError(
+            f"img_size={img_size} exceeds the {fixed[0]}x{fixed[1]} input {runtime.path} was "
+            "exported for; export with dynamic=true to test at that size"
+        )
+    source = (runtime.metadata.get("source") or {}).get("checkpoint")
+    ckpt = Path(source) if source and Path(source).is_file() else runtime.path
+    log.info("testing %s", runtime.describe())
+    return RuntimeModule(runtime, eval_cfg, img_size), ckpt
+
+
+def _check_img_size(img_size: int, multiple: int) -> None:
+    """Raises a ConfigError unless ``img_size`` is a multiple of the model's stride."""
+    if img_size % multiple:
+        raise ConfigError(f"img_size must be a multiple of {multiple}, got {img_size}")
 
 
 def add_test_details(

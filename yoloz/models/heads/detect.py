@@ -96,7 +96,8 @@ class Detect(nn.Module):
 
         ``N = sum_l A * H_l * W_l``, levels in order, anchors before rows before columns. The
         raw maps are not modified; without autograd the boxes are decoded in place in the
-        sigmoid output, which saves a copy of every map.
+        sigmoid output, which saves a copy of every map (not while tracing for an export:
+        exporters do not keep in-place writes into slices).
         """
         decoded = []
         for index, y in enumerate(raw):
@@ -105,7 +106,7 @@ class Detect(nn.Module):
             stride = self.stride[index].to(y.dtype)
             anchor = self.anchors[index].to(y.dtype).view(1, self.num_anchors, 1, 1, 2)
             y = y.sigmoid()
-            if torch.is_grad_enabled() and y.requires_grad:
+            if (torch.is_grad_enabled() and y.requires_grad) or torch.jit.is_tracing():
                 xy = (y[..., :2] * 2.0 + grid) * stride
                 wh = (y[..., 2:4] * 2.0) ** 2 * anchor
                 y = torch.cat((xy, wh, y[..., 4:]), dim=-1)

@@ -1,0 +1,50 @@
+# yoloz-export: write a trained checkpoint (its fused EMA weights) or an untrained preset in a
+# runtime format, with metadata.yaml beside it, and check the runtime against PyTorch.
+#   yoloz-export ckpt=runs/train/<run>/best.ckpt                       # ONNX, beside the ckpt
+#   yoloz-export ckpt=best.ckpt format=openvino img_size=640
+#   yoloz-export ckpt=best.ckpt format=onnx int8=true calib=path/to/data.yaml
+#   yoloz-export model=yoloz_s format=onnx dynamic=true               # random weights
+# The export folder (out=...) holds model.onnx | model.torchscript | model.xml + model.bin |
+# model.engine and metadata.yaml; run it with yoloz-test/yoloz-detect backend=... or
+# yoloz.Predictor(folder).
+defaults:
+  - hydra: default
+  # model=PRESET composes conf/model/<preset>.yaml (model.levels=... etc. override it).
+  - model: null
+  - _self_
+
+task_name: export
+ckpt: null
+# model=PRESET (conf/model) instead of ckpt: untrained weights, for benchmarking runtimes.
+num_classes: null  # of a preset (default 4, the cones')
+
+# onnx | torchscript | openvino | tensorrt (CUDA device with TensorRT installed)
+format: onnx
+# Input long side (square), or [height, width]; null: the checkpoint's training size (640).
+img_size: null
+batch: 1
+# Batch, height and width symbolic (any input size; Predictor pads less).
+dynamic: false
+# fp16 (onnx/torchscript/tensorrt: device=cuda; openvino: fp16 weights).
+half: false
+# onnxslim on the ONNX graph.
+simplify: false
+# NMS in the graph: not offered (the graph returns decoded [B, N, 5 + nc]; yoloz's NMS follows).
+nms: false
+# Static int8 post-training quantisation (onnx, openvino), calibrated on calib's train images:
+# a data.yaml, an image folder, or synthetic (the synthetic cones).
+int8: false
+calib: null
+calib_images: 100
+# Where the model is traced: cpu, or cuda for half and TensorRT.
+device: cpu
+# Compare the runtime's outputs with PyTorch's on a few images after export.
+check: true
+# The export folder; null: <ckpt folder>/<ckpt stem>_<format>[_int8], or the run folder for a
+# preset. An existing export is kept unless overwrite=true.
+out: null
+overwrite: false
+
+paths:
+  runs_dir: runs/export
+  output_dir: ${hydra:runtime.output_dir}

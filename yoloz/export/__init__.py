@@ -1,0 +1,553 @@
+"""Export of trained (or untrained preset) detectors to ONNX, TorchScript, OpenVINO, TensorRT.
+
+``yoloz-export`` runs `export`; in Python::
+
+    from yoloz.export import export
+
+    result = export(ckpt="runs/train/run/best.ckpt", format="onnx")
+    result.model_file        # runs/train/run/best_onnx/model.onnx
+    result.check             # {"max_abs_diff": ..., "tolerance": ..., "images": 4, ...}
+
+The EMA weights of a checkpoint (its evaluation model) are exported with BatchNorm folded in.
+The graph maps float ``[B, 3, H, W]`` in 0..1 to the decoded ``[B, N, 5 + nc]`` of the eager
+model. Each export is a folder with the model file(s) and ``metadata.yaml``
+(`yoloz.export.metadata`), and is checked after writing: the runtime's outputs on a few real
+images are compared with PyTorch's, and the export fails above a tolerance.
+
+``int8=true`` quantises an ONNX export statically (ONNX Runtime's QDQ post-training
+quantisation, per-channel int8 weights, uint8 activations calibrated with min/max on
+``calib_images`` training images of ``calib``); the detect head's convolutions and the decode
+stay in float. The OpenVINO format then converts the quantised graph, which OpenVINO runs in
+int8.
+"""
+
+from __future__ import annotations
+
+import copy
+import datetime
+import logging
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from yoloz.errors import ConfigError
+from yoloz.export.formats import (
+    write_onnx,
+    write_openvino,
+    write_tensorrt,
+    write_torchscript,
+)
+from yoloz.export.metadata import (
+    FORMATS,
+    METADATA_FILE,
+    MODEL_FILES,
+    file_sha256,
+    write_metadata,
+)
+
+log = logging.getLogger(__name__)
+
+#: Self-check tolerance on ``max |runtime - torch| / (1 + |torch|)`` of the decoded output.
+TOLERANCE = {"fp32": 1e-4, "fp16": 2e-2}
+#: int8: tolerance on the mean absolute difference of the probability columns (obj, classes).
+INT8_MEAN_PROB_TOLERANCE = 0.02
+#: Images the self-check runs.
+CHECK_IMAGES = 4
+
+
+@dataclass
+class ExportResult:
+    """What `export` wrote.
+
+    Attributes:
+        folder: The export folder.
+        model_file: The model file (``model.onnx``, ``model.xml``, ...).
+        metadata_file: ``metadata.yaml``.
+        metadata: Its contents.
+        check: The self-check's figures (empty when ``check=False``).
+    """
+
+    folder: Path
+    model_file: Path
+    metadata_file: Path
+    metadata: dict[str, Any]
+    check: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class _Source:
+    """The model to export and what is known about it."""
+
+    model: nn.Module
+    class_names: list[str]
+    img_size: int
+    name: str | None
+    checkpoint: Path | None
+    preset: str | None
+    params: int
+
+
+def export(
+    ckpt: str | os.PathLike | None = None,
+    model: str | Mapping[str, Any] | None = None,
+    format: str = "onnx",  # noqa: A002 - the name users of YOLOv5's export know
+    img_size: int | Sequence[int] | None = None,
+    batch: int = 1,
+    dynamic: bool = False,
+    half: bool = False,
+    simplify: bool = False,
+    nms: bool = False,
+    out: str | os.PathLike | None = None,
+    int8: bool = False,
+    calib: str | os.PathLike | None = None,
+    calib_images: int = 100,
+    device: str = "cpu",
+    check: bool = True,
+    num_classes: int | None = None,
+    overwrite: bool = False,
+) -> ExportResult:
+    """Exports a checkpoint's fused EMA model, or an untrained preset, to a runtime format.
+
+    Args:
+        ckpt: A ``yoloz-train`` checkpoint (``weights_only`` loading).
+        model: A preset name (``yoloz_s``, ...) or a model config instead of a checkpoint:
+            random weights, for benchmarking runtimes.
+        format: ``onnx``, ``torchscript``, ``openvino`` or ``tensorrt`` (CUDA and TensorRT).
+        img_size: Input long side (square input), or ``[H, W]``; default the checkpoint's
+            training image size (640 for a preset). Multiples of the model's
+            ``size_divisibility``.
+        batch: Batch size of a fixed-shape export.
+        dynamic: Batch, height and width symbolic (any input up to what memory allows).
+        half: fp16 (onnx/torchscript/tensorrt on a CUDA device; openvino stores fp16 weights).
+        simplify: Run onnxslim on the ONNX graph (onnx, openvino, tensorrt).
+        nms: NMS inside the graph. Not offered: the exported graph returns the decoded
+            ``[B, N, 5 + nc]``, and yoloz's NMS (`yoloz.ops.non_max_suppression`) runs after
+            it, as for the eager model.
+        out: The export folder (default: beside the checkpoint, ``<stem>_<format>[_int8]``;
+            ``runs/export/<preset>_<format>[_int8]`` for a preset).
+        int8: Static int8 quantisation (onnx and openvino), calibrated on ``calib``.
+        calib: ``data.yaml`` (its train split), an image folder, or ``synthetic`` (the
+            synthetic cones).
+        calib_images: Calibration images (the first of the sorted list).
+        device: Where the model is traced (``cpu``; ``cuda`` for half and TensorRT).
+        check: Compare the runtime's outputs with PyTorch's after export.
+        num_classes: Classes of a preset model (default 4, the cones').
+        overwrite: Replace an existing export folder's files.
+
+    Returns:
+        The `ExportResult`.
+
+    Raises:
+        ConfigError: For a bad option, a missing runtime package, or a failed self-check.
+        CheckpointError: If ``ckpt`` is not a yoloz checkpoint.
+    """
+    fmt = _check_format(format, int8, half, nms, device, dynamic, batch)
+    source = _load_source(ckpt, model, num_classes)
+    shape = _input_shape(img_size or source.img_size, source.model, batch)
+    folder = _export_folder(out, source, fmt, int8, overwrite)
+    target = torch.device(device)
+    net = _prepare(source.model, target, half and fmt != "openvino")
+    dtype = torch.float16 if half and fmt != "openvino" else torch.float32
+    example = torch.full((batch, 3, *shape), 0.5, device=target, dtype=dtype)
+    model_path = folder / MODEL_FILES[fmt]
+    onnx_path = folder / MODEL_FILES["onnx"]
+    calibration: dict[str, Any] | None = None
+    if fmt == "torchscript":
+        write_torchscript(net, example, model_path)
+    else:
+        write_onnx(net, example, onnx_path, dynamic, simplify=simplify)
+        if int8:
+            from yoloz.export.quantize import quantize_onnx
+
+            images = calibration_images(calib, calib_images, shape, source.model, dynamic)
+            calibration = quantize_onnx(onnx_path, onnx_path, images)
+            calibration["source"] = str(calib)
+        if fmt == "openvino":
+            write_openvino(onnx_path, model_path, half)
+            onnx_path.unlink()
+        elif fmt == "tensorrt":
+            write_tensorrt(onnx_path, model_path, example, dynamic, half)
+            onnx_path.unlink()
+    precision = "int8" if int8 else ("fp16" if half else "fp32")
+    metadata = _metadata(source, fmt, model_path, shape, batch, dynamic, precision, calibration)
+    metadata_file = write_metadata(folder, metadata)
+    result = ExportResult(folder, model_path, metadata_file, metadata)
+    if check:
+        result.check = self_check(
+            source.model, folder, check_images(calib, shape, source.model, dynamic), target
+        )
+        metadata["check"] = result.check
+        write_metadata(folder, metadata)
+    return result
+
+
+# ----------------------------------------------------------------------- options and input
+
+
+def _check_format(
+    fmt: str, int8: bool, half: bool, nms: bool, device: str, dynamic: bool, batch: int
+) -> str:
+    """Validates the format and the options that depend on it."""
+    fmt = str(fmt).lower()
+    if fmt not in FORMATS:
+        raise ConfigError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")
+    if nms:
+        raise ConfigError(
+            "nms=true is not offered: the exported graph returns the decoded [B, N, 5 + nc] "
+            "and yoloz's NMS runs after it (nms=false)"
+        )
+    if int8 and fmt not in ("onnx", "openvino"):
+        raise ConfigError(f"int8=true works for format=onnx or openvino, not {fmt}")
+    if int8 and half:
+        raise ConfigError("choose int8=true or half=true, not both")
+    on_cuda = str(device).startswith("cuda")
+    if half and fmt in ("onnx", "torchscript", "tensorrt") and not on_cuda:
+        raise ConfigError(f"half=true for format={fmt} needs device=cuda (fp16 runs on GPUs)")
+    if on_cuda and not torch.cuda.is_available():
+        raise ConfigError(f"device={device} asked for, but CUDA is not available here")
+    if int(batch) < 1:
+        raise ConfigError(f"batch must be >= 1, got {batch}")
+    return fmt
+
+
+def _load_source(
+    ckpt: str | os.PathLike | None,
+    preset: str | Mapping[str, Any] | None,
+    num_classes: int | None,
+) -> _Source:
+    """The fused eval-mode model of a checkpoint (EMA weights) or of an untrained preset."""
+    from yoloz.classes import CONE_CLASSES
+
+    if (ckpt is None) == (preset is None):
+        raise ConfigError("give ckpt=PATH (a trained model) or model=PRESET (untrained), not both")
+    if ckpt is not None:
+        from yoloz.evaluate import load_for_inference
+
+        path = Path(ckpt).expanduser()
+        module, net = load_for_inference(path, "cpu", fuse=True)
+        hparams = module.hparams
+        return _Source(
+            net,
+            [str(n) for n in hparams.class_names],
+            int(hparams.img_size),
+            hparams.model.get("name"),
+            path,
+            None,
+            sum(p.numel() for p in module.eval_model.parameters()),
+        )
+    from yoloz.models import build_model, list_models
+    from yoloz.models.builder import build_model_from_config
+
+    classes = int(num_classes or len(CONE_CLASSES))
+    names = list(CONE_CLASSES) if classes == len(CONE_CLASSES) else [str(i) for i in range(classes)]
+    if isinstance(preset, Mapping):
+        net = build_model_from_config(preset, classes)
+        name = str(preset.get("name") or "model")
+    else:
+        if preset not in list_models():
+            raise ConfigError(f"unknown model {preset!r}; one of {', '.join(list_models())}")
+        net, name = build_model(preset, classes), str(preset)
+    params = sum(p.numel() for p in net.parameters())  # before fusing, as results.json counts
+    return _Source(net.eval().fuse(), names, 640, name, None, name, params)
+
+
+def _input_shape(img_size: int | Sequence[int], model: nn.Module, batch: int) -> tuple[int, int]:
+    """``(H, W)`` of the export input, checked against the model's multiple."""
+    if isinstance(img_size, int | np.integer) or (isinstance(img_size, str) and img_size.isdigit()):
+        shape = (int(img_size), int(img_size))
+    else:
+        values = [int(v) for v in img_size]
+        if len(values) == 1:
+            values = values * 2
+        if len(values) != 2:
+            raise ConfigError(f"img_size is one side or [height, width], got {list(img_size)}")
+        shape = (values[0], values[1])
+    multiple = int(model.size_divisibility)
+    if any(side <= 0 or side % multiple for side in shape):
+        raise ConfigError(
+            f"img_size must be a multiple of {multiple} (the model's stride), got "
+            f"{shape[0]}x{shape[1]}"
+        )
+    return shape
+
+
+def _export_folder(
+    out: str | os.PathLike | None, source: _Source, fmt: str, int8: bool, overwrite: bool
+) -> Path:
+    """The export folder, created; an existing export in it is kept unless ``overwrite``."""
+    suffix = f"_{fmt}" + ("_int8" if int8 else "")
+    if out is not None:
+        folder = Path(out).expanduser()
+    elif source.checkpoint is not None:
+        folder = source.checkpoint.parent / f"{source.checkpoint.stem}{suffix}"
+    else:
+        folder = Path("runs/export") / f"{source.preset}{suffix}"
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"out={folder}: a file, not a folder")
+    if (folder / METADATA_FILE).exists() and not overwrite:
+        raise ConfigError(f"{folder}: holds an export already; pass overwrite=true or another out=")
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
+
+
+def _prepare(model: nn.Module, device: torch.device, half: bool) -> nn.Module:
+    """A fused eval-mode copy on ``device`` without gradients (fp16 when ``half``)."""
+    net = copy.deepcopy(model).to(device).eval()
+    if hasattr(net, "head") and hasattr(net.head, "_grids"):
+        net.head._grids.clear()  # no cached grid constant in the traced graph
+    for p in net.parameters():
+        p.requires_grad_(False)
+    return net.half() if half else net
+
+
+# --------------------------------------------------------------------------- images
+
+
+def _image_paths(calib: str | os.PathLike | None, count: int) -> list[Path]:
+    """The first ``count`` sorted training images of ``calib`` (data.yaml, folder, synthetic)."""
+    from yoloz.data.formats.yolo import list_images, load_data_config
+
+    if calib is None:
+        raise ConfigError("int8=true needs calib=data.yaml (or an image folder, or synthetic)")
+    if str(calib) == "synthetic":
+        from yoloz.data.synthetic import ensure_synthetic_dataset
+
+        calib = ensure_synthetic_dataset()
+    path = Path(calib).expanduser()
+    if not path.exists():
+        raise ConfigError(f"calib={path}: no such file or folder")
+    if path.suffix in (".yaml", ".yml"):
+        data = load_data_config(path)
+        sources = data.splits.get("train") or next(iter(data.splits.values()), [])
+        images, _ = list_images(sources)
+    else:
+        images, _ = list_images([path])
+    if not images:
+        raise ConfigError(f"calib={path}: no images found")
+    return images[:count]
+
+
+def _letterboxed(image_bgr: np.ndarray, shape: tuple[int, int], multiple: int, fit: bool) -> Tensor:
+    """A BGR image letterboxed for the export input: float ``[3, H, W]`` RGB in 0..1.
+
+    ``fit``: letterbox into ``shape`` exactly (fixed exports); else long side ``max(shape)``
+    with minimal padding (dynamic exports), as the Predictor does.
+    """
+    from yoloz.data.augment import letterbox
+    from yoloz.data.dataset import to_chw_rgb
+
+    if fit:
+        img, _, _ = letterbox(image_bgr, shape, auto=False)
+    else:
+        img, _, _ = letterbox(image_bgr, max(shape), auto=True, stride=multiple)
+    return to_chw_rgb(img).float() / 255.0
+
+
+def calibration_images(
+    calib: str | os.PathLike | None,
+    count: int,
+    shape: tuple[int, int],
+    model: nn.Module,
+    dynamic: bool,
+) -> list[Tensor]:
+    """Calibration inputs: float ``[1, 3, H, W]`` letterboxed training images."""
+    from yoloz.data.dataset import read_image
+
+    multiple = int(model.size_divisibility)
+    return [
+        _letterboxed(read_image(p), shape, multiple, fit=not dynamic)[None]
+        for p in _image_paths(calib, int(count))
+    ]
+
+
+def check_images(
+    calib: str | os.PathLike | None,
+    shape: tuple[int, int],
+    model: nn.Module,
+    dynamic: bool,
+    count: int = CHECK_IMAGES,
+) -> list[Tensor]:
+    """Self-check inputs ``[1, 3, H, W]``: calibration images, else synthetic cone scenes.
+
+    Without ``calib``, ``count`` scenes of the synthetic-cone renderer (seeded, drawn in
+    memory at the export's aspect ratio) stand in for real images.
+    """
+    if calib is not None:
+        return calibration_images(calib, count, shape, model, dynamic)
+    from yoloz.data.synthetic import render_scene
+
+    multiple = int(model.size_divisibility)
+    rng = np.random.default_rng(0)
+    height, width = shape
+    scenes = [
+        render_scene(rng, width=max(width, 64), height=max(height, 64))[0] for _ in range(count)
+    ]
+    return [_letterboxed(img, shape, multiple, fit=not dynamic)[None] for img in scenes]
+
+
+# ---------------------------------------------------------------------------- checking
+
+
+def self_check(
+    model: nn.Module, folder: Path, images: Sequence[Tensor], device: torch.device
+) -> dict[str, Any]:
+    """Compares the exported model's outputs with PyTorch's on ``images``.
+
+    fp32 and fp16: the largest ``|runtime - torch| / (1 + |torch|)`` over the decoded
+    ``[1, N, 5 + nc]`` (boxes in pixels, probabilities) must stay within `TOLERANCE`. int8:
+    the mean absolute difference of the probability columns must stay within
+    `INT8_MEAN_PROB_TOLERANCE` (quantisation moves every output a little; the mAP it loses is
+    measured with ``yoloz-test``).
+
+    Returns:
+        ``{"images", "max_abs_diff", "max_rel_diff", "mean_prob_diff", "tolerance",
+        "passed"}``.
+
+    Raises:
+        ConfigError: If the difference exceeds the tolerance.
+    """
+    from yoloz.runtime import load_runtime
+
+    runtime = load_runtime(folder, device=device)
+    reference = copy.deepcopy(model).float().to(device).eval()
+    max_abs = max_rel = mean_prob = 0.0
+    with torch.no_grad():
+        for image in images:
+            x = image.to(device)
+            expected = reference(x).float()
+            got = runtime(x)
+            if got.shape != expected.shape:
+                got = got[:, : expected.shape[1]] if got.shape[1] > expected.shape[1] else got
+            if got.shape != expected.shape:
+                raise ConfigError(
+                    f"{runtime.path}: output shape {list(got.shape)} differs from PyTorch's "
+                    f"{list(expected.shape)}"
+                )
+            diff = (got - expected).abs()
+            max_abs = max(max_abs, float(diff.max()))
+            max_rel = max(max_rel, float((diff / (1 + expected.abs())).max()))
+            mean_prob = max(mean_prob, float(diff[..., 4:].mean()))
+    precision = runtime.precision
+    if precision == "int8":
+        tolerance, value = INT8_MEAN_PROB_TOLERANCE, mean_prob
+    else:
+        tolerance, value = TOLERANCE[precision], max_rel
+    result = {
+        "images": len(images),
+        "max_abs_diff": max_abs,
+        "max_rel_diff": max_rel,
+        "mean_prob_diff": mean_prob,
+        "tolerance": tolerance,
+        "measure": "mean_prob_diff" if precision == "int8" else "max_rel_diff",
+        "passed": value <= tolerance,
+    }
+    if not result["passed"]:
+        raise ConfigError(
+            f"{runtime.path}: self-check failed, {result['measure']} {value:.3g} > "
+            f"{tolerance:g} against PyTorch on {len(images)} images"
+        )
+    return result
+
+
+# ---------------------------------------------------------------------------- metadata
+
+
+def _metadata(
+    source: _Source,
+    fmt: str,
+    model_path: Path,
+    shape: tuple[int, int],
+    batch: int,
+    dynamic: bool,
+    precision: str,
+    calibration: Mapping[str, Any] | None,
+) -> dict[str, Any]:
+    """The ``metadata.yaml`` contents of an export."""
+    from yoloz.models.summary import model_summary
+    from yoloz.ops import (
+        DETECT_CONF_THRES,
+        DETECT_IOU_THRES,
+        DETECT_MAX_DET,
+        DETECT_MULTI_LABEL,
+        EVAL_CONF_THRES,
+        EVAL_IOU_THRES,
+        EVAL_MAX_DET,
+        EVAL_MULTI_LABEL,
+    )
+
+    net = source.model
+    summary = model_summary(net, img_size=shape)
+    multiple = int(net.size_divisibility)
+    input_shape = [None, 3, None, None] if dynamic else [int(batch), 3, *shape]
+    return {
+        "format": fmt,
+        "model_file": model_path.name,
+        "model": source.name,
+        "class_names": list(source.class_names),
+        "num_classes": len(source.class_names),
+        "strides": [int(s) for s in net.head.stride.tolist()],
+        "size_divisibility": multiple,
+        "anchors": [[[float(v) for v in a] for a in level] for level in net.head.anchors.tolist()],
+        "img_size": int(max(shape)),
+        "input_shape": input_shape,
+        "export_shape": [int(batch), 3, *shape],
+        "dynamic": bool(dynamic),
+        "precision": precision,
+        "nms": False,
+        "input": "float [B, 3, H, W] RGB in 0..1",
+        "output": "decoded [B, N, 5 + nc]: cx, cy, w, h (pixels), objectness, class probabilities",
+        "letterbox": {
+            "fill": 114,
+            "multiple": multiple,
+            "fixed_shape": "padded at the bottom and right to input_shape" if not dynamic else None,
+        },
+        "thresholds": {
+            "detect": {
+                "conf_thres": DETECT_CONF_THRES,
+                "iou_thres": DETECT_IOU_THRES,
+                "max_det": DETECT_MAX_DET,
+                "multi_label": DETECT_MULTI_LABEL,
+            },
+            "eval": {
+                "conf_thres": EVAL_CONF_THRES,
+                "iou_thres": EVAL_IOU_THRES,
+                "max_det": EVAL_MAX_DET,
+                "multi_label": EVAL_MULTI_LABEL,
+            },
+        },
+        "source": {
+            "checkpoint": None if source.checkpoint is None else str(source.checkpoint),
+            "sha256": None if source.checkpoint is None else file_sha256(source.checkpoint),
+            "preset": source.preset,
+        },
+        "params": int(source.params),
+        "gflops": float(summary["gflops"]),
+        "calibration": dict(calibration) if calibration else None,
+        "versions": _versions(fmt),
+        "exported": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+
+
+def _versions(fmt: str) -> dict[str, str]:
+    """Versions of yoloz, torch and the packages the format used."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from yoloz import __version__
+
+    out = {"yoloz": str(__version__), "torch": str(torch.__version__)}
+    wanted = {"onnx": ["onnx", "onnxruntime"], "openvino": ["onnx", "openvino"]}
+    for package in wanted.get(fmt, []) + (["tensorrt"] if fmt == "tensorrt" else []):
+        try:
+            out[package] = version(package)
+        except PackageNotFoundError:
+            continue
+    return out
+
+
+__all__ = ["ExportResult", "calibration_images", "check_images", "export", "self_check"]

@@ -1,0 +1,405 @@
+"""Exported models as callables: ONNX Runtime, OpenVINO, TorchScript and TensorRT backends.
+
+`load_runtime` opens what ``yoloz-export`` wrote (a folder with the model file and its
+``metadata.yaml``) and returns a `RuntimeModel`, which maps float ``[B, 3, H, W]`` images in
+0..1 to the decoded ``[B, N, 5 + nc]`` of the eager `~yoloz.models.detector.Detector`, so
+`yoloz.Predictor`, ``yoloz-test``, ``yoloz-detect`` and the latency callback take it where
+they take the PyTorch model::
+
+    from yoloz.runtime import load_runtime
+
+    model = load_runtime("runs/export/best_onnx", backend="onnxruntime")
+    decoded = model(images)          # [B, N, 5 + nc] on the images' device
+
+A model exported with a fixed input shape takes any smaller input: it is padded at the bottom
+and right with the letterbox grey (114), which leaves box coordinates unchanged, and a batch
+larger than the exported one is run in chunks. The runtime packages are optional extras
+(``pip install yoloz[onnx]``, ``yoloz[openvino]``; TensorRT comes with NVIDIA's wheels), and
+a missing one is a one-line error naming the extra.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch import Tensor
+
+from yoloz.errors import ConfigError
+from yoloz.export.metadata import choose_backend, read_metadata
+from yoloz.export.packages import require_package
+
+#: Backends ``backend=`` accepts; ``torch`` is the eager model of a checkpoint.
+BACKENDS = ("torch", "onnxruntime", "openvino", "torchscript", "tensorrt")
+#: Letterbox fill of the data pipeline, as a fraction of 255.
+PAD_VALUE = 114 / 255.0
+
+
+class RuntimeModel:
+    """An exported detector behind one call: float images in, decoded predictions out.
+
+    Subclasses run one format; this class handles what every backend shares: input checks,
+    padding to a fixed exported shape, chunking to a fixed batch, dtype and device.
+
+    Attributes:
+        backend: The backend name (``onnxruntime``, ``openvino``, ...).
+        path: The model file.
+        metadata: The export's ``metadata.yaml``.
+        device: Where outputs are returned (and, for GPU backends, where it runs).
+        class_names: Names by class index.
+        num_classes: Number of classes.
+        size_divisibility: Input height and width must be multiples of this.
+        img_size: The long side the model was exported for.
+        strides: Detection strides.
+        fixed_batch: The exported batch size, or None when dynamic.
+        fixed_hw: The exported ``(H, W)``, or None when dynamic.
+    """
+
+    backend = "runtime"
+
+    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
+        self.path = Path(path)
+        self.metadata = dict(metadata)
+        self.device = device
+        self.class_names = [str(n) for n in metadata["class_names"]]
+        self.num_classes = int(metadata.get("num_classes", len(self.class_names)))
+        self.size_divisibility = int(metadata["size_divisibility"])
+        self.img_size = int(metadata["img_size"])
+        self.strides = [int(s) for s in metadata["strides"]]
+        shape = list(metadata["input_shape"])
+        self.fixed_batch: int | None = None if shape[0] is None else int(shape[0])
+        self.fixed_hw: tuple[int, int] | None = (
+            None if shape[2] is None or shape[3] is None else (int(shape[2]), int(shape[3]))
+        )
+        self.input_dtype = torch.float16 if metadata["precision"] == "fp16" else torch.float32
+        if metadata.get("nms"):
+            raise ConfigError(
+                f"{self.path}: exported with nms=true (output [B, max_det, 6]); yoloz's "
+                "evaluation and detection take the decoded output: export with nms=false"
+            )
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """A model config as far as the export records it (``name``, ``anchors``)."""
+        return {"name": self.metadata.get("model"), "anchors": self.metadata.get("anchors")}
+
+    @property
+    def precision(self) -> str:
+        """``fp32``, ``fp16`` or ``int8``."""
+        return str(self.metadata["precision"])
+
+    def __call__(self, images: Tensor) -> Tensor:
+        """Runs the exported model.
+
+        Args:
+            images: float ``[B, 3, H, W]`` in 0..1, H and W multiples of `size_divisibility`
+                (and at most the exported ``H, W`` for a fixed-shape export).
+
+        Returns:
+            Decoded ``[B, N, 5 + nc]`` float32 on the images' device (N that of the padded
+            shape for a fixed-shape export).
+
+        Raises:
+            ValueError: If the images' shape cannot be run.
+        """
+        if images.ndim != 4 or images.shape[1] != 3:
+            raise ValueError(f"expected images [B, 3, H, W], got shape {list(images.shape)}")
+        height, width = int(images.shape[-2]), int(images.shape[-1])
+        multiple = self.size_divisibility
+        if height % multiple or width % multiple:
+            raise ValueError(
+                f"image height and width must be multiples of {multiple}, got {height}x{width}"
+            )
+        out_device = images.device
+        x = self._pad_to_fixed(images.float(), height, width)
+        chunk = self.fixed_batch or x.shape[0]
+        outputs = []
+        for start in range(0, x.shape[0], chunk):
+            part = x[start : start + chunk]
+            count = part.shape[0]
+            if self.fixed_batch is not None and count < self.fixed_batch:
+                filler = part.new_full((self.fixed_batch - count, *part.shape[1:]), PAD_VALUE)
+                part = torch.cat((part, filler))
+            out = self.forward(part.to(self.input_dtype).contiguous())
+            outputs.append(out[:count].float())
+        return torch.cat(outputs).to(out_device)
+
+    def _pad_to_fixed(self, x: Tensor, height: int, width: int) -> Tensor:
+        """Pads ``x`` at the bottom and right to the exported shape (fixed exports only)."""
+        if self.fixed_hw is None:
+            return x
+        fixed_h, fixed_w = self.fixed_hw
+        if height > fixed_h or width > fixed_w:
+            raise ValueError(
+                f"{self.path} was exported for {fixed_h}x{fixed_w} inputs, got {height}x{width}; "
+                "letterbox to that size or export with dynamic=true"
+            )
+        if (height, width) == (fixed_h, fixed_w):
+            return x
+        return torch.nn.functional.pad(
+            x, (0, fixed_w - width, 0, fixed_h - height), value=PAD_VALUE
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Runs the backend on an input of exactly the exported shape and dtype.
+
+        Args:
+            x: ``[b, 3, H, W]`` in the export's dtype.
+
+        Returns:
+            Decoded ``[b, N, 5 + nc]``.
+        """
+        raise NotImplementedError(f"{type(self).__name__} does not run a model")
+
+    def describe(self) -> str:
+        """One line: backend, device, precision and input shape."""
+        shape = self.metadata["input_shape"]
+        return (
+            f"{self.backend} on {self.device_label()} ({self.precision}, input "
+            f"{'x'.join('?' if s is None else str(s) for s in shape)}): {self.path}"
+        )
+
+    def device_label(self) -> str:
+        """Where the model runs, in words."""
+        return str(self.device)
+
+
+class OnnxRuntimeModel(RuntimeModel):
+    """An ONNX model under ONNX Runtime.
+
+    Execution providers: TensorRT, then CUDA, then CPU on a CUDA device when ONNX Runtime has
+    them; the CPU provider otherwise. The CPU provider uses as many threads as torch does
+    (``torch.get_num_threads()``), so the two compare on equal terms.
+    """
+
+    backend = "onnxruntime"
+
+    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
+        super().__init__(path, metadata, device)
+        ort = require_package("onnxruntime", self.backend)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = torch.get_num_threads()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3
+        self.providers = onnxruntime_providers(ort.get_available_providers(), device)
+        self.session = ort.InferenceSession(str(path), options, providers=self.providers)
+        self.input_name = self.session.get_inputs()[0].name
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Runs the session on numpy input."""
+        out = self.session.run(None, {self.input_name: x.detach().cpu().numpy()})[0]
+        return torch.from_numpy(np.ascontiguousarray(out))
+
+    def device_label(self) -> str:
+        """The execution providers in use."""
+        return ", ".join(self.session.get_providers())
+
+
+def onnxruntime_providers(available: Sequence[str], device: torch.device) -> list[str]:
+    """Execution providers for a device: GPU ones first on CUDA when present, else the CPU.
+
+    Raises:
+        ConfigError: If a CUDA device is asked for and ONNX Runtime has no CUDA provider.
+    """
+    if device.type != "cuda":
+        return ["CPUExecutionProvider"]
+    gpu = [p for p in ("TensorrtExecutionProvider", "CUDAExecutionProvider") if p in available]
+    if not gpu:
+        raise ConfigError(
+            f"device {device} asked for, but this onnxruntime has only {', '.join(available)}: "
+            "pip install onnxruntime-gpu, or use device=cpu"
+        )
+    return [*gpu, "CPUExecutionProvider"]
+
+
+class OpenVinoModel(RuntimeModel):
+    """An OpenVINO IR (or ONNX) model compiled for the CPU by OpenVINO Runtime."""
+
+    backend = "openvino"
+
+    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
+        super().__init__(path, metadata, device)
+        ov = require_package("openvino", self.backend)
+        core = ov.Core()
+        config = {"INFERENCE_NUM_THREADS": torch.get_num_threads(), "PERFORMANCE_HINT": "LATENCY"}
+        if self.precision != "fp16":
+            config["INFERENCE_PRECISION_HINT"] = "f32"
+        self.compiled = core.compile_model(str(path), "CPU", config)
+        self.request = self.compiled.create_infer_request()
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Runs one inference request on numpy input."""
+        result = self.request.infer({0: x.detach().cpu().numpy()})
+        out = next(iter(result.values()))
+        return torch.from_numpy(np.array(out, copy=True))
+
+    def device_label(self) -> str:
+        """OpenVINO's CPU device."""
+        return "OpenVINO CPU"
+
+
+class TorchScriptModel(RuntimeModel):
+    """A traced TorchScript model (``torch.jit.load``) on the CPU or a CUDA device."""
+
+    backend = "torchscript"
+
+    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
+        super().__init__(path, metadata, device)
+        self.module = torch.jit.load(str(path), map_location=device).eval()
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Runs the traced module on the model's device."""
+        with torch.no_grad():
+            return self.module(x.to(self.device))
+
+
+class TensorRtModel(RuntimeModel):
+    """A serialised TensorRT engine, run on a CUDA device with torch tensors as buffers."""
+
+    backend = "tensorrt"
+
+    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
+        super().__init__(path, metadata, device)
+        if device.type != "cuda":
+            raise ConfigError(f"{path}: TensorRT engines run on a CUDA device, not {device}")
+        trt = require_package("tensorrt", self.backend)
+        logger = trt.Logger(trt.Logger.WARNING)
+        with trt.Runtime(logger) as runtime:
+            self.engine = runtime.deserialize_cuda_engine(path.read_bytes())
+        if self.engine is None:
+            raise ConfigError(f"{path}: not a TensorRT engine this TensorRT version can load")
+        self.context = self.engine.create_execution_context()
+        names = [self.engine.get_tensor_name(i) for i in range(self.engine.num_io_tensors)]
+        self.input_name = next(
+            n for n in names if self.engine.get_tensor_mode(n) == trt.TensorIOMode.INPUT
+        )
+        self.output_name = next(n for n in names if n != self.input_name)
+        self.output_dtype = (
+            torch.float16
+            if self.engine.get_tensor_dtype(self.output_name) == trt.DataType.HALF
+            else torch.float32
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Runs the engine on the current CUDA stream."""
+        x = x.to(self.device).contiguous()
+        self.context.set_input_shape(self.input_name, tuple(x.shape))
+        shape = tuple(self.context.get_tensor_shape(self.output_name))
+        out = torch.empty(shape, dtype=self.output_dtype, device=self.device)
+        self.context.set_tensor_address(self.input_name, x.data_ptr())
+        self.context.set_tensor_address(self.output_name, out.data_ptr())
+        stream = torch.cuda.current_stream(self.device)
+        if not self.context.execute_async_v3(stream.cuda_stream):
+            raise RuntimeError(f"{self.path}: TensorRT execution failed")
+        return out
+
+
+RUNTIMES: dict[str, type[RuntimeModel]] = {
+    "onnxruntime": OnnxRuntimeModel,
+    "openvino": OpenVinoModel,
+    "torchscript": TorchScriptModel,
+    "tensorrt": TensorRtModel,
+}
+
+
+def load_runtime(
+    model_file: str | os.PathLike,
+    backend: str | None = None,
+    device: str | torch.device = "cpu",
+) -> RuntimeModel:
+    """Opens an export of ``yoloz-export`` with a runtime backend.
+
+    Args:
+        model_file: The export folder, its ``metadata.yaml`` or its model file.
+        backend: ``onnxruntime``, ``openvino``, ``torchscript`` or ``tensorrt``; None (or
+            ``auto``) picks the one for the export's format.
+        device: ``cpu``, ``cuda[:i]`` or ``auto``.
+
+    Returns:
+        The `RuntimeModel`.
+
+    Raises:
+        ConfigError: For a missing or inconsistent export, a backend that does not run its
+            format, an unusable device, or a runtime package that is not installed.
+    """
+    from yoloz.evaluate import resolve_device
+
+    metadata, path = read_metadata(model_file)
+    chosen = choose_backend(metadata, backend, path)
+    target = resolve_device(device)
+    return RUNTIMES[chosen](path, metadata, target)
+
+
+def is_runtime(model: Any) -> bool:
+    """Whether ``model`` is an exported model (`RuntimeModel`) rather than a torch module."""
+    return isinstance(model, RuntimeModel)
+
+
+class RuntimeModule(L.LightningModule):
+    """Tests an exported model with the Trainer, callbacks and outputs of ``yoloz-test``.
+
+    The counterpart of `yoloz.module.YoloZModule` for ``yoloz-test backend=...``: its
+    `test_step` runs the runtime on the letterboxed test batch, then the evaluation NMS and the
+    letterbox inverse of ``YoloZModule``, so `~yoloz.callbacks.SizeBinnedMAPCallback`, the
+    latency callback and the test outputs take it unchanged. There is no loss: an export has no
+    raw maps.
+
+    Args:
+        runtime: The exported model.
+        eval_cfg: ``conf_thres``, ``iou_thres``, ``max_det``, ``multi_label`` of the NMS.
+        img_size: The test image size (long side).
+    """
+
+    def __init__(self, runtime: RuntimeModel, eval_cfg: Mapping[str, Any], img_size: int) -> None:
+        super().__init__()
+        self.runtime = runtime
+        self.save_hyperparameters(
+            {
+                "class_names": list(runtime.class_names),
+                "num_classes": runtime.num_classes,
+                "img_size": int(img_size),
+                "model": runtime.config,
+                "eval_cfg": dict(eval_cfg),
+                "backend": runtime.backend,
+                "model_file": str(runtime.path),
+            }
+        )
+
+    @property
+    def eval_model(self) -> RuntimeModel:
+        """The exported model (what the latency callback times)."""
+        return self.runtime
+
+    @property
+    def model(self) -> RuntimeModel:
+        """The exported model."""
+        return self.runtime
+
+    def test_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
+        """Detections in original-image pixels and the targets, as `YoloZModule.test_step`.
+
+        Args:
+            batch: ``{"images": uint8 [B, 3, H, W], "meta": [...]}`` of the test loader.
+            batch_idx: Index of the batch.
+
+        Returns:
+            ``{"preds": [{"boxes", "scores", "labels"}], "target": [{"boxes", "labels"}]}``.
+        """
+        from yoloz.ops import detections_to_original, non_max_suppression, targets_from_meta
+
+        decoded = self.runtime(batch["images"].float() / 255.0)
+        cfg = self.hparams.eval_cfg
+        detections = non_max_suppression(
+            decoded,
+            conf_thres=cfg["conf_thres"],
+            iou_thres=cfg["iou_thres"],
+            max_det=cfg["max_det"],
+            multi_label=cfg["multi_label"],
+        )
+        preds = detections_to_original([d.cpu() for d in detections], batch["meta"])
+        return {"preds": preds, "target": targets_from_meta(batch["meta"])}

@@ -1,0 +1,69 @@
+"""The export task: ``conf/export.yaml`` to `yoloz.export.export`, and what it prints."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig
+
+from yoloz.checkpoint import to_plain
+from yoloz.export import ExportResult, export
+
+
+def export_from_config(cfg: DictConfig) -> ExportResult:
+    """Runs ``yoloz-export`` with a composed ``conf/export.yaml`` and prints where it wrote.
+
+    Raises:
+        ConfigError: For a bad option, a missing runtime package or a failed self-check.
+        CheckpointError: If ``ckpt`` is not a yoloz checkpoint.
+    """
+    out = cfg.out
+    if out is None and cfg.ckpt is None:
+        out = str(cfg.paths.output_dir)
+    img_size: Any = to_plain(cfg.img_size)
+    result = export(
+        ckpt=cfg.ckpt,
+        model=to_plain(cfg.model) if cfg.get("model") is not None else None,
+        format=str(cfg.format),
+        img_size=img_size,
+        batch=int(cfg.batch),
+        dynamic=bool(cfg.dynamic),
+        half=bool(cfg.half),
+        simplify=bool(cfg.simplify),
+        nms=bool(cfg.nms),
+        out=out,
+        int8=bool(cfg.int8),
+        calib=cfg.calib,
+        calib_images=int(cfg.calib_images),
+        device=str(cfg.device),
+        check=bool(cfg.check),
+        num_classes=None if cfg.num_classes is None else int(cfg.num_classes),
+        overwrite=bool(cfg.overwrite),
+    )
+    print(summary_lines(result))
+    return result
+
+
+def summary_lines(result: ExportResult) -> str:
+    """What was written, and the self-check's figures."""
+    meta = result.metadata
+    shape = "x".join("?" if s is None else str(s) for s in meta["input_shape"])
+    lines = [
+        f"exported {meta.get('model')} ({meta['format']}, {meta['precision']}, input {shape}) "
+        f"-> {result.model_file}",
+        f"metadata -> {result.metadata_file}",
+    ]
+    check = result.check
+    if check:
+        lines.append(
+            f"self-check on {check['images']} images: max abs difference "
+            f"{check['max_abs_diff']:.3g}, {check['measure']} "
+            f"{check[check['measure']]:.3g} <= {check['tolerance']:g} (passed)"
+        )
+    runtime = {"onnx": "onnxruntime"}.get(meta["format"], meta["format"])
+    lines.append(
+        f"run it: yoloz-test backend={runtime} model_file={Path(result.folder)} | "
+        f"yoloz-detect ckpt={Path(result.folder)} source=..."
+    )
+    return "\n".join(lines)

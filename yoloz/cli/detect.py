@@ -139,3 +139,7 @@ def main() -> None:
     """Console entry point of ``yoloz-detect``."""
     quiet_expected_warnings()
     run_hydra(CONFIG_NAME, _detect_task, normalise_overrides(sys.argv[1:]))
+
+
+if __name__ == "__main__":
+    main()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import shutil
+
 import cv2
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from yoloz.data.datamodule import YoloDataModule
 from yoloz.data.dataset import YoloDataset, jpeg_reduction
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import load_data_config, scan_split
+from yoloz.paths import cache_dir
 
 SIZES = [(300, 500), (500, 300), (240, 320), (360, 640), (400, 400)]
 
@@ -211,3 +214,26 @@ def test_reduced_decode_leaves_small_and_non_jpeg_images_alone(tmp_path, make_da
         _samples(YoloDataset(index, 256, augment=True, seed=4)),
         _samples(YoloDataset(index, 256, augment=True, seed=4, reduced_decode=True)),
     )
+
+
+def test_data_module_caches_train_images_in_the_cache_dir(tmp_path, make_dataset, tree_digest):
+    root = tmp_path / "data"
+    _jpeg_split(make_dataset, root, n=4)
+    (root / "labels" / "val").mkdir(parents=True, exist_ok=True)
+    shutil.copy(root / "images" / "train" / "img0.jpg", root / "images" / "val" / "v.jpg")
+    shutil.copy(root / "labels" / "train" / "img0.txt", root / "labels" / "val" / "v.txt")
+    before = tree_digest(root)
+    dm = YoloDataModule(
+        str(root / "data.yaml"),
+        img_size=256,
+        batch_size=2,
+        num_workers=0,
+        cache_images="disk",
+        reduced_decode=True,
+        progress=False,
+    )
+    dm.setup("fit")
+    assert len(list((cache_dir() / "images" / "256-linear-reduced").glob("*.npy"))) == 4
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["images"].shape == (2, 3, 256, 256)
+    assert tree_digest(root) == before

@@ -13,12 +13,19 @@ from its own model YAML for every ``yolov5_<scale>`` in the run, fused with its 
 and timed in the same rounds, so the ``yolov5_<scale>`` rows also show their ratio to the
 reference measured on the same machine at the same moment.
 
+With ``--backend onnxruntime openvino`` (and ``torchscript``) each model is also exported by
+`yoloz.export.export` (the same fused weights, fixed 1x3xSxS input, self-checked) and timed
+through `yoloz.runtime` in the same rounds; ``--int8`` adds the static int8 export of each ONNX
+Runtime / OpenVINO model (calibrated on ``--calib-images`` images of ``--calib``). Their rows
+give the median of the per-round ratios to the eager model (and int8 to its fp32 export).
+
 Example::
 
     python tools/bench_latency.py yolov5_n yolov5_s yoloz_n yoloz_s --img-size 640 --threads 2
     python tools/bench_latency.py yolov5_s --reference --runs 100
     python tools/bench_latency.py study --runs 30   # every study_* variant against yolov5_s
     python tools/bench_latency.py study --scale n --img-size 256   # the variants at N
+    python tools/bench_latency.py yolov5_s --backend onnxruntime openvino --int8 --runs 30
 """
 
 from __future__ import annotations
@@ -62,6 +69,9 @@ class LatencyRow:
     baseline: str
     ratio: float
     reference_ratio: float = float("nan")
+    backend: str = "torch"
+    torch_ratio: float = float("nan")
+    fp32_ratio: float = float("nan")
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -95,6 +105,18 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="also time the upstream YOLOv5 v7.0 models (needs `pip install yolov5`) for every "
         "yolov5_<scale> in the run",
     )
+    parser.add_argument(
+        "--backend",
+        nargs="+",
+        default=["torch"],
+        choices=["torch", *RUNTIME_BACKENDS],
+        help="runtimes to time beside eager torch (exports of the same weights)",
+    )
+    parser.add_argument(
+        "--int8", action="store_true", help="also the static int8 export of onnxruntime/openvino"
+    )
+    parser.add_argument("--calib", default="synthetic", help="int8 calibration data (data.yaml)")
+    parser.add_argument("--calib-images", type=int, default=32, help="int8 calibration images")
     parser.add_argument("--json", dest="json_path", help="also write the rows to this JSON file")
     args = parser.parse_args(argv)
     multiple = input_multiple(with_baselines(expand_study(args.presets), args.scale), args.scale)
@@ -198,6 +220,51 @@ def prepare(
 
 
 REFERENCE_PREFIX = "reference "
+#: Runtimes ``--backend`` offers besides eager torch, and the export format each runs.
+RUNTIME_BACKENDS = {"onnxruntime": "onnx", "openvino": "openvino", "torchscript": "torchscript"}
+INT8_BACKENDS = ("onnxruntime", "openvino")
+
+
+def backend_row(name: str, backend: str, int8: bool = False) -> str:
+    """Row name of a model run by a runtime: ``yolov5_s [onnxruntime int8]``."""
+    return f"{name} [{backend}{' int8' if int8 else ''}]"
+
+
+def prepare_runtimes(
+    name: str, model: nn.Module, args: argparse.Namespace, folder: Path
+) -> dict[str, tuple[object, str, bool]]:
+    """Exports a fused model for every ``--backend`` (and int8); returns row -> runtime."""
+    from yoloz.export import export
+    from yoloz.runtime import load_runtime
+
+    runtimes: dict[str, tuple[object, str, bool]] = {}
+    for backend in [b for b in args.backend if b != "torch"]:
+        variants = [False, True] if args.int8 and backend in INT8_BACKENDS else [False]
+        for int8 in variants:
+            out = folder / f"{name}_{backend}{'_int8' if int8 else ''}"
+            export(
+                model=model,
+                format=RUNTIME_BACKENDS[backend],
+                img_size=args.img_size,
+                out=out,
+                int8=int8,
+                calib=args.calib if int8 else None,
+                calib_images=args.calib_images,
+                overwrite=True,
+            )
+            runtimes[backend_row(name, backend, int8)] = (
+                load_runtime(out, backend=backend),
+                backend,
+                int8,
+            )
+    return runtimes
+
+
+def paired_ratio(times: dict[str, list[float]], name: str, other: str) -> float:
+    """Median over rounds of ``times[name][i] / times[other][i]`` (nan without ``other``)."""
+    if other not in times:
+        return float("nan")
+    return statistics.median(a / b for a, b in zip(times[name], times[other], strict=True))
 
 
 def reference_name(preset: str) -> str:
@@ -300,11 +367,59 @@ def benchmark(args: argparse.Namespace) -> list[LatencyRow]:
                 name, args.num_classes, device, memory_format
             )
             gflops[ref] = count_gflops(models[ref], args.img_size)
+    runtime_of: dict[str, tuple[str, str, bool]] = {}  # row -> (model name, backend, int8)
+    if [b for b in args.backend if b != "torch"]:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            for name in names:
+                for row, (runtime, backend, int8) in prepare_runtimes(
+                    name, models[name], args, Path(tmp)
+                ).items():
+                    models[row] = runtime  # type: ignore[assignment]
+                    params[row], gflops[row] = params[name], gflops[name]
+                    runtime_of[row] = (name, backend, int8)
+            return _timed_rows(models, params, gflops, runtime_of, args, device, memory_format)
+    return _timed_rows(models, params, gflops, runtime_of, args, device, memory_format)
+
+
+def _timed_rows(
+    models: dict[str, nn.Module],
+    params: dict[str, int],
+    gflops: dict[str, float],
+    runtime_of: dict[str, tuple[str, str, bool]],
+    args: argparse.Namespace,
+    device: torch.device,
+    memory_format: torch.memory_format,
+) -> list[LatencyRow]:
+    """Times every model round-robin and turns the times into rows."""
     image = torch.rand(1, 3, args.img_size, args.img_size, device=device)
     image = image.contiguous(memory_format=memory_format)
     args.matmul_gflops = matmul_gflops(device)
     times = time_round_robin(models, image, args.warmup, args.runs)
     medians = {name: statistics.median(values) for name, values in times.items()}
+    rows = []
+    for row in _torch_rows(models, params, gflops, times, medians, args):
+        if row.model in runtime_of:
+            name, backend, int8 = runtime_of[row.model]
+            row.baseline, row.ratio = baseline_of(name, args.scale), float("nan")
+            row.backend = backend + (" int8" if int8 else "")
+            row.torch_ratio = paired_ratio(times, row.model, name)
+            if int8:
+                row.fp32_ratio = paired_ratio(times, row.model, backend_row(name, backend))
+        rows.append(row)
+    return rows
+
+
+def _torch_rows(
+    models: dict[str, nn.Module],
+    params: dict[str, int],
+    gflops: dict[str, float],
+    times: dict[str, list[float]],
+    medians: dict[str, float],
+    args: argparse.Namespace,
+) -> list[LatencyRow]:
+    """One row per timed model, ratios of medians to the baseline and the reference."""
     return [
         LatencyRow(
             model=name,
@@ -340,6 +455,10 @@ def format_table(rows: Sequence[LatencyRow], args: argparse.Namespace) -> str:
     if args.reference:
         columns += " ratio to reference (median) |"
         rule += "---:|"
+    runtimes = any(row.backend != "torch" for row in rows)
+    if runtimes:
+        columns += " backend | paired ratio to torch | int8: paired ratio to fp32 |"
+        rule += "---|---:|---:|"
     lines = [header, "", columns, rule]
     for row in rows:
         line = (
@@ -348,6 +467,11 @@ def format_table(rows: Sequence[LatencyRow], args: argparse.Namespace) -> str:
         )
         if args.reference:
             line += " |" if math.isnan(row.reference_ratio) else f" {row.reference_ratio:.3f} |"
+        if runtimes:
+            line = line.replace(" | nan x ", " | - ") if math.isnan(row.ratio) else line
+            line += f" {row.backend} |"
+            for value in (row.torch_ratio, row.fp32_ratio):
+                line += " |" if math.isnan(value) else f" {value:.3f} |"
         lines.append(line)
     return "\n".join(lines)
 

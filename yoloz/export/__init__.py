@@ -95,7 +95,7 @@ class _Source:
 
 def export(
     ckpt: str | os.PathLike | None = None,
-    model: str | Mapping[str, Any] | None = None,
+    model: str | Mapping[str, Any] | nn.Module | None = None,
     format: str = "onnx",  # noqa: A002 - the name users of YOLOv5's export know
     img_size: int | Sequence[int] | None = None,
     batch: int = 1,
@@ -116,8 +116,9 @@ def export(
 
     Args:
         ckpt: A ``yoloz-train`` checkpoint (``weights_only`` loading).
-        model: A preset name (``yoloz_s``, ...) or a model config instead of a checkpoint:
-            random weights, for benchmarking runtimes.
+        model: A preset name (``yoloz_s``, ...) or a model config instead of a checkpoint
+            (random weights, for benchmarking runtimes), or a `~yoloz.models.Detector`
+            (exported as it is, fused; a copy, the given model is left unchanged).
         format: ``onnx``, ``torchscript``, ``openvino`` or ``tensorrt`` (CUDA and TensorRT).
         img_size: Input long side (square input), or ``[H, W]``; default the checkpoint's
             training image size (640 for a preset). Multiples of the model's
@@ -218,7 +219,7 @@ def _check_format(
 
 def _load_source(
     ckpt: str | os.PathLike | None,
-    preset: str | Mapping[str, Any] | None,
+    preset: str | Mapping[str, Any] | nn.Module | None,
     num_classes: int | None,
 ) -> _Source:
     """The fused eval-mode model of a checkpoint (EMA weights) or of an untrained preset."""
@@ -246,7 +247,14 @@ def _load_source(
 
     classes = int(num_classes or len(CONE_CLASSES))
     names = list(CONE_CLASSES) if classes == len(CONE_CLASSES) else [str(i) for i in range(classes)]
-    if isinstance(preset, Mapping):
+    if isinstance(preset, nn.Module):
+        net = copy.deepcopy(preset)
+        name = str(getattr(net, "config", {}).get("name") or "model")
+        classes = int(net.num_classes)
+        names = (
+            list(CONE_CLASSES) if classes == len(CONE_CLASSES) else [str(i) for i in range(classes)]
+        )
+    elif isinstance(preset, Mapping):
         net = build_model_from_config(preset, classes)
         name = str(preset.get("name") or "model")
     else:

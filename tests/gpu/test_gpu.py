@@ -1,0 +1,130 @@
+"""The GPU tier (``pytest -m gpu``): skipped on machines without CUDA.
+
+A short fp16 training run, DDP on every visible GPU, fp16 batch-1 latency (eager, CUDA graphs,
+TensorRT when installed) and the TensorRT export. ``tools/gpu_check.py`` runs this tier and
+the GPU quickstart and prints the figures.
+"""
+
+import json
+import math
+
+import pytest
+import torch
+
+pytestmark = [
+    pytest.mark.gpu,
+    pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device"),
+]
+
+
+def _train(overrides, out):
+    from yoloz.cli.train import train_from_overrides
+
+    return train_from_overrides(overrides, output_dir=out)
+
+
+@pytest.fixture(scope="module")
+def gpu_run(tmp_path_factory):
+    """Two epochs of yolov5_n at 320 px in fp16 mixed precision on one GPU."""
+    out = tmp_path_factory.mktemp("gpu") / "fp16"
+    result = _train(
+        [
+            "model=yolov5_n",
+            "data=synthetic_cones",
+            "data.synthetic.num_images=64",
+            "img_size=320",
+            "batch_size=16",
+            "workers=2",
+            "trainer=gpu",
+            "trainer.devices=1",
+            "trainer.precision=16-mixed",
+            "trainer.max_epochs=2",
+            "logger=none",
+        ],
+        out,
+    )
+    return out, result
+
+
+def test_fp16_training_runs_and_tests(gpu_run):
+    out, _ = gpu_run
+    results = json.loads((out / "results.json").read_text())
+    assert results["device"].startswith("cuda") and "16" in results["precision"]
+    assert math.isfinite(results["metrics"]["loss"])
+    assert results["latency"]["precision"] == "fp16"
+    assert (out / "best.ckpt").is_file()
+
+
+@pytest.mark.skipif(torch.cuda.device_count() < 2, reason="DDP needs two or more GPUs")
+def test_ddp_on_every_visible_gpu(tmp_path):
+    count = torch.cuda.device_count()
+    result = _train(
+        [
+            "model=yolov5_n",
+            "data=synthetic_cones",
+            "data.synthetic.num_images=64",
+            "img_size=256",
+            "batch_size=8",
+            "workers=2",
+            "trainer=ddp",
+            f"trainer.devices={count}",
+            "trainer.max_epochs=1",
+            "logger=none",
+        ],
+        tmp_path / "ddp",
+    )
+    results = json.loads((tmp_path / "ddp" / "results.json").read_text())
+    assert results["num_images"] > 0 and result is not None
+
+
+def test_fp16_latency_eager_and_cuda_graphs():
+    from yoloz import build_model
+    from yoloz.callbacks import LatencyCallback
+
+    model = build_model("yolov5_s", 4)
+    images = iter(lambda: torch.randint(0, 255, (3, 640, 640), dtype=torch.uint8), None)
+    eager = LatencyCallback(num_images=50, warmup=10, log=False).measure(model, images, "cuda")
+    assert eager["precision"] == "fp16" and eager["inference_ms"] < 50
+    fused = model.cuda().eval().fuse().half()
+    static = torch.zeros(1, 3, 640, 640, device="cuda", dtype=torch.half)
+    stream = torch.cuda.Stream()
+    stream.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(stream), torch.no_grad():
+        for _ in range(3):
+            fused(static)
+    torch.cuda.current_stream().wait_stream(stream)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph), torch.no_grad():
+        out = fused(static)
+    static.copy_(torch.rand_like(static))
+    graph.replay()
+    torch.cuda.synchronize()
+    with torch.no_grad():
+        expected = fused(static)
+    torch.testing.assert_close(out, expected, atol=1e-1, rtol=1e-2)
+
+
+def test_tensorrt_export_passes_its_self_check(tmp_path):
+    pytest.importorskip("tensorrt")
+    from yoloz.export import export
+    from yoloz.runtime import load_runtime
+
+    result = export(
+        model="yolov5_n", format="tensorrt", half=True, img_size=640, device="cuda", out=tmp_path
+    )
+    assert result.check["passed"] and result.metadata["precision"] == "fp16"
+    runtime = load_runtime(tmp_path, device="cuda")
+    out = runtime(torch.rand(1, 3, 640, 640, device="cuda"))
+    assert out.is_cuda and out.shape[-1] == 9
+
+
+def test_onnx_export_runs_on_cuda_provider(tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        pytest.skip("onnxruntime without the CUDA provider (pip install onnxruntime-gpu)")
+    from yoloz.export import export
+    from yoloz.runtime import load_runtime
+
+    export(model="yolov5_n", img_size=320, out=tmp_path, device="cpu")
+    runtime = load_runtime(tmp_path, device="cuda")
+    assert "CUDAExecutionProvider" in runtime.session.get_providers()

@@ -53,19 +53,19 @@ def run_tier() -> dict[str, Any]:
 
 def run_quickstart(epochs: int, images: int, folder: Path) -> dict[str, Any]:
     """The GPU quickstart, shortened to ``epochs``; returns its test figures and time."""
-    from yoloz.cli.train import train_from_overrides
-
     start = time.monotonic()
-    train_from_overrides(
-        [
-            "experiment=quickstart_gpu",
-            "model=yoloz_s",
-            f"trainer.max_epochs={epochs}",
-            f"data.synthetic.num_images={images}",
-            "logger=none",
-        ],
-        output_dir=folder,
-    )
+    command = [
+        sys.executable,
+        "-m",
+        "yoloz.cli.train",
+        "experiment=quickstart_gpu",
+        "model=yoloz_s",
+        f"trainer.max_epochs={epochs}",
+        f"data.synthetic.num_images={images}",
+        "logger=none",
+        f"hydra.run.dir={folder}",
+    ]
+    subprocess.run(command, cwd=ROOT, check=True)
     seconds = time.monotonic() - start
     results = json.loads((folder / "results.json").read_text())
     metrics = results["metrics"]

@@ -29,8 +29,13 @@ dynamic: false
 half: false
 # onnxslim on the ONNX graph.
 simplify: false
-# NMS in the graph: not offered (the graph returns decoded [B, N, 5 + nc]; yoloz's NMS follows).
+# NMS in the graph: output [batch, max_det, 6] (x1, y1, x2, y2, score, class; zero rows after the
+# last) for a runtime of your own, at these detection settings. yoloz-test/yoloz-detect take the
+# default nms=false export (decoded [B, N, 5 + nc]) and run yoloz's NMS. Needs dynamic=false.
 nms: false
+conf_thres: 0.25
+iou_thres: 0.45
+max_det: 300
 # Static int8 post-training quantisation (onnx, openvino), calibrated on calib's train images:
 # a data.yaml, an image folder, or synthetic (the synthetic cones).
 int8: false

@@ -62,7 +62,13 @@ class RuntimeModel:
 
     backend = "runtime"
 
-    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
+    def __init__(
+        self,
+        path: Path,
+        metadata: Mapping[str, Any],
+        device: torch.device,
+        allow_nms: bool = False,
+    ) -> None:
         self.path = Path(path)
         self.metadata = dict(metadata)
         self.device = device
@@ -77,7 +83,9 @@ class RuntimeModel:
             None if shape[2] is None or shape[3] is None else (int(shape[2]), int(shape[3]))
         )
         self.input_dtype = torch.float16 if metadata["precision"] == "fp16" else torch.float32
-        if metadata.get("nms"):
+        #: The graph ends in NMS: ``[B, max_det, 6]`` detections instead of decoded candidates.
+        self.nms = bool(metadata.get("nms"))
+        if self.nms and not allow_nms:
             raise ConfigError(
                 f"{self.path}: exported with nms=true (output [B, max_det, 6]); yoloz's "
                 "evaluation and detection take the decoded output: export with nms=false"
@@ -102,7 +110,8 @@ class RuntimeModel:
 
         Returns:
             Decoded ``[B, N, 5 + nc]`` float32 on the images' device (N that of the padded
-            shape for a fixed-shape export).
+            shape for a fixed-shape export); ``[B, max_det, 6]`` detections for an
+            ``nms=true`` export.
 
         Raises:
             ValueError: If the images' shape cannot be run.
@@ -179,8 +188,14 @@ class OnnxRuntimeModel(RuntimeModel):
 
     backend = "onnxruntime"
 
-    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
-        super().__init__(path, metadata, device)
+    def __init__(
+        self,
+        path: Path,
+        metadata: Mapping[str, Any],
+        device: torch.device,
+        allow_nms: bool = False,
+    ) -> None:
+        super().__init__(path, metadata, device, allow_nms)
         ort = require_package("onnxruntime", self.backend)
         options = ort.SessionOptions()
         options.intra_op_num_threads = torch.get_num_threads()
@@ -222,8 +237,14 @@ class OpenVinoModel(RuntimeModel):
 
     backend = "openvino"
 
-    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
-        super().__init__(path, metadata, device)
+    def __init__(
+        self,
+        path: Path,
+        metadata: Mapping[str, Any],
+        device: torch.device,
+        allow_nms: bool = False,
+    ) -> None:
+        super().__init__(path, metadata, device, allow_nms)
         ov = require_package("openvino", self.backend)
         core = ov.Core()
         config = {"INFERENCE_NUM_THREADS": torch.get_num_threads(), "PERFORMANCE_HINT": "LATENCY"}
@@ -248,8 +269,14 @@ class TorchScriptModel(RuntimeModel):
 
     backend = "torchscript"
 
-    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
-        super().__init__(path, metadata, device)
+    def __init__(
+        self,
+        path: Path,
+        metadata: Mapping[str, Any],
+        device: torch.device,
+        allow_nms: bool = False,
+    ) -> None:
+        super().__init__(path, metadata, device, allow_nms)
         self.module = torch.jit.load(str(path), map_location=device).eval()
 
     def forward(self, x: Tensor) -> Tensor:
@@ -263,8 +290,14 @@ class TensorRtModel(RuntimeModel):
 
     backend = "tensorrt"
 
-    def __init__(self, path: Path, metadata: Mapping[str, Any], device: torch.device) -> None:
-        super().__init__(path, metadata, device)
+    def __init__(
+        self,
+        path: Path,
+        metadata: Mapping[str, Any],
+        device: torch.device,
+        allow_nms: bool = False,
+    ) -> None:
+        super().__init__(path, metadata, device, allow_nms)
         if device.type != "cuda":
             raise ConfigError(f"{path}: TensorRT engines run on a CUDA device, not {device}")
         trt = require_package("tensorrt", self.backend)
@@ -311,6 +344,7 @@ def load_runtime(
     model_file: str | os.PathLike,
     backend: str | None = None,
     device: str | torch.device = "cpu",
+    allow_nms: bool = False,
 ) -> RuntimeModel:
     """Opens an export of ``yoloz-export`` with a runtime backend.
 
@@ -319,6 +353,8 @@ def load_runtime(
         backend: ``onnxruntime``, ``openvino``, ``torchscript`` or ``tensorrt``; None (or
             ``auto``) picks the one for the export's format.
         device: ``cpu``, ``cuda[:i]`` or ``auto``.
+        allow_nms: Open an ``nms=true`` export too (its calls return ``[B, max_det, 6]``
+            detections, which yoloz's evaluation and detection do not take).
 
     Returns:
         The `RuntimeModel`.
@@ -332,7 +368,7 @@ def load_runtime(
     metadata, path = read_metadata(model_file)
     chosen = choose_backend(metadata, backend, path)
     target = resolve_device(device)
-    return RUNTIMES[chosen](path, metadata, target)
+    return RUNTIMES[chosen](path, metadata, target, allow_nms)
 
 
 def is_runtime(model: Any) -> bool:

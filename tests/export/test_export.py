@@ -110,6 +110,51 @@ def test_int8_export_is_quantised_and_checked(tmp_path):
     assert result.check["measure"] == "mean_prob_diff" and result.check["passed"]
 
 
+def test_nms_in_the_graph_equals_yoloz_nms(trained_run, tmp_path):
+    from yoloz import Predictor
+    from yoloz.evaluate import load_for_inference
+    from yoloz.export import check_images, nms_disagreement
+    from yoloz.ops import non_max_suppression
+
+    result = export(
+        ckpt=trained_run / "best.ckpt", nms=True, conf_thres=0.001, max_det=40, out=tmp_path / "n"
+    )
+    meta = result.metadata
+    assert meta["nms"] is True and meta["nms_settings"]["max_det"] == 40
+    assert result.check["passed"] and result.check["max_rel_diff"] <= 1e-4
+    runtime = load_runtime(result.folder, allow_nms=True)
+    _, model = load_for_inference(trained_run / "best.ckpt")
+    found = 0
+    for image in check_images(None, (64, 64), model, dynamic=False):
+        rows = runtime(image)[0]
+        with torch.no_grad():
+            expected = non_max_suppression(model(image), 0.001, 0.45, 40, multi_label=False)[0]
+        count = len(expected)
+        found += count
+        padded = torch.nn.functional.pad(expected, (0, 0, 0, 40 - count))
+        unmatched, worst = nms_disagreement(rows, padded)  # equal scores may swap places
+        assert unmatched <= 0.02 and worst <= 1e-3
+        assert rows.shape == (40, 6) and not rows[count:].any()
+    assert found > 0
+    with pytest.raises(ConfigError, match="exported with nms=true"):
+        Predictor(result.folder)
+
+
+def test_nms_disagreement_ignores_the_order_of_ties():
+    from yoloz.export import nms_disagreement
+
+    a = torch.tensor([[0, 0, 10, 10, 0.5, 1], [20, 20, 30, 30, 0.5, 2], [0, 0, 0, 0, 0, 0]])
+    assert nms_disagreement(a[[1, 0, 2]], a) == (0.0, 0.0)
+    moved = a.clone()
+    moved[1, :4] += 5
+    assert nms_disagreement(moved, a)[0] == 0.5
+    other_class = a.clone()
+    other_class[0, 5] = 3
+    assert nms_disagreement(other_class, a)[0] == 0.5
+    assert nms_disagreement(torch.zeros(3, 6), a)[0] == 1.0
+    assert nms_disagreement(torch.zeros(3, 6), torch.zeros(3, 6)) == (0.0, 0.0)
+
+
 def test_the_check_fails_loudly_when_the_runtime_differs(tmp_path, monkeypatch):
     from yoloz import runtime as runtime_module
 
@@ -129,7 +174,8 @@ def test_the_check_fails_loudly_when_the_runtime_differs(tmp_path, monkeypatch):
         ({"int8": True}, "int8=true needs calib="),
         ({"int8": True, "format": "torchscript"}, "int8=true works for format=onnx"),
         ({"half": True}, "needs device=cuda"),
-        ({"nms": True}, "nms=true is not offered"),
+        ({"nms": True, "dynamic": True}, "nms=true needs a fixed batch"),
+        ({"nms": True, "int8": True, "calib": "x"}, "choose nms=true or int8=true"),
         ({"model": None}, "give ckpt=PATH"),
         ({"model": "yolov9_q"}, "unknown model 'yolov9_q'"),
     ],

@@ -50,6 +50,7 @@ from yoloz.export.metadata import (
     file_sha256,
     write_metadata,
 )
+from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +58,8 @@ log = logging.getLogger(__name__)
 TOLERANCE = {"fp32": 1e-4, "fp16": 2e-2}
 #: int8: tolerance on the mean absolute difference of the probability columns (obj, classes).
 INT8_MEAN_PROB_TOLERANCE = 0.02
+#: In-graph NMS: largest share of PyTorch's detections the runtime may lack (ties, cut-offs).
+NMS_UNMATCHED_TOLERANCE = 0.02
 #: Images the self-check runs.
 CHECK_IMAGES = 4
 
@@ -111,6 +114,9 @@ def export(
     check: bool = True,
     num_classes: int | None = None,
     overwrite: bool = False,
+    conf_thres: float = DETECT_CONF_THRES,
+    iou_thres: float = DETECT_IOU_THRES,
+    max_det: int = 300,
 ) -> ExportResult:
     """Exports a checkpoint's fused EMA model, or an untrained preset, to a runtime format.
 
@@ -127,9 +133,11 @@ def export(
         dynamic: Batch, height and width symbolic (any input up to what memory allows).
         half: fp16 (onnx/torchscript/tensorrt on a CUDA device; openvino stores fp16 weights).
         simplify: Run onnxslim on the ONNX graph (onnx, openvino, tensorrt).
-        nms: NMS inside the graph. Not offered: the exported graph returns the decoded
-            ``[B, N, 5 + nc]``, and yoloz's NMS (`yoloz.ops.non_max_suppression`) runs after
-            it, as for the eager model.
+        nms: NMS inside the graph (`yoloz.export.nms.GraphNMS`): the graph returns
+            ``[B, max_det, 6]`` detections (x1, y1, x2, y2, score, class; zero rows after the
+            last) for a runtime of its own; yoloz's commands take the default decoded
+            ``[B, N, 5 + nc]`` (``nms=false``) and run `yoloz.ops.non_max_suppression`. Needs
+            a fixed batch (``dynamic=false``).
         out: The export folder (default: beside the checkpoint, ``<stem>_<format>[_int8]``;
             ``runs/export/<preset>_<format>[_int8]`` for a preset).
         int8: Static int8 quantisation (onnx and openvino), calibrated on ``calib``.
@@ -140,6 +148,9 @@ def export(
         check: Compare the runtime's outputs with PyTorch's after export.
         num_classes: Classes of a preset model (default 4, the cones').
         overwrite: Replace an existing export folder's files.
+        conf_thres: Score threshold of the in-graph NMS (``nms=true``).
+        iou_thres: IoU threshold of the in-graph NMS.
+        max_det: Rows per image of the in-graph NMS.
 
     Returns:
         The `ExportResult`.
@@ -154,6 +165,12 @@ def export(
     folder = _export_folder(out, source, fmt, int8, overwrite)
     target = torch.device(device)
     net = _prepare(source.model, target, half and fmt != "openvino")
+    nms_settings = None
+    if nms:
+        from yoloz.export.nms import GraphNMS
+
+        nms_settings = {"conf_thres": conf_thres, "iou_thres": iou_thres, "max_det": max_det}
+        net = GraphNMS(net, **nms_settings).eval()
     dtype = torch.float16 if half and fmt != "openvino" else torch.float32
     example = torch.full((batch, 3, *shape), 0.5, device=target, dtype=dtype)
     model_path = folder / MODEL_FILES[fmt]
@@ -177,11 +194,23 @@ def export(
             onnx_path.unlink()
     precision = "int8" if int8 else ("fp16" if half else "fp32")
     metadata = _metadata(source, fmt, model_path, shape, batch, dynamic, precision, calibration)
+    if nms_settings is not None:
+        metadata.update(
+            nms=True,
+            nms_settings=nms_settings,
+            output="detections [B, max_det, 6]: x1, y1, x2, y2 (pixels), score, class; "
+            "zero rows after the last detection",
+        )
     metadata_file = write_metadata(folder, metadata)
     result = ExportResult(folder, model_path, metadata_file, metadata)
     if check:
+        reference = source.model
+        if nms_settings is not None:
+            from yoloz.export.nms import GraphNMS
+
+            reference = GraphNMS(copy.deepcopy(source.model), **nms_settings).eval()
         result.check = self_check(
-            source.model, folder, check_images(calib, shape, source.model, dynamic), target
+            reference, folder, check_images(calib, shape, source.model, dynamic), target
         )
         metadata["check"] = result.check
         write_metadata(folder, metadata)
@@ -198,11 +227,10 @@ def _check_format(
     fmt = str(fmt).lower()
     if fmt not in FORMATS:
         raise ConfigError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")
-    if nms:
-        raise ConfigError(
-            "nms=true is not offered: the exported graph returns the decoded [B, N, 5 + nc] "
-            "and yoloz's NMS runs after it (nms=false)"
-        )
+    if nms and dynamic:
+        raise ConfigError("nms=true needs a fixed batch: export it with dynamic=false")
+    if nms and int8:
+        raise ConfigError("choose nms=true or int8=true: int8 exports return decoded candidates")
     if int8 and fmt not in ("onnx", "openvino"):
         raise ConfigError(f"int8=true works for format=onnx or openvino, not {fmt}")
     if int8 and half:
@@ -411,7 +439,9 @@ def self_check(
     ``[1, N, 5 + nc]`` (boxes in pixels, probabilities) must stay within `TOLERANCE`. int8:
     the mean absolute difference of the probability columns must stay within
     `INT8_MEAN_PROB_TOLERANCE` (quantisation moves every output a little; the mAP it loses is
-    measured with ``yoloz-test``).
+    measured with ``yoloz-test``). In-graph NMS: the share of PyTorch's detections without a
+    twin in the runtime's (`nms_disagreement`) must stay within `NMS_UNMATCHED_TOLERANCE`
+    (equal scores may be ordered, or cut at ``max_det``, differently).
 
     Returns:
         ``{"images", "max_abs_diff", "max_rel_diff", "mean_prob_diff", "tolerance",
@@ -422,9 +452,9 @@ def self_check(
     """
     from yoloz.runtime import load_runtime
 
-    runtime = load_runtime(folder, device=device)
+    runtime = load_runtime(folder, device=device, allow_nms=True)
     reference = copy.deepcopy(model).float().to(device).eval()
-    max_abs = max_rel = mean_prob = 0.0
+    max_abs = max_rel = mean_prob = unmatched = 0.0
     with torch.no_grad():
         for image in images:
             x = image.to(device)
@@ -437,22 +467,31 @@ def self_check(
                     f"{runtime.path}: output shape {list(got.shape)} differs from PyTorch's "
                     f"{list(expected.shape)}"
                 )
+            if runtime.nms:
+                for rows, eager in zip(got.cpu(), expected.cpu(), strict=True):
+                    unmatched_share, worst = nms_disagreement(rows, eager)
+                    unmatched = max(unmatched, unmatched_share)
+                    max_abs = max(max_abs, worst)
+                continue
             diff = (got - expected).abs()
             max_abs = max(max_abs, float(diff.max()))
             max_rel = max(max_rel, float((diff / (1 + expected.abs())).max()))
             mean_prob = max(mean_prob, float(diff[..., 4:].mean()))
     precision = runtime.precision
-    if precision == "int8":
-        tolerance, value = INT8_MEAN_PROB_TOLERANCE, mean_prob
+    if runtime.nms:
+        measure, tolerance, value = "nms_unmatched", NMS_UNMATCHED_TOLERANCE, unmatched
+    elif precision == "int8":
+        measure, tolerance, value = "mean_prob_diff", INT8_MEAN_PROB_TOLERANCE, mean_prob
     else:
-        tolerance, value = TOLERANCE[precision], max_rel
+        measure, tolerance, value = "max_rel_diff", TOLERANCE[precision], max_rel
     result = {
         "images": len(images),
         "max_abs_diff": max_abs,
         "max_rel_diff": max_rel,
         "mean_prob_diff": mean_prob,
+        "nms_unmatched": unmatched,
         "tolerance": tolerance,
-        "measure": "mean_prob_diff" if precision == "int8" else "max_rel_diff",
+        "measure": measure,
         "passed": value <= tolerance,
     }
     if not result["passed"]:
@@ -461,6 +500,41 @@ def self_check(
             f"{tolerance:g} against PyTorch on {len(images)} images"
         )
     return result
+
+
+def nms_disagreement(rows: Tensor, expected: Tensor) -> tuple[float, float]:
+    """How far two ``[max_det, 6]`` NMS outputs disagree, ignoring the order of equal scores.
+
+    A PyTorch detection has a twin when a runtime row of the same class overlaps it with IoU
+    above 0.99 and a score within 1e-3 (each row twins once, greedily by score).
+
+    Returns:
+        ``(share of PyTorch's detections without a twin, largest |difference| of twins)``.
+    """
+    from torchvision.ops import box_iou
+
+    got, want = rows[rows[:, 4] > 0], expected[expected[:, 4] > 0]
+    if len(want) == 0:
+        return (0.0 if len(got) == 0 else 1.0), 0.0
+    if len(got) == 0:
+        return 1.0, 0.0
+    iou = box_iou(want[:, :4], got[:, :4])
+    close = (
+        (iou > 0.99)
+        & (want[:, None, 5] == got[None, :, 5])
+        & ((want[:, None, 4] - got[None, :, 4]).abs() <= 1e-3)
+    )
+    taken = torch.zeros(len(got), dtype=torch.bool)
+    missing, worst = 0, 0.0
+    for i in range(len(want)):
+        candidates = (close[i] & ~taken).nonzero().flatten()
+        if len(candidates) == 0:
+            missing += 1
+            continue
+        j = int(candidates[0])
+        taken[j] = True
+        worst = max(worst, float((want[i] - got[j]).abs().max()))
+    return missing / len(want), worst
 
 
 # ---------------------------------------------------------------------------- metadata
@@ -558,4 +632,11 @@ def _versions(fmt: str) -> dict[str, str]:
     return out
 
 
-__all__ = ["ExportResult", "calibration_images", "check_images", "export", "self_check"]
+__all__ = [
+    "ExportResult",
+    "calibration_images",
+    "check_images",
+    "export",
+    "nms_disagreement",
+    "self_check",
+]

@@ -3,7 +3,8 @@
 ``import yoloz`` registers every component, so ``yoloz.build_model`` and the registries
 see all of them regardless of what else the caller imported. ``yoloz.Predictor`` (and its
 ``Detections``) come from `yoloz.inference`, imported on first use: OpenCV and torchvision
-load only for a caller that detects.
+load only for a caller that detects. ``yoloz.export(ckpt=..., format="onnx")`` is
+`yoloz.export.export`.
 """
 
 from typing import TYPE_CHECKING, Any
@@ -21,7 +22,11 @@ _LAZY = {"Detections": "yoloz.inference", "Predictor": "yoloz.inference"}
 
 
 def __getattr__(name: str) -> Any:
-    """Imports the inference API on first access (PEP 562)."""
+    """Imports the inference and export APIs on first access (PEP 562)."""
+    if name == "export":  # the subpackage, callable: yoloz.export(ckpt=..., format=...)
+        import importlib
+
+        return importlib.import_module("yoloz.export")
     if name in _LAZY:
         import importlib
 
@@ -41,6 +46,7 @@ __all__ = [
     "RegistryError",
     "__version__",
     "build_model",
+    "export",
     "list_models",
     "model_summary",
 ]

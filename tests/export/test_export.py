@@ -249,3 +249,10 @@ def test_cli_bad_input_is_one_line(tmp_path):
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1 and message in lines[0], done.stderr
     assert json  # the module's imports are used above
+
+
+def test_yoloz_export_is_the_export_function(tmp_path):
+    import yoloz
+
+    result = yoloz.export(model="yolov5_n", img_size=64, out=tmp_path / "e", check=False)
+    assert result.model_file.is_file() and yoloz.export.export is export

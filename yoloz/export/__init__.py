@@ -2,9 +2,10 @@
 
 ``yoloz-export`` runs `export`; in Python::
 
-    from yoloz.export import export
+    import yoloz
 
-    result = export(ckpt="runs/train/run/best.ckpt", format="onnx")
+    result = yoloz.export(ckpt="runs/train/run/best.ckpt", format="onnx")
+    # the same: from yoloz.export import export
     result.model_file        # runs/train/run/best_onnx/model.onnx
     result.check             # {"max_abs_diff": ..., "tolerance": ..., "images": 4, ...}
 
@@ -27,6 +28,8 @@ import copy
 import datetime
 import logging
 import os
+import sys
+import types
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -640,3 +643,13 @@ __all__ = [
     "nms_disagreement",
     "self_check",
 ]
+
+
+class _CallableModule(types.ModuleType):
+    """``yoloz.export(...)`` calls `export`; ``yoloz.export.export`` stays the function."""
+
+    def __call__(self, *args: Any, **kwargs: Any) -> ExportResult:
+        return export(*args, **kwargs)
+
+
+sys.modules[__name__].__class__ = _CallableModule

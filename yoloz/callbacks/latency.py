@@ -175,8 +175,6 @@ class LatencyCallback(L.Callback):
         """
         device = torch.device(device)
         on_gpu = device.type == "cuda"
-        first = next(images)
-        size = (int(first.shape[-2]), int(first.shape[-1]))
         if isinstance(model, RuntimeModel):
             timed, half = model, model.precision == "fp16"
             batchnorm_layers = 0
@@ -191,6 +189,9 @@ class LatencyCallback(L.Callback):
                 isinstance(m, nn.modules.batchnorm._BatchNorm) for m in timed.modules()
             )
             params = sum(p.numel() for p in model.parameters())
+        first = next(images)
+        size = (int(first.shape[-2]), int(first.shape[-1]))
+        if not isinstance(model, RuntimeModel):
             gflops = _gflops(timed, size)
             if half:
                 timed.half()

@@ -374,6 +374,30 @@ def test_yoloz_test_sliced_has_the_keys_of_the_plain_test(tiny_run, tmp_path):
     assert (out / "predictions.json").is_file() and (out / "metrics.csv").is_file()
 
 
+def test_yoloz_test_sliced_runs_an_export(tiny_run, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from yoloz.export import export
+    from yoloz.tasks.test import evaluate
+
+    exported = export(ckpt=tiny_run["ckpt"], format="onnx", out=tmp_path / "onnx", check=False)
+    common = {"data": "yolo", "data.path": tiny_run["data"], **FAST, "slice.enabled": True}
+    common["slice.size"] = 128
+    out = {"paths.output_dir": tmp_path / "e"}
+    eager = evaluate(make_test_cfg(ckpt=tiny_run["ckpt"], **common, **out))
+    runtime = evaluate(
+        make_test_cfg(
+            backend="onnxruntime",
+            model_file=exported.model_file,
+            **common,
+            **{"paths.output_dir": tmp_path / "r"},
+        )
+    )
+    assert runtime["latency"]["backend"] == "onnxruntime"
+    assert runtime["latency"]["passes_per_image"] == 7
+    for key in ("map50", "map50_small", "map"):
+        assert runtime["metrics"][key] == pytest.approx(eager["metrics"][key], abs=1e-4)
+
+
 def test_yoloz_test_sliced_errors_are_one_line(tiny_run, tmp_path, capsys):
     from yoloz.tasks.test import evaluate
 

@@ -25,12 +25,10 @@ import lightning as L
 import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torch import nn
 
 from yoloz.callbacks import LatencyCallback
 from yoloz.callbacks.latency import device_name
 from yoloz.checkpoint import to_plain
-from yoloz.config import required
 from yoloz.errors import ConfigError
 from yoloz.ops import targets_from_meta
 from yoloz.slicing import SliceOptions, describe, slice_options, tile_windows
@@ -71,7 +69,8 @@ class SlicedEvalModule(L.LightningModule):
     ) -> None:
         super().__init__()
         self.save_hyperparameters(dict(module.hparams), logger=False)
-        self.detector: nn.Module = module.eval_model
+        #: The detector (an ``nn.Module``, or an export's `yoloz.runtime.RuntimeModel`).
+        self.detector: Any = module.eval_model
         self.options = options
         self.nms = {
             "conf_thres": float(conf_thres),
@@ -83,19 +82,23 @@ class SlicedEvalModule(L.LightningModule):
         self._predictor: Any = None
 
     @property
-    def eval_model(self) -> nn.Module:
+    def eval_model(self) -> Any:
         """The detector that is tested (timed by the latency callback, summarised in results)."""
         return self.detector
 
-    def predictor(self, model: nn.Module | None = None) -> Any:
-        """A sliced `~yoloz.inference.Predictor` of ``model`` (default: the tested detector)."""
+    def predictor(self, model: Any = None) -> Any:
+        """A sliced `~yoloz.inference.Predictor` of ``model`` (default: the tested detector).
+
+        An exported model (`yoloz.runtime.RuntimeModel`) runs on its own device.
+        """
         from yoloz.inference import Predictor
 
+        model = self.detector if model is None else model
         return Predictor(
-            self.detector if model is None else model,
+            model,
             class_names=list(self.hparams.class_names),
-            img_size=int(self.hparams.img_size),
-            device=self.device,
+            img_size=None if getattr(model, "fixed_hw", None) else int(self.hparams.img_size),
+            device=getattr(model, "device", None) if _is_runtime(model) else self.device,
             batch_size=self.batch_size,
             slice=self.options,
             **self.nms,
@@ -166,12 +169,16 @@ class SlicedLatencyCallback(LatencyCallback):
         """
         from yoloz.inference import read_image_bgr
 
-        device = torch.device(device)
-        on_gpu = device.type == "cuda"
-        half = bool(self.half and on_gpu)
-        timed = self._prepare(self.model_to_time(pl_module), device, half)
-        if half:
-            timed.half()
+        model = self.model_to_time(pl_module)
+        if _is_runtime(model):  # an export: timed as it is, in its own precision
+            timed, device, precision = model, model.device, model.precision
+        else:
+            device = torch.device(device)
+            half = bool(self.half and device.type == "cuda")
+            timed = self._prepare(model, device, half)
+            timed = timed.half() if half else timed
+            precision = "fp16" if half else "fp32"
+        on_gpu = torch.device(device).type == "cuda"
         predictor = pl_module.predictor(timed)
         images = {p: read_image_bgr(p) for p in dict.fromkeys(paths)}
         samples: list[float] = []
@@ -201,11 +208,19 @@ class SlicedLatencyCallback(LatencyCallback):
             "num_images": self.num_images,
             "warmup": self.warmup,
             "fused": bool(self.fuse),
-            "device": device_name(device),
-            "precision": "fp16" if half else "fp32",
+            "device": timed.device_label() if _is_runtime(timed) else device_name(device),
+            "precision": precision,
+            "backend": getattr(timed, "backend", "torch") if _is_runtime(timed) else "torch",
             "protocol": "sliced: decoded original image to merged detections",
             "slice": self.options.to_dict(),
         }
+
+
+def _is_runtime(model: Any) -> bool:
+    """Whether ``model`` is an export's runtime (`yoloz.runtime.RuntimeModel`)."""
+    from yoloz.runtime import RuntimeModel
+
+    return isinstance(model, RuntimeModel)
 
 
 def _passes(shape: tuple[int, int], options: SliceOptions) -> int:
@@ -254,7 +269,7 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
         DatasetError: If the dataset cannot be used.
     """
     from yoloz.callbacks import SizeBinnedMAPCallback, TestBatchPlot
-    from yoloz.evaluate import load_module, resolve_class_subset
+    from yoloz.evaluate import resolve_class_subset
     from yoloz.tasks.test import (
         TestOutputsCallback,
         add_test_details,
@@ -262,23 +277,25 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
         data_node,
         run_test,
         summary_line,
+        tested_module,
     )
 
     options = slice_options(cfg.get("slice"))
     if options is None:
         raise ConfigError("evaluate_sliced needs slice.enabled=true")
-    usage = "yoloz-test ckpt=PATH slice=true [slice.size=640 slice.overlap=0.2]"
-    ckpt = Path(str(required(cfg, "ckpt", usage))).expanduser()
     for key in ("conf_thres", "iou_thres", "confusion_conf", "confusion_iou"):
         if not 0.0 <= float(cfg[key]) <= 1.0:
             raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
-    module = load_module(ckpt)
+    eval_cfg = {
+        "conf_thres": float(cfg.conf_thres),
+        "iou_thres": float(cfg.iou_thres),
+        "max_det": int(cfg.max_det),
+        "multi_label": bool(cfg.multi_label),
+    }
+    module, ckpt = tested_module(cfg, eval_cfg)  # a checkpoint, or an export's runtime
     class_names = list(module.hparams.class_names)
-    img_size = int(cfg.img_size or module.hparams.img_size)
+    img_size = int(module.hparams.img_size)
     multiple = int(module.eval_model.size_divisibility)
-    if img_size % multiple:
-        raise ConfigError(f"img_size must be a multiple of {multiple}, got {img_size}")
-    module.hparams.img_size = img_size
     subset = resolve_class_subset(to_plain(cfg.class_subset), class_names)
     node, origin = data_node(cfg, ckpt, class_names)
     datamodule = build_test_datamodule(
@@ -292,15 +309,7 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
         )
     log.info("testing %s on %s, %s", ckpt, origin, describe(options))
     print(f"yoloz-test: {describe(options)}")
-    sliced = SlicedEvalModule(
-        module,
-        options,
-        conf_thres=float(cfg.conf_thres),
-        iou_thres=float(cfg.iou_thres),
-        max_det=int(cfg.max_det),
-        multi_label=bool(cfg.multi_label),
-        batch_size=int(cfg.batch_size),
-    )
+    sliced = SlicedEvalModule(module, options, **eval_cfg, batch_size=int(cfg.batch_size))
     out_dir = Path(str(cfg.paths.output_dir))
     map_callback = SizeBinnedMAPCallback(
         class_subset=subset,
@@ -314,10 +323,7 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
         num_images=int(cfg.latency.num_images),
         warmup=int(cfg.latency.warmup),
         half=bool(cfg.latency.half),
-        conf_thres=float(cfg.conf_thres),
-        iou_thres=float(cfg.iou_thres),
-        max_det=int(cfg.max_det),
-        multi_label=bool(cfg.multi_label),
+        **eval_cfg,
     )
     outputs = TestOutputsCallback(out_dir, map_callback)
     batch_plot = TestBatchPlot(out_dir, num_batches=3 if cfg.plots else 0)

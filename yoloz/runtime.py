@@ -90,6 +90,10 @@ class RuntimeModel:
                 f"{self.path}: exported with nms=true (output [B, max_det, 6]); yoloz's "
                 "evaluation and detection take the decoded output: export with nms=false"
             )
+        self._open()
+
+    def _open(self) -> None:
+        """Opens the model file with the backend (subclasses; the metadata is read already)."""
 
     @property
     def config(self) -> dict[str, Any]:
@@ -188,21 +192,14 @@ class OnnxRuntimeModel(RuntimeModel):
 
     backend = "onnxruntime"
 
-    def __init__(
-        self,
-        path: Path,
-        metadata: Mapping[str, Any],
-        device: torch.device,
-        allow_nms: bool = False,
-    ) -> None:
-        super().__init__(path, metadata, device, allow_nms)
+    def _open(self) -> None:
         ort = require_package("onnxruntime", self.backend)
         options = ort.SessionOptions()
         options.intra_op_num_threads = torch.get_num_threads()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.log_severity_level = 3
-        self.providers = onnxruntime_providers(ort.get_available_providers(), device)
-        self.session = ort.InferenceSession(str(path), options, providers=self.providers)
+        self.providers = onnxruntime_providers(ort.get_available_providers(), self.device)
+        self.session = ort.InferenceSession(str(self.path), options, providers=self.providers)
         self.input_name = self.session.get_inputs()[0].name
 
     def forward(self, x: Tensor) -> Tensor:
@@ -237,20 +234,13 @@ class OpenVinoModel(RuntimeModel):
 
     backend = "openvino"
 
-    def __init__(
-        self,
-        path: Path,
-        metadata: Mapping[str, Any],
-        device: torch.device,
-        allow_nms: bool = False,
-    ) -> None:
-        super().__init__(path, metadata, device, allow_nms)
+    def _open(self) -> None:
         ov = require_package("openvino", self.backend)
         core = ov.Core()
         config = {"INFERENCE_NUM_THREADS": torch.get_num_threads(), "PERFORMANCE_HINT": "LATENCY"}
         if self.precision != "fp16":
             config["INFERENCE_PRECISION_HINT"] = "f32"
-        self.compiled = core.compile_model(str(path), "CPU", config)
+        self.compiled = core.compile_model(str(self.path), "CPU", config)
         self.request = self.compiled.create_infer_request()
 
     def forward(self, x: Tensor) -> Tensor:
@@ -269,15 +259,8 @@ class TorchScriptModel(RuntimeModel):
 
     backend = "torchscript"
 
-    def __init__(
-        self,
-        path: Path,
-        metadata: Mapping[str, Any],
-        device: torch.device,
-        allow_nms: bool = False,
-    ) -> None:
-        super().__init__(path, metadata, device, allow_nms)
-        self.module = torch.jit.load(str(path), map_location=device).eval()
+    def _open(self) -> None:
+        self.module = torch.jit.load(str(self.path), map_location=self.device).eval()
 
     def forward(self, x: Tensor) -> Tensor:
         """Runs the traced module on the model's device."""
@@ -290,22 +273,17 @@ class TensorRtModel(RuntimeModel):
 
     backend = "tensorrt"
 
-    def __init__(
-        self,
-        path: Path,
-        metadata: Mapping[str, Any],
-        device: torch.device,
-        allow_nms: bool = False,
-    ) -> None:
-        super().__init__(path, metadata, device, allow_nms)
-        if device.type != "cuda":
-            raise ConfigError(f"{path}: TensorRT engines run on a CUDA device, not {device}")
+    def _open(self) -> None:
+        if self.device.type != "cuda":
+            raise ConfigError(
+                f"{self.path}: TensorRT engines run on a CUDA device, not {self.device}"
+            )
         trt = require_package("tensorrt", self.backend)
         logger = trt.Logger(trt.Logger.WARNING)
         with trt.Runtime(logger) as runtime:
-            self.engine = runtime.deserialize_cuda_engine(path.read_bytes())
+            self.engine = runtime.deserialize_cuda_engine(self.path.read_bytes())
         if self.engine is None:
-            raise ConfigError(f"{path}: not a TensorRT engine this TensorRT version can load")
+            raise ConfigError(f"{self.path}: not a TensorRT engine this TensorRT version can load")
         self.context = self.engine.create_execution_context()
         names = [self.engine.get_tensor_name(i) for i in range(self.engine.num_io_tensors)]
         self.input_name = next(

@@ -18,17 +18,15 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import lightning as L
 import numpy as np
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from yoloz.callbacks import LatencyCallback
 from yoloz.callbacks.latency import device_name
-from yoloz.checkpoint import to_plain
 from yoloz.errors import ConfigError
 from yoloz.ops import targets_from_meta
 from yoloz.slicing import SliceOptions, describe, slice_options, tile_windows
@@ -268,56 +266,16 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
             differ from the model's.
         DatasetError: If the dataset cannot be used.
     """
-    from yoloz.callbacks import SizeBinnedMAPCallback, TestBatchPlot
-    from yoloz.evaluate import resolve_class_subset
-    from yoloz.tasks.test import (
-        TestOutputsCallback,
-        add_test_details,
-        build_test_datamodule,
-        data_node,
-        run_test,
-        summary_line,
-        tested_module,
-    )
+    from yoloz.tasks.test import finish_test, prepare_test
 
     options = slice_options(cfg.get("slice"))
     if options is None:
         raise ConfigError("evaluate_sliced needs slice.enabled=true")
-    for key in ("conf_thres", "iou_thres", "confusion_conf", "confusion_iou"):
-        if not 0.0 <= float(cfg[key]) <= 1.0:
-            raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
-    eval_cfg = {
-        "conf_thres": float(cfg.conf_thres),
-        "iou_thres": float(cfg.iou_thres),
-        "max_det": int(cfg.max_det),
-        "multi_label": bool(cfg.multi_label),
-    }
-    module, ckpt = tested_module(cfg, eval_cfg)  # a checkpoint, or an export's runtime
-    class_names = list(module.hparams.class_names)
-    img_size = int(module.hparams.img_size)
-    multiple = int(module.eval_model.size_divisibility)
-    subset = resolve_class_subset(to_plain(cfg.class_subset), class_names)
-    node, origin = data_node(cfg, ckpt, class_names)
-    datamodule = build_test_datamodule(
-        node, img_size, int(cfg.batch_size), int(cfg.workers), stride=multiple
-    )
-    datamodule.prepare_data()
-    if list(datamodule.class_names) != class_names:
-        raise ConfigError(
-            f"the dataset's classes {list(datamodule.class_names)} differ from the "
-            f"checkpoint's {class_names} ({ckpt})"
-        )
-    log.info("testing %s on %s, %s", ckpt, origin, describe(options))
+    setup = prepare_test(cfg)  # a checkpoint, or an export's runtime
+    log.info("testing %s on %s, %s", setup.ckpt, setup.origin, describe(options))
     print(f"yoloz-test: {describe(options)}")
-    sliced = SlicedEvalModule(module, options, **eval_cfg, batch_size=int(cfg.batch_size))
-    out_dir = Path(str(cfg.paths.output_dir))
-    map_callback = SizeBinnedMAPCallback(
-        class_subset=subset,
-        area_edges=tuple(float(e) for e in cfg.area_edges),
-        plot_dir=out_dir if cfg.plots else None,
-        confusion_conf=float(cfg.confusion_conf),
-        confusion_iou=float(cfg.confusion_iou),
-    )
+    eval_cfg = setup.eval_cfg
+    sliced = SlicedEvalModule(setup.module, options, **eval_cfg, batch_size=int(cfg.batch_size))
     latency_callback = SlicedLatencyCallback(
         options,
         num_images=int(cfg.latency.num_images),
@@ -325,25 +283,4 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
         half=bool(cfg.latency.half),
         **eval_cfg,
     )
-    outputs = TestOutputsCallback(out_dir, map_callback)
-    batch_plot = TestBatchPlot(out_dir, num_batches=3 if cfg.plots else 0)
-    resolved = OmegaConf.to_container(cfg, resolve=True)
-    resolved["data"] = {
-        **node,
-        "img_size": img_size,
-        "batch_size": int(cfg.batch_size),
-        "num_workers": int(cfg.workers),
-    }
-    results = run_test(
-        sliced,
-        datamodule,
-        cfg.trainer,
-        out_dir,
-        config=resolved,
-        callbacks=[map_callback, latency_callback, outputs, batch_plot],
-    )
-    results["slice"] = options.to_dict()
-    extra = [p.name for p in batch_plot.paths]
-    results = add_test_details(results, outputs, ckpt, subset, out_dir, extra)
-    print(summary_line(results, out_dir))
-    return results
+    return finish_test(cfg, setup, sliced, latency_callback, extra={"slice": options.to_dict()})

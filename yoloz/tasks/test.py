@@ -11,6 +11,7 @@ import json
 import logging
 import os
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -357,13 +358,64 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         ConfigError: For a bad setting or a dataset whose classes differ from the model's.
         DatasetError: If the dataset cannot be used.
     """
-    from yoloz.evaluate import resolve_class_subset
+    from yoloz.callbacks import LatencyCallback
     from yoloz.slicing import slice_options
 
     if slice_options(cfg.get("slice")) is not None:  # slice=true: yoloz.tasks.sliced_test
         from yoloz.tasks.sliced_test import evaluate_sliced
 
         return evaluate_sliced(cfg)
+    setup = prepare_test(cfg)
+    log.info("testing %s on %s", setup.ckpt, setup.origin)
+    latency_callback = LatencyCallback(
+        num_images=int(cfg.latency.num_images),
+        warmup=int(cfg.latency.warmup),
+        half=bool(cfg.latency.half),
+        channels_last=bool(cfg.latency.channels_last),
+    )
+    return finish_test(cfg, setup, setup.module, latency_callback)
+
+
+@dataclass
+class TestSetup:
+    """What ``yoloz-test`` has resolved before testing: the model, the data, the mAP callback.
+
+    Attributes:
+        module: The tested module (`YoloZModule`, or `yoloz.runtime.RuntimeModule`).
+        ckpt: The checkpoint whose run the test belongs to.
+        eval_cfg: The evaluation NMS settings.
+        img_size: The test image size.
+        subset: The class subset averaged again, or None.
+        node: The data module config tested on.
+        origin: Where that config came from (for the log).
+        datamodule: The prepared data module.
+        out_dir: The output folder.
+        map_callback: The size-binned mAP callback of the run.
+    """
+
+    module: Any
+    ckpt: Path
+    eval_cfg: dict[str, Any]
+    img_size: int
+    subset: list[str] | None
+    node: dict[str, Any]
+    origin: str
+    datamodule: Any
+    out_dir: Path
+    map_callback: Any
+
+
+def prepare_test(cfg: DictConfig) -> TestSetup:
+    """Checks the thresholds, loads the tested module, builds its data and the mAP callback.
+
+    Raises:
+        CheckpointError: If the checkpoint is missing, unsafe or not a yoloz checkpoint.
+        ConfigError: For a bad setting or a dataset whose classes differ from the model's.
+        DatasetError: If the dataset cannot be used.
+    """
+    from yoloz.callbacks import SizeBinnedMAPCallback
+    from yoloz.evaluate import resolve_class_subset
+
     for key in ("conf_thres", "iou_thres", "confusion_conf", "confusion_iou"):
         if not 0.0 <= float(cfg[key]) <= 1.0:
             raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
@@ -377,7 +429,6 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
     class_names = list(module.hparams.class_names)
     img_size = int(module.hparams.img_size)
     multiple = int(module.eval_model.size_divisibility)
-
     subset = resolve_class_subset(to_plain(cfg.class_subset), class_names)
     node, origin = data_node(cfg, ckpt, class_names)
     datamodule = build_test_datamodule(
@@ -389,10 +440,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
             f"the dataset's classes {list(datamodule.class_names)} differ from the "
             f"checkpoint's {class_names} ({ckpt})"
         )
-    log.info("testing %s on %s", ckpt, origin)
     out_dir = Path(str(cfg.paths.output_dir))
-    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback, TestBatchPlot
-
     map_callback = SizeBinnedMAPCallback(
         class_subset=subset,
         area_edges=tuple(float(e) for e in cfg.area_edges),
@@ -400,31 +448,53 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         confusion_conf=float(cfg.confusion_conf),
         confusion_iou=float(cfg.confusion_iou),
     )
-    latency_callback = LatencyCallback(
-        num_images=int(cfg.latency.num_images),
-        warmup=int(cfg.latency.warmup),
-        half=bool(cfg.latency.half),
-        channels_last=bool(cfg.latency.channels_last),
+    return TestSetup(
+        module, ckpt, eval_cfg, img_size, subset, node, origin, datamodule, out_dir, map_callback
     )
-    outputs = TestOutputsCallback(out_dir, map_callback)
+
+
+def finish_test(
+    cfg: DictConfig,
+    setup: TestSetup,
+    tested: Any,
+    latency_callback: Any,
+    extra: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Tests ``tested`` with the setup's data and callbacks, writes every file, prints a line.
+
+    Args:
+        cfg: The composed ``conf/test.yaml``.
+        setup: What `prepare_test` resolved.
+        tested: The LightningModule to test (the setup's module, or a wrapper of it).
+        latency_callback: The latency callback of the run.
+        extra: Keys added to ``results.json`` (e.g. the slicing options).
+
+    Returns:
+        The results written to ``results.json``.
+    """
+    from yoloz.callbacks import TestBatchPlot
+
+    out_dir = setup.out_dir
+    outputs = TestOutputsCallback(out_dir, setup.map_callback)
     batch_plot = TestBatchPlot(out_dir, num_batches=3 if cfg.plots else 0)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     resolved["data"] = {
-        **node,
-        "img_size": img_size,
+        **setup.node,
+        "img_size": setup.img_size,
         "batch_size": int(cfg.batch_size),
         "num_workers": int(cfg.workers),
     }
     results = run_test(
-        module,
-        datamodule,
+        tested,
+        setup.datamodule,
         cfg.trainer,
         out_dir,
         config=resolved,
-        callbacks=[map_callback, latency_callback, outputs, batch_plot],
+        callbacks=[setup.map_callback, latency_callback, outputs, batch_plot],
     )
-    extra = [p.name for p in batch_plot.paths]
-    results = add_test_details(results, outputs, ckpt, subset, out_dir, extra)
+    results.update(extra or {})
+    names = [p.name for p in batch_plot.paths]
+    results = add_test_details(results, outputs, setup.ckpt, setup.subset, out_dir, names)
     print(summary_line(results, out_dir))
     return results
 

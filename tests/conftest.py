@@ -23,6 +23,8 @@ def _load_tool(name: str) -> ModuleType:
     """Imports ``tools/<name>.py`` as the module ``name`` (the tools folder is not a package)."""
     if name in sys.modules:
         return sys.modules[name]
+    if str(TOOLS) not in sys.path:  # a tool imports its sibling helpers (reference_yolov5)
+        sys.path.append(str(TOOLS))
     spec = importlib.util.spec_from_file_location(name, TOOLS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     sys.modules[name] = module  # dataclasses look their module up while it executes
@@ -69,3 +71,41 @@ def trained_run(tmp_path_factory) -> Path:
     run_dir = Path(result["run_dir"])
     assert (run_dir / "best.ckpt").is_file() and (run_dir / "config.yaml").is_file()
     return run_dir
+
+
+def _untrained_checkpoint(root: Path, img_size: int = 128) -> Path:
+    """A yoloz checkpoint of a fresh yolov5_n (4 cone classes) saved by a Trainer.
+
+    Cached on disk under ``root`` (``tiny.ckpt``) so the test modules of one run share it.
+    """
+    path = root / "tiny.ckpt"
+    if path.exists():
+        return path
+    import lightning as L
+
+    from yoloz.classes import CONE_CLASSES
+    from yoloz.models import model_config
+    from yoloz.module import YoloZModule
+
+    root.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(0)
+    module = YoloZModule(
+        model=model_config("yolov5_n"),
+        num_classes=4,
+        class_names=list(CONE_CLASSES),
+        hyp={"lr0": 0.01, "lrf": 0.01},
+        img_size=img_size,
+    )
+    trainer = L.Trainer(
+        accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False
+    )
+    trainer.strategy.connect(module)
+    trainer.save_checkpoint(root / "tmp.ckpt")
+    (root / "tmp.ckpt").rename(path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def untrained_checkpoint() -> Callable[..., Path]:
+    """``untrained_checkpoint(folder, img_size=128)``: a fresh yolov5_n checkpoint file."""
+    return _untrained_checkpoint

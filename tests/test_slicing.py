@@ -256,28 +256,12 @@ def test_bad_options_are_one_line_config_errors(value, message):
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory) -> dict[str, Path]:
+def tiny_run(tmp_path_factory, untrained_checkpoint) -> dict[str, Path]:
     """A fresh yolov5_n checkpoint (4 cone classes, 64 px) and 12 synthetic 320x192 images."""
-    import lightning as L
-
     from yoloz.data.synthetic import SyntheticConfig, generate_dataset
-    from yoloz.models import model_config
-    from yoloz.module import YoloZModule
 
     root = tmp_path_factory.mktemp("slicing")
-    torch.manual_seed(0)
-    module = YoloZModule(
-        model=model_config("yolov5_n"),
-        num_classes=4,
-        class_names=CONE_NAMES,
-        hyp={"lr0": 0.01, "lrf": 0.01},
-        img_size=64,
-    )
-    trainer = L.Trainer(
-        accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False
-    )
-    trainer.strategy.connect(module)
-    trainer.save_checkpoint(root / "tiny.ckpt")
+    untrained_checkpoint(root, img_size=64)
     data = generate_dataset(
         root / "cones", SyntheticConfig(num_images=12, width=320, height=192, seed=3), 1, False
     )

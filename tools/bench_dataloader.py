@@ -24,8 +24,6 @@ same resized shapes (hence the same boxes) and the pixel difference.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import itertools
 import logging
 import math
@@ -33,13 +31,14 @@ import os
 import statistics
 import tempfile
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 import torch
+from reference_yolov5 import quiet_upstream, require_yolov5
 
 from yoloz.data.datamodule import YoloDataModule
 from yoloz.data.dataset import YoloDataset
@@ -184,17 +183,6 @@ def link_farm(index: SplitIndex, root: Path) -> Path:
     return images
 
 
-@contextlib.contextmanager
-def quiet() -> Iterator[None]:
-    """Hides the upstream package's logging, progress bars and prints."""
-    logging.disable(logging.WARNING)
-    try:
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            yield
-    finally:
-        logging.disable(logging.NOTSET)
-
-
 def reference_dataset(
     images: Path, img_size: int, hyp: dict[str, Any], cache: str | None = None
 ) -> Any:
@@ -203,16 +191,11 @@ def reference_dataset(
     Raises:
         SystemExit: when the ``yolov5`` package is not installed.
     """
-    try:
-        from yolov5.utils.dataloaders import LoadImagesAndLabels  # noqa: PLC0415
-    except ImportError as error:
-        raise SystemExit(
-            f"--reference needs the upstream implementation: pip install yolov5 ({error})"
-        ) from error
+    (dataloaders,) = require_yolov5("utils.dataloaders")
     ref_hyp = {key: float(hyp[key]) for key in REFERENCE_HYP_KEYS}
     ref_hyp["copy_paste"] = 0.0
-    with quiet():
-        return LoadImagesAndLabels(
+    with quiet_upstream(logging.WARNING):
+        return dataloaders.LoadImagesAndLabels(
             str(images),
             img_size,
             batch_size=16,
@@ -264,7 +247,7 @@ def decode_difference(ours: YoloDataset, ref: Any, count: int) -> dict[str, floa
     same, mad, worst, sq = 0, [], 0, []
     for i in range(min(count, len(ours))):
         a = ours.load_resized(i).astype(np.int16)
-        with quiet():
+        with quiet_upstream(logging.WARNING):
             b = ref.load_image(i)[0].astype(np.int16)
         if a.shape != b.shape:
             continue

@@ -31,22 +31,20 @@ Example::
 from __future__ import annotations
 
 import argparse
-import contextlib
 import functools
-import io
 import json
-import logging
 import math
 import statistics
 import sys
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
+from reference_yolov5 import model_yaml, quiet_upstream, require_yolov5
 from torch import nn
 
 import yoloz
@@ -280,31 +278,13 @@ def prepare_reference(
     Raises:
         SystemExit: when the ``yolov5`` package is not installed.
     """
-    try:
-        import yolov5  # noqa: PLC0415  (optional, only for this comparison)
-        from yolov5.models.yolo import Model  # noqa: PLC0415
-    except ImportError as error:
-        raise SystemExit(
-            f"--reference needs the upstream implementation: pip install yolov5 ({error})"
-        ) from error
-    scale = preset.rsplit("_", 1)[-1]
-    config = Path(yolov5.__file__).parent / "models" / f"yolov5{scale}.yaml"
-    with quiet_upstream_logs():
-        model = Model(str(config), ch=3, nc=num_classes)
+    (yolo,) = require_yolov5("models.yolo")
+    config = model_yaml(preset)
+    with quiet_upstream():
+        model = yolo.Model(str(config), ch=3, nc=num_classes)
         params = count_parameters(model)
         model = model.to(device).eval().fuse().to(memory_format=memory_format)
     return model, params
-
-
-@contextlib.contextmanager
-def quiet_upstream_logs() -> Iterator[None]:
-    """Hides the layer tables and summaries the upstream package logs while it builds models."""
-    logging.disable(logging.INFO)
-    try:
-        with contextlib.redirect_stdout(io.StringIO()):
-            yield
-    finally:
-        logging.disable(logging.NOTSET)
 
 
 @torch.inference_mode()

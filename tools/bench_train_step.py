@@ -27,18 +27,16 @@ per-round ratios of step time, so a change in the machine's load affects both al
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import json
-import logging
 import math
 import statistics
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
+from reference_yolov5 import model_yaml, quiet_upstream, require_yolov5
 
 from yoloz.models import model_config
 from yoloz.module import YoloZModule
@@ -101,36 +99,16 @@ def our_step(name: str, img_size: int, batch: int, dev: torch.device) -> tuple[C
     return step, sum(p.numel() for p in model.parameters())
 
 
-@contextlib.contextmanager
-def quiet_upstream() -> Iterator[None]:
-    """Hides the layer tables and messages the upstream package prints while it builds."""
-    logging.disable(logging.INFO)
-    try:
-        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
-            yield
-    finally:
-        logging.disable(logging.NOTSET)
-
-
 def reference_step(name: str, img_size: int, batch: int, dev: torch.device) -> tuple[Callable, int]:
     """The upstream YOLOv5 v7.0 training step of a ``yolov5_<scale>`` preset (see --reference).
 
     Raises:
         SystemExit: when the ``yolov5`` package is not installed.
     """
-    try:
-        import yolov5  # noqa: PLC0415  (optional, only for this comparison)
-        from yolov5.models.yolo import Model  # noqa: PLC0415
-        from yolov5.utils.loss import ComputeLoss  # noqa: PLC0415
-        from yolov5.utils.torch_utils import ModelEMA, smart_optimizer  # noqa: PLC0415
-    except ImportError as error:
-        raise SystemExit(
-            f"--reference needs the upstream implementation: pip install yolov5 ({error})"
-        ) from error
-    scale = name.rsplit("_", 1)[-1]
-    config = Path(yolov5.__file__).parent / "models" / f"yolov5{scale}.yaml"
+    yolo, loss, torch_utils = require_yolov5("models.yolo", "utils.loss", "utils.torch_utils")
+    config = model_yaml(name)
     with quiet_upstream():
-        model = Model(str(config), ch=3, nc=NUM_CLASSES).to(dev).train()
+        model = yolo.Model(str(config), ch=3, nc=NUM_CLASSES).to(dev).train()
         levels = model.model[-1].nl
         model.hyp = {
             **HYP,
@@ -142,9 +120,11 @@ def reference_step(name: str, img_size: int, batch: int, dev: torch.device) -> t
             "fl_gamma": 0.0,
             "label_smoothing": 0.0,
         }
-        loss_fn = ComputeLoss(model)
-        optimizer = smart_optimizer(model, "SGD", HYP["lr0"], HYP["momentum"], HYP["weight_decay"])
-        ema = ModelEMA(model)
+        loss_fn = loss.ComputeLoss(model)
+        optimizer = torch_utils.smart_optimizer(
+            model, "SGD", HYP["lr0"], HYP["momentum"], HYP["weight_decay"]
+        )
+        ema = torch_utils.ModelEMA(model)
     images, targets = batch_data(batch, img_size, dev)
 
     def step() -> None:

@@ -346,7 +346,7 @@ class YoloZModule(L.LightningModule):
     # ----------------------------------------------------------------------- val and test
 
     def _eval_step(self, batch: Mapping[str, Any], stage: str) -> dict[str, Any]:
-        from yoloz.ops import detections_to_original, non_max_suppression, targets_from_meta
+        from yoloz.ops import evaluation_outputs
 
         model = self.eval_model
         images = batch["images"].float() / 255.0
@@ -361,17 +361,7 @@ class YoloZModule(L.LightningModule):
             self.log(f"{stage}/loss", loss / bs, sync_dist=True, batch_size=weight, prog_bar=True)
             for name, value in zip(("box", "obj", "cls"), parts, strict=True):
                 self.log(f"{stage}/{name}_loss", value, sync_dist=True, batch_size=weight)
-        decoded = model.head.decode(raw)
-        cfg = self.hparams.eval_cfg
-        detections = non_max_suppression(
-            decoded.float(),
-            conf_thres=cfg["conf_thres"],
-            iou_thres=cfg["iou_thres"],
-            max_det=cfg["max_det"],
-            multi_label=cfg["multi_label"],
-        )
-        preds = detections_to_original([d.cpu() for d in detections], batch["meta"])
-        return {"preds": preds, "target": targets_from_meta(batch["meta"])}
+        return evaluation_outputs(model.head.decode(raw), batch["meta"], self.hparams.eval_cfg)
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
         """Val loss (logged as ``val/loss``) and detections in original-image pixels.

@@ -10,6 +10,7 @@ the two directions of that mapping.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -243,3 +244,31 @@ def targets_from_meta(metas: Sequence[Mapping]) -> list[dict[str, Tensor]]:
         labels = torch.as_tensor(meta["labels"], dtype=torch.int64).reshape(-1)
         out.append({"boxes": boxes, "labels": labels})
     return out
+
+
+def evaluation_outputs(
+    decoded: Tensor, metas: Sequence[Mapping[str, Any]], eval_cfg: Mapping[str, Any]
+) -> dict[str, Any]:
+    """Evaluation NMS of a batch and its targets, both in original-image pixels.
+
+    What a test or validation step returns to `yoloz.callbacks.SizeBinnedMAPCallback`, for
+    the eager model and an export's runtime alike.
+
+    Args:
+        decoded: ``[B, N, 5 + nc]`` decoded predictions in network-input pixels.
+        metas: The batch's per-image ``meta`` (letterbox ``ratio``, ``pad``, ``orig_shape``,
+            and the ground truth).
+        eval_cfg: ``conf_thres``, ``iou_thres``, ``max_det`` and ``multi_label``.
+
+    Returns:
+        ``{"preds": [{"boxes", "scores", "labels"}], "target": [{"boxes", "labels"}]}``.
+    """
+    detections = non_max_suppression(
+        decoded.float(),
+        conf_thres=eval_cfg["conf_thres"],
+        iou_thres=eval_cfg["iou_thres"],
+        max_det=eval_cfg["max_det"],
+        multi_label=eval_cfg["multi_label"],
+    )
+    preds = detections_to_original([d.cpu() for d in detections], metas)
+    return {"preds": preds, "target": targets_from_meta(metas)}

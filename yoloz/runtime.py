@@ -404,16 +404,7 @@ class RuntimeModule(L.LightningModule):
         Returns:
             ``{"preds": [{"boxes", "scores", "labels"}], "target": [{"boxes", "labels"}]}``.
         """
-        from yoloz.ops import detections_to_original, non_max_suppression, targets_from_meta
+        from yoloz.ops import evaluation_outputs
 
         decoded = self.runtime(batch["images"].float() / 255.0)
-        cfg = self.hparams.eval_cfg
-        detections = non_max_suppression(
-            decoded,
-            conf_thres=cfg["conf_thres"],
-            iou_thres=cfg["iou_thres"],
-            max_det=cfg["max_det"],
-            multi_label=cfg["multi_label"],
-        )
-        preds = detections_to_original([d.cpu() for d in detections], batch["meta"])
-        return {"preds": preds, "target": targets_from_meta(batch["meta"])}
+        return evaluation_outputs(decoded, batch["meta"], self.hparams.eval_cfg)

@@ -18,37 +18,6 @@ from yoloz.viz import CONE_COLORS, class_colors, palette_color, to_bgr
 CONE_NAMES = list(CONE_CLASSES)
 
 
-def build_tiny_checkpoint(root: Path) -> Path:
-    """A yoloz checkpoint of a fresh yolov5_n (4 cone classes, 128 px) saved by a Trainer.
-
-    Cached on disk under ``root`` so every test module of one pytest run shares the file.
-    """
-    path = root / "tiny.ckpt"
-    if path.exists():
-        return path
-    import lightning as L
-
-    from yoloz.models import model_config
-    from yoloz.module import YoloZModule
-
-    root.mkdir(parents=True, exist_ok=True)
-    torch.manual_seed(0)
-    module = YoloZModule(
-        model=model_config("yolov5_n"),
-        num_classes=4,
-        class_names=CONE_NAMES,
-        hyp={"lr0": 0.01, "lrf": 0.01},
-        img_size=128,
-    )
-    trainer = L.Trainer(
-        accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False
-    )
-    trainer.strategy.connect(module)
-    trainer.save_checkpoint(root / "tmp.ckpt")
-    (root / "tmp.ckpt").rename(path)
-    return path
-
-
 def build_tiny_images(root: Path) -> Path:
     """A 12-image synthetic cone dataset at 320x192 (YOLO layout); returns its folder."""
     folder = root / "cones"
@@ -63,8 +32,8 @@ def build_tiny_images(root: Path) -> Path:
 
 
 @pytest.fixture(scope="session")
-def tiny_ckpt(tmp_path_factory) -> Path:
-    return build_tiny_checkpoint(tmp_path_factory.getbasetemp() / "tiny_ckpt")
+def tiny_ckpt(tmp_path_factory, untrained_checkpoint) -> Path:
+    return untrained_checkpoint(tmp_path_factory.getbasetemp() / "tiny_ckpt")
 
 
 @pytest.fixture(scope="session")

@@ -2,10 +2,8 @@ import json
 import sys
 
 import pytest
-import torch
 import yaml
 
-from yoloz.classes import CONE_CLASSES
 from yoloz.errors import ConfigError
 from yoloz.slicing import SliceOptions
 
@@ -30,29 +28,14 @@ def test_settings_and_passes(bench_slicing):
     assert bench_slicing.passes((768, 1280), None) == 1
 
 
-def test_a_run_writes_the_rows(bench_slicing, tmp_path, monkeypatch):
-    import lightning as L
-
+def test_a_run_writes_the_rows(bench_slicing, tmp_path, monkeypatch, untrained_checkpoint):
     from yoloz.data.synthetic import SyntheticConfig, generate_dataset
-    from yoloz.models import model_config
-    from yoloz.module import YoloZModule
 
     data = generate_dataset(
         tmp_path / "cones", SyntheticConfig(num_images=10, width=320, height=192, seed=4), 1, False
     )
-    torch.manual_seed(0)
-    module = YoloZModule(
-        model=model_config("yolov5_n"),
-        num_classes=4,
-        class_names=list(CONE_CLASSES),
-        hyp={"lr0": 0.01, "lrf": 0.01},
-        img_size=64,
-    )
-    trainer = L.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False)
-    trainer.strategy.connect(module)
     run = tmp_path / "run"
-    run.mkdir()
-    trainer.save_checkpoint(run / "best.ckpt")
+    untrained_checkpoint(run, img_size=64).rename(run / "best.ckpt")
     node = {"_target_": "yoloz.data.datamodule.YoloDataModule", "data": str(data)}
     (run / "config.yaml").write_text(yaml.safe_dump({"data": node}))
     out = tmp_path / "bench.json"

@@ -1,10 +1,10 @@
 #!/usr/bin/env python
 """What int8 costs a trained model: mAP@0.5 and small-object mAP@0.5 of fp32 and int8 exports.
 
-For each checkpoint: the eager model, its fp32 ONNX export and its static int8 export
-(calibrated on ``--calib-images`` training images of ``--calib``), each tested by the same
-``yoloz-test`` evaluation on the checkpoint's own test split (``backend=torch``,
-``onnxruntime`` and, with ``--openvino``, ``openvino`` for the int8 graph too)::
+For each checkpoint: the eager model, its fp32 ONNX export and its static int8 ONNX export
+(ONNX Runtime's quantiser; calibrated on ``--calib-images`` training images of ``--calib``),
+and with ``--openvino`` the fp32 ONNX file under OpenVINO and an int8 OpenVINO export (NNCF),
+each tested by the same ``yoloz-test`` evaluation on the checkpoint's own test split::
 
     python tools/int8_accuracy.py runs/train/run/best.ckpt --calib path/to/data.yaml
     python tools/int8_accuracy.py a.ckpt b.ckpt --calib data.yaml --openvino --json out.json
@@ -69,8 +69,17 @@ def rows_of(ckpt: Path, args: argparse.Namespace, tmp: Path) -> list[dict[str, A
     runs += [("onnxruntime", "fp32", {"backend": "onnxruntime", "model_file": fp32.folder})]
     runs += [("onnxruntime", "int8", {"backend": "onnxruntime", "model_file": int8.folder})]
     if args.openvino:
+        ov_int8 = export(
+            ckpt=ckpt,
+            format="openvino",
+            dynamic=True,
+            int8=True,
+            calib=args.calib,
+            calib_images=args.calib_images,
+            out=tmp / "openvino_int8",
+        )
         runs += [("openvino", "fp32", {"backend": "openvino", "model_file": fp32.folder})]
-        runs += [("openvino", "int8", {"backend": "openvino", "model_file": int8.folder})]
+        runs += [("openvino", "int8", {"backend": "openvino", "model_file": ov_int8.folder})]
     rows = []
     for index, (backend, precision, values) in enumerate(runs):
         results = test_one(tmp / f"test{index}", args.latency_images, **values)

@@ -110,6 +110,28 @@ def test_int8_export_is_quantised_and_checked(tmp_path):
     assert result.check["measure"] == "mean_prob_diff" and result.check["passed"]
 
 
+def test_openvino_int8_export_uses_nncf_and_is_checked(tmp_path):
+    pytest.importorskip("openvino")
+    pytest.importorskip("nncf")
+    from yoloz.data.synthetic import SyntheticConfig, generate_dataset
+
+    data = generate_dataset(tmp_path / "data", SyntheticConfig(num_images=8, seed=2), 1, False)
+    result = export(
+        model="yolov5_n",
+        img_size=128,
+        format="openvino",
+        int8=True,
+        calib=data,
+        calib_images=4,
+        out=tmp_path / "ov",
+    )
+    assert result.model_file.name == "model.xml" and not (tmp_path / "ov" / "model.onnx").exists()
+    assert "FakeQuantize" in result.model_file.read_text()
+    meta = result.metadata
+    assert meta["precision"] == "int8" and meta["calibration"]["method"].startswith("nncf")
+    assert result.check["passed"] and load_runtime(result.folder).backend == "openvino"
+
+
 def test_nms_in_the_graph_equals_yoloz_nms(trained_run, tmp_path):
     from yoloz import Predictor
     from yoloz.evaluate import load_for_inference

@@ -15,11 +15,11 @@ model. Each export is a folder with the model file(s) and ``metadata.yaml``
 (`yoloz.export.metadata`), and is checked after writing: the runtime's outputs on a few real
 images are compared with PyTorch's, and the export fails above a tolerance.
 
-``int8=true`` quantises an ONNX export statically (ONNX Runtime's QDQ post-training
-quantisation, per-channel int8 weights, uint8 activations calibrated with min/max on
-``calib_images`` training images of ``calib``); the detect head's convolutions and the decode
-stay in float. The OpenVINO format then converts the quantised graph, which OpenVINO runs in
-int8.
+``int8=true`` quantises statically on ``calib_images`` training images of ``calib``: an ONNX
+export with ONNX Runtime's QDQ post-training quantisation (per-channel int8 weights, uint8
+activations, min/max calibration), an OpenVINO export with OpenVINO's own quantiser (NNCF);
+in both the detect head's convolutions and the decode stay in float
+(`yoloz.export.quantize`).
 """
 
 from __future__ import annotations
@@ -184,13 +184,17 @@ def export(
     else:
         write_onnx(net, example, onnx_path, dynamic, simplify=simplify)
         if int8:
-            from yoloz.export.quantize import quantize_onnx
+            from yoloz.export.quantize import quantize_onnx, quantize_openvino
 
             images = calibration_images(calib, calib_images, shape, source.model, dynamic)
-            calibration = quantize_onnx(onnx_path, onnx_path, images)
+            if fmt == "openvino":
+                calibration = quantize_openvino(onnx_path, model_path, images)
+            else:
+                calibration = quantize_onnx(onnx_path, onnx_path, images)
             calibration["source"] = str(calib)
         if fmt == "openvino":
-            write_openvino(onnx_path, model_path, half)
+            if not int8:
+                write_openvino(onnx_path, model_path, half)
             onnx_path.unlink()
         elif fmt == "tensorrt":
             write_tensorrt(onnx_path, model_path, example, dynamic, half)

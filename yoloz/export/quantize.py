@@ -115,3 +115,46 @@ def quantize_onnx(source: Path, target: Path, images: Sequence[Tensor]) -> dict[
         "reduce_range": reduce_range,
         "float_nodes": len(excluded),
     }
+
+
+def quantize_openvino(onnx_path: Path, target: Path, images: Sequence[Tensor]) -> dict[str, Any]:
+    """Quantises an fp32 ONNX export to an int8 OpenVINO IR with NNCF, calibrated on ``images``.
+
+    OpenVINO's own post-training quantiser (NNCF, ``MIXED`` preset: symmetric int8 weights,
+    asymmetric activations), with the same nodes kept in float as `quantize_onnx` (the detect
+    head's convolutions and the decode). Running ONNX Runtime's QDQ graph in OpenVINO instead
+    lost 1.5 (yolov5_n) to 17 (yoloz_n) points of mAP@0.5 on the CPU study's checkpoints; this
+    path loses under 1 (README, Export and runtimes).
+
+    Args:
+        onnx_path: The fp32 ``model.onnx``.
+        target: The ``model.xml`` to write (``model.bin`` beside it).
+        images: Calibration inputs, float ``[1, 3, H, W]`` in 0..1.
+
+    Returns:
+        What was done: ``images``, ``method``, ``float_nodes``.
+
+    Raises:
+        ConfigError: If OpenVINO or NNCF is missing, or there are no images.
+    """
+    ov = require_package("openvino", "openvino")
+    nncf = require_package("nncf", "openvino")
+    if not images:
+        raise ConfigError("int8 calibration needs at least one image")
+    model = ov.convert_model(str(onnx_path))
+    present = {op.get_friendly_name() for op in model.get_ops()}
+    excluded = [name for name in float_nodes(onnx_path) if name in present]
+    quantized = nncf.quantize(
+        model,
+        nncf.Dataset(list(images), lambda image: image.numpy()),
+        preset=nncf.QuantizationPreset.MIXED,
+        subset_size=len(images),
+        ignored_scope=nncf.IgnoredScope(names=excluded, validate=False),
+    )
+    ov.save_model(quantized, str(target))
+    return {
+        "images": len(images),
+        "method": "nncf post-training quantisation, mixed preset",
+        "format": "OpenVINO IR with int8 FakeQuantize",
+        "float_nodes": len(excluded),
+    }

@@ -1,12 +1,13 @@
-"""Static int8 post-training quantisation of an ONNX export with ONNX Runtime.
+"""Static int8 post-training quantisation: ONNX Runtime's for ONNX, NNCF's for OpenVINO.
 
-QDQ format (QuantizeLinear/DequantizeLinear pairs around each quantised operator, which ONNX
-Runtime fuses into integer kernels and OpenVINO reads as FakeQuantize), int8 weights per
-output channel, uint8 activations calibrated by their min/max over the calibration images.
-The detect head's convolutions and the decode after them stay in float: their outputs are box
-offsets and logits whose 8-bit steps would move boxes by pixels. Without VNNI (AVX-512 or
-AVX2 without ``avx512_vnni``/``avx_vnni``), the weights use 7 bits (``reduce_range``), as ONNX
-Runtime advises, to avoid the saturation of its u8s8 kernels there.
+`quantize_onnx`: QDQ format (QuantizeLinear/DequantizeLinear pairs around each quantised
+operator, which ONNX Runtime fuses into integer kernels), int8 weights per output channel, uint8
+activations calibrated by their min/max over the calibration images. The detect head's
+convolutions and the decode after them stay in float: their outputs are box offsets and logits
+whose 8-bit steps would move boxes by pixels. Without VNNI (AVX-512 or AVX2 without
+``avx512_vnni``/``avx_vnni``), the weights use 7 bits (``reduce_range``), as ONNX Runtime
+advises, to avoid the saturation of its u8s8 kernels there. `quantize_openvino`: OpenVINO's own
+quantiser (NNCF) on the converted model, the same nodes kept in float.
 """
 
 from __future__ import annotations

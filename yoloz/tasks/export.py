@@ -64,6 +64,12 @@ def summary_lines(result: ExportResult) -> str:
             f"{check['max_abs_diff']:.3g}, {check['measure']} "
             f"{check[check['measure']]:.3g} <= {check['tolerance']:g} (passed)"
         )
+    if meta.get("nms"):
+        lines.append(
+            "the graph ends in NMS: [batch, max_det, 6] detections for a runtime of your own "
+            f"(in Python: yoloz.runtime.load_runtime('{result.folder}', allow_nms=True))"
+        )
+        return "\n".join(lines)
     runtime = {"onnx": "onnxruntime"}.get(meta["format"], meta["format"])
     lines.append(
         f"run it: yoloz-test backend={runtime} model_file={Path(result.folder)} | "

@@ -67,6 +67,9 @@ def test_report_averages_seeds_and_ratios_to_baseline(multirun, tmp_path):
     markdown = (out / "ablation.md").read_text()
     assert "class subset" in markdown and "batch-1 inference" in markdown
     assert "| inference ms | × base |" in markdown
+    assert markdown.splitlines()[2].endswith("in YOLO-Z's recipe |")
+    assert next(line for line in markdown.splitlines() if "| xs_excl |" in line).endswith("| yes |")
+    assert record["in_recipe"] == "yes"
     assert "| s | xs_excl | 1 | 0.9500 | 1.044 | 0.9240 | 1.127 | 126.0 | 1.200 |" in markdown
     assert "| s | yolov5 | 2 | 0.9100 ± 0.0141 | 1.000 |" in markdown
 

@@ -132,3 +132,31 @@ def test_every_preset_names_its_family(scale):
     assert variants.scale_of(model_config(f"yoloz_{scale}")) == (scale, [])
     assert name(model_config(f"yoloz_{scale}")) == "yoloz"
     assert name(model_config(f"yolov5_{scale}")) == "yolov5"
+
+
+@pytest.mark.parametrize(
+    ("variant", "scale", "expected"),
+    [
+        ("yolov5", "s", "baseline"),
+        ("yoloz", "s", "recipe"),
+        ("yoloz+deep", "s", "no"),
+        ("densenet", "n", "yes"),
+        ("fpn", "s", "yes"),
+        ("fpn", "x", "no"),
+        ("bifpn", "x", "yes"),
+        ("bifpn", "s", "no"),
+        ("xs_excl", "m", "yes"),
+        ("xs_incl", "m", "no"),
+        ("3a", "s", "yes"),
+        ("5a", "s", "no"),
+        ("5a", "l", "yes"),
+        ("resnet50", "s", "no"),
+        ("densenet+fpn", "s", "yes"),
+        ("deep", "s", "no"),
+        ("lr×2", "s", "no"),
+    ],
+)
+def test_recipe_membership_follows_the_yoloz_presets(variant, scale, expected):
+    from yoloz.report.variants import recipe_membership
+
+    assert recipe_membership(variant, scale) == expected

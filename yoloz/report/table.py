@@ -23,7 +23,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 from yoloz.report.collect import Run
-from yoloz.report.variants import BASELINE, scale_order
+from yoloz.report.variants import BASELINE, recipe_membership, scale_order
 
 # The per-run CSV: figures, then the extra total latency, then the run folder.
 NUMERIC_COLUMNS = (
@@ -305,6 +305,7 @@ def ablation_markdown(rows: Sequence[Row], use_subset: bool) -> str:
         "× base",
         "params M",
         "GFLOPs",
+        "in YOLO-Z's recipe",
     ]
     body = []
     for row in rows:
@@ -312,7 +313,7 @@ def ablation_markdown(rows: Sequence[Row], use_subset: bool) -> str:
         cells = [row.scale, row.variant, str(row.n)]
         for key, digits in zip(keys, (4, 4, 1), strict=True):
             cells += [_fmt_mean(row, key, digits), _fmt(ratio(row, ref, key), 3)]
-        cells += [_fmt_params(row), _fmt_gflops(row)]
+        cells += [_fmt_params(row), _fmt_gflops(row), recipe_membership(row.variant, row.scale)]
         body.append(cells)
     return _markdown(header, body)
 
@@ -328,14 +329,16 @@ def ablation_csv(rows: Sequence[Row], use_subset: bool) -> str:
     header = ["scale", "variant", "runs"]
     for name in names:
         header += [name, f"{name}_std", f"{name}_ratio"]
-    header += ["latency_total_ms", "latency_total_ms_std", "params", "gflops", "folders"]
+    header += ["latency_total_ms", "latency_total_ms_std", "params", "gflops", "in_recipe"]
+    header += ["folders"]
     records = []
     for row in rows:
         record: list = [row.scale, row.variant, row.n]
         for key in keys:
             record += [row.mean[key], row.std[key], ratio(row, base.get(row.scale), key)]
         record += [row.mean["latency_total_ms"], row.std["latency_total_ms"]]
-        record += [row.mean["params"], row.mean["gflops"], ";".join(r.name for r in row.runs)]
+        record += [row.mean["params"], row.mean["gflops"]]
+        record += [recipe_membership(row.variant, row.scale), ";".join(r.name for r in row.runs)]
         records.append(record)
     return _csv_text(header, records)
 

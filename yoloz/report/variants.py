@@ -261,3 +261,38 @@ def name_runs(runs: Sequence[Run], label_key: str | None = None) -> list[Run]:
             name = lr if name == BASELINE else f"{name}+{lr}"
         result.append(replace(run, variant=name))
     return result
+
+
+#: The family whose preset at each scale is the paper's YOLO-Z recipe (conf/model/yoloz_*.yaml).
+RECIPE_FAMILY = "yoloz"
+#: Variant parts that are settings of a run, never components of a recipe.
+NON_COMPONENT = re.compile(r"^(deep|wide|lr×.*|d[0-9.]+|w[0-9.]+)$")
+
+
+def recipe_membership(variant: str, scale: str, family: str = RECIPE_FAMILY) -> str:
+    """Whether a variant's changes are those the YOLO-Z recipe of its scale makes.
+
+    The recipe is read from the ``<family>_<scale>`` preset's components, named as variants
+    are (`describe_changes`), plus its anchor count when its anchors are fitted to the data: at
+    S densenet, fpn, xs_excl and 3a; at X densenet, bifpn, xs_excl and 5a.
+
+    Returns:
+        ``"baseline"``, ``"recipe"`` (the preset itself), ``"yes"`` when every component the
+        variant changes is one the recipe changes (the study chose it), ``"no"`` when one is
+        not or the variant changes a setting (deep, wide, learning rate), ``"?"`` without a
+        preset of that scale.
+    """
+    if variant == BASELINE:
+        return "baseline"
+    parts = variant.split("+")
+    if parts[0] == family:
+        return "recipe" if len(parts) == 1 else "no"
+    signature = preset_signature(family, scale)
+    if signature is None:
+        return "?"
+    recipe = set(describe_changes(signature))
+    if signature.anchor_mode == "auto":  # anchors fitted to the data: "3a" on any layout
+        recipe.add(f"{signature.anchors}a")
+    if any(NON_COMPONENT.match(part) for part in parts):
+        return "no"
+    return "yes" if set(parts) <= recipe else "no"

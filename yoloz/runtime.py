@@ -20,6 +20,7 @@ a missing one is a one-line error naming the extra.
 
 from __future__ import annotations
 
+import abc
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -40,11 +41,12 @@ BACKENDS = ("torch", "onnxruntime", "openvino", "torchscript", "tensorrt")
 PAD_VALUE = 114 / 255.0
 
 
-class RuntimeModel:
+class RuntimeModel(abc.ABC):
     """An exported detector behind one call: float images in, decoded predictions out.
 
-    Subclasses run one format; this class handles what every backend shares: input checks,
-    padding to a fixed exported shape, chunking to a fixed batch, dtype and device.
+    Subclasses run one format (`_open` the file, `forward` one input); this class handles what
+    every backend shares: input checks, padding to a fixed exported shape, chunking to a fixed
+    batch, dtype and device.
 
     Attributes:
         backend: The backend name (``onnxruntime``, ``openvino``, ...).
@@ -92,8 +94,9 @@ class RuntimeModel:
             )
         self._open()
 
+    @abc.abstractmethod
     def _open(self) -> None:
-        """Opens the model file with the backend (subclasses; the metadata is read already)."""
+        """Opens the model file with the backend (the metadata is read already)."""
 
     @property
     def config(self) -> dict[str, Any]:
@@ -158,6 +161,7 @@ class RuntimeModel:
             x, (0, fixed_w - width, 0, fixed_h - height), value=PAD_VALUE
         )
 
+    @abc.abstractmethod
     def forward(self, x: Tensor) -> Tensor:
         """Runs the backend on an input of exactly the exported shape and dtype.
 
@@ -167,7 +171,6 @@ class RuntimeModel:
         Returns:
             Decoded ``[b, N, 5 + nc]``.
         """
-        raise NotImplementedError(f"{type(self).__name__} does not run a model")
 
     def describe(self) -> str:
         """One line: backend, device, precision and input shape."""

@@ -36,6 +36,7 @@ import json
 import math
 import statistics
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
@@ -348,19 +349,14 @@ def benchmark(args: argparse.Namespace) -> list[LatencyRow]:
             )
             gflops[ref] = count_gflops(models[ref], args.img_size)
     runtime_of: dict[str, tuple[str, str, bool]] = {}  # row -> (model name, backend, int8)
-    if [b for b in args.backend if b != "torch"]:
-        import tempfile
-
-        with tempfile.TemporaryDirectory() as tmp:
-            for name in names:
-                for row, (runtime, backend, int8) in prepare_runtimes(
-                    name, models[name], args, Path(tmp)
-                ).items():
-                    models[row] = runtime  # type: ignore[assignment]
-                    params[row], gflops[row] = params[name], gflops[name]
-                    runtime_of[row] = (name, backend, int8)
-            return _timed_rows(models, params, gflops, runtime_of, args, device, memory_format)
-    return _timed_rows(models, params, gflops, runtime_of, args, device, memory_format)
+    with tempfile.TemporaryDirectory() as tmp:  # the exports live while they are timed
+        for name in names:
+            exported = prepare_runtimes(name, models[name], args, Path(tmp))
+            for row, (runtime, backend, int8) in exported.items():
+                models[row] = runtime  # type: ignore[assignment]
+                params[row], gflops[row] = params[name], gflops[name]
+                runtime_of[row] = (name, backend, int8)
+        return _timed_rows(models, params, gflops, runtime_of, args, device, memory_format)
 
 
 def _timed_rows(

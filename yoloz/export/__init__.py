@@ -468,8 +468,6 @@ def self_check(
             expected = reference(x).float()
             got = runtime(x)
             if got.shape != expected.shape:
-                got = got[:, : expected.shape[1]] if got.shape[1] > expected.shape[1] else got
-            if got.shape != expected.shape:
                 raise ConfigError(
                     f"{runtime.path}: output shape {list(got.shape)} differs from PyTorch's "
                     f"{list(expected.shape)}"

@@ -65,9 +65,16 @@ module:
   ema_decay: 0.9999
   ema_tau: 2000.0
   warmup_min_iters: 100
+  # YOLOv5's schedule runs one epoch behind: its train.py sets `scheduler.last_epoch =
+  # start_epoch - 1`, so after warm-up epoch e >= 1 trains at lr0 * f(e - 1). true keeps that
+  # (the baseline is YOLOv5's code); false trains epoch e at f(e).
+  lr_lag: true
   max_nonfinite_steps: 5
   autoanchor: true
   anchor_generations: 1000
+  # Start of the anchor evolution: kmeans (YOLOv5's whitened k-means, lowest distortion of 30
+  # runs) or fittest (the fittest of k-means++ starts in pixel and log space; README).
+  anchor_init: kmeans
   eval_cfg:
     conf_thres: 0.001
     iou_thres: 0.6

@@ -60,8 +60,10 @@ def nearest_log_error(found: np.ndarray, planted: np.ndarray) -> np.ndarray:
     ],
 )
 def test_recovers_planted_anchor_shapes(levels, per_level, planted):
+    """The fittest start separates every planted cluster (YOLOv5's single whitened k-means can
+    merge the small ones, which evolution does not split again)."""
     wh = boxes_around(planted, 150, seed=levels * 10 + per_level)
-    anchors = kmean_anchors(wh, levels, per_level, progress=False)
+    anchors = kmean_anchors(wh, levels, per_level, progress=False, init="fittest")
     assert anchors.shape == (levels, per_level, 2)
     # every planted shape has an anchor within 5 % on both sides, and vice versa
     assert nearest_log_error(anchors, planted).max() < np.log(1.05)
@@ -69,6 +71,31 @@ def test_recovers_planted_anchor_shapes(levels, per_level, planted):
     bpr, aat = anchor_metrics(wh, anchors)
     assert bpr > 0.98
     assert aat >= 1.0
+
+
+def test_kmeans_start_recovers_yolov5_default_anchors():
+    wh = boxes_around(YOLOV5_ANCHORS.reshape(-1, 2), 150, seed=33)
+    anchors = kmean_anchors(wh, 3, 3, progress=False)
+    assert nearest_log_error(anchors, YOLOV5_ANCHORS).max() < np.log(1.05)
+    assert nearest_log_error(YOLOV5_ANCHORS, anchors).max() < np.log(1.05)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_kmeans_start_spans_the_boxes_the_fittest_start_compresses(seed):
+    """Many small cones (median ~6 px): YOLOv5's start keeps a large anchor for the rare large
+    boxes; the fittest start, rewarded by the many small ones, moves its anchors down."""
+    rng = np.random.default_rng(seed)
+    side = np.exp(rng.normal(np.log(6.0), 0.6, 8000))
+    wh = np.stack([side * 0.72, side / 0.72], 1) * np.exp(rng.normal(0, 0.1, (8000, 2)))
+    yolov5 = kmean_anchors(wh, 3, 3, progress=False, seed=seed)
+    fittest = kmean_anchors(wh, 3, 3, progress=False, seed=seed, init="fittest")
+    assert yolov5[-1, -1].prod() > 1.1 * fittest[-1, -1].prod()
+    assert anchor_metrics(wh, yolov5)[0] > 0.98 and anchor_metrics(wh, fittest)[0] > 0.98
+
+
+def test_unknown_init_is_an_error():
+    with pytest.raises(ConfigError, match="init"):
+        kmean_anchors(np.ones((10, 2)) * 5, 1, 1, progress=False, init="random")
 
 
 def test_sorted_by_area_small_to_large_levels():

@@ -17,7 +17,7 @@ from yoloz.tasks.build import build_module
 
 HYP_DIR = Path(__file__).resolve().parents[1] / "conf" / "hyp"
 #: Values scratch_v5 changes on purpose: v5.0's schedule and box_candidates.
-V5_CHANGED = {"lrf": 0.2, "lr_schedule": "cosine", "min_box_side": 2.0, "max_box_aspect": 20.0}
+V5_CHANGED = {"lrf": 0.2, "lr_schedule": "cosine", "max_box_aspect": 20.0}
 #: v5.0 data/hyp.scratch.yaml values our code reads.
 V5_HYP = {
     "lr0": 0.01,

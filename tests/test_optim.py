@@ -194,8 +194,59 @@ def test_apply_warmup_to_optimizers():
     assert all(g["momentum"] == pytest.approx(0.8 + 0.137 * 0.25) for g in optimizer.param_groups)
     adam = build_optimizer(Tiny(), {**HYP, "optimizer": "Adam"}, batch_size=16)
     apply_warmup(adam, optimizer_warmup_values(adam, 0, 0, 120, HYP, lf, batch_size=16))
-    assert adam.param_groups[2]["betas"] == (0.8, 0.999)
+    # YOLOv5 warms only a "momentum" key: Adam's beta1 stays at hyp.momentum
+    assert adam.param_groups[2]["betas"] == (HYP["momentum"], 0.999)
     assert adam.param_groups[2]["lr"] == 0.0 and adam.param_groups[0]["lr"] == 0.1
+
+
+def yolov5_epoch_lrs(epochs: int, lrf: float, lr0: float) -> list[float]:
+    """The lr YOLOv5's train.py holds in each epoch after warm-up: a LambdaLR whose
+    last_epoch is reset to start_epoch - 1 = -1 after construction, stepped after every epoch."""
+    param = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.SGD([param], lr=lr0)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda=lr_lambda(epochs, lrf))
+    scheduler.last_epoch = -1
+    lrs = []
+    for _ in range(epochs):
+        lrs.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        scheduler.step()
+    return lrs
+
+
+@pytest.mark.parametrize(("epochs", "lrf"), [(20, 0.01), (7, 0.2), (3, 0.5)])
+def test_lr_lag_equals_yolov5_scheduler(epochs, lrf):
+    lf = lr_lambda(epochs, lrf)
+    expected = yolov5_epoch_lrs(epochs, lrf, HYP["lr0"])
+    lagged = [
+        warmup_values(10_000, e, 5, HYP, lf, batch_size=16, lr_lag=True).lrs[1]
+        for e in range(epochs)
+    ]
+    assert lagged == pytest.approx(expected, rel=1e-12)
+    plain = [warmup_values(10_000, e, 5, HYP, lf, batch_size=16).lrs[1] for e in range(epochs)]
+    assert plain[1:] != pytest.approx(expected[1:]) and plain[0] == pytest.approx(expected[0])
+    # warm-up aims at f(epoch) with or without the lag, as YOLOv5's does
+    inside = warmup_values(3, 2, 100, HYP, lf, batch_size=16, lr_lag=True)
+    assert inside.lrs[1] == pytest.approx(HYP["lr0"] * lf(2) * 3 / 100)
+
+
+def test_lr_lag_keeps_warmup_value_in_the_epoch_warmup_ends():
+    """YOLOv5 with 33 batches per epoch warms up 100 iterations (to i=1 of epoch 3): the rest of
+    epoch 3 keeps warm-up's last lr, lr0 * f(3); epoch 4 trains at the scheduler's f(3)."""
+    lf = lr_lambda(20, 0.01)
+    nb, nw = 33, 100
+
+    def lr(iteration: int) -> float:
+        epoch = iteration // nb
+        values = warmup_values(
+            iteration, epoch, nw, HYP, lf, 16, lr_lag=True, epoch_start=epoch * nb
+        )
+        return values.lrs[1]
+
+    assert lr(100) == pytest.approx(HYP["lr0"] * lf(3))
+    assert lr(101) == pytest.approx(HYP["lr0"] * lf(3)) == lr(131)
+    assert lr(132) == pytest.approx(HYP["lr0"] * lf(3))
+    assert lr(165) == pytest.approx(HYP["lr0"] * lf(4))
 
 
 def _perturb(model: nn.Module, seed: int) -> None:

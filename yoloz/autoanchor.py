@@ -8,10 +8,12 @@ The procedure follows YOLOv5's auto-anchor:
   anchors-above-threshold (AAT) the mean number of anchors that fit a box above ``1 / anchor_t``.
 - The fitness of a set of anchors is the mean best fit, counting only recallable boxes.
 - Boxes with both sides under 2 pixels are left out; k-means runs on the sizes divided by their
-  standard deviation (whitened) and the centres are scaled back. Beyond YOLOv5, k-means also
-  runs on the whitened log sizes and several k-means++ starts are tried in both spaces; the
-  fittest solution seeds the evolution (YOLOv5's single pixel-space start can merge clusters of
-  small boxes, which evolution then cannot separate again).
+  standard deviation (whitened) and the centres are scaled back. ``init="kmeans"`` (the
+  default) is YOLOv5's start: SciPy's ``kmeans`` with 30 runs, the one of lowest distortion.
+  ``init="fittest"`` also runs k-means on the whitened log sizes, tries several k-means++ starts
+  in both spaces and seeds the evolution with the fittest solution: higher anchor fitness, but
+  on small-box data its anchors crowd towards the many small boxes (the largest anchor at 256 px
+  on the synthetic cones: 22x31 px against YOLOv5's 34x45), so it is an option.
 - Evolution: 1,000 generations; each mutates every coordinate with probability 0.9 by a factor
   ``1 + g * s * N(0, 1)`` with ``s = 0.1`` and one uniform ``g`` per generation, clipped to
   ``[0.3, 3.0]``; anchors stay at least 2 pixels; a mutant replaces the parent when fitter.
@@ -47,6 +49,10 @@ MUTATION_CLIP = (0.3, 3.0)
 MAX_FIT_BOXES = 50_000
 #: Modes of `check_and_fit_anchors`.
 MODES = ("check", "auto", "force", "off")
+#: Starting points of the evolution (`initial_anchors`): YOLOv5's k-means, or the fittest start.
+INITS = ("kmeans", "fittest")
+#: Runs of YOLOv5's k-means start (SciPy's ``iter``; the lowest-distortion run is kept).
+KMEANS_RUNS = 30
 #: Values of the ``autoanchor`` setting (module hyperparameter, `yoloz.callbacks.AutoAnchor`).
 SETTINGS = (True, False, "check", "force", "off")
 
@@ -60,6 +66,13 @@ def check_autoanchor(value: bool | str) -> bool | str:
     if isinstance(value, bool) or value in ("check", "force", "off"):
         return value
     raise ConfigError(f"autoanchor must be true, false, 'check', 'force' or 'off', got {value!r}")
+
+
+def check_anchor_init(value: str) -> str:
+    """Validates an ``anchor_init`` setting (`INITS`)."""
+    if value not in INITS:
+        raise ConfigError(f"anchor_init must be one of {INITS}, got {value!r}")
+    return str(value)
 
 
 def _as_wh(wh: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -154,18 +167,39 @@ def _kmeans_candidates(
     return candidates
 
 
+def yolov5_kmeans(wh: np.ndarray, num_anchors: int, rng: np.random.Generator) -> np.ndarray | None:
+    """YOLOv5's start: k-means of the whitened sizes, lowest distortion of `KMEANS_RUNS` runs.
+
+    Returns:
+        Centres ``[K, 2]`` in pixels, or None when k-means finds fewer than ``K`` distinct ones.
+    """
+    from scipy.cluster.vq import kmeans
+
+    scale = _safe_std(wh)
+    centres, _ = kmeans(wh / scale, num_anchors, iter=KMEANS_RUNS, rng=rng)
+    if len(centres) != num_anchors or not np.isfinite(centres).all():
+        return None
+    return centres * scale
+
+
 def _safe_std(values: np.ndarray) -> np.ndarray:
     scale = values.std(axis=0)
     return np.where(scale > 0, scale, 1.0)
 
 
 def initial_anchors(
-    wh: np.ndarray, num_anchors: int, anchor_t: float, rng: np.random.Generator, restarts: int = 8
+    wh: np.ndarray,
+    num_anchors: int,
+    anchor_t: float,
+    rng: np.random.Generator,
+    restarts: int = 8,
+    init: str = "kmeans",
 ) -> np.ndarray:
-    """Starting anchors for evolution: the fittest of several k-means solutions.
+    """Starting anchors for evolution: YOLOv5's k-means, or the fittest of several solutions.
 
-    Candidates are k-means++ runs on the sizes divided by their standard deviation (YOLOv5's
-    whitened k-means) and on the log sizes divided by theirs. Distances between log sizes are
+    ``init="kmeans"``: `yolov5_kmeans`. ``init="fittest"``: candidates are k-means++ runs on
+    the sizes divided by their standard deviation (YOLOv5's whitened k-means) and on the log
+    sizes divided by theirs. Distances between log sizes are
     size ratios, the quantity the fitness scores, so there small boxes are not swallowed by
     clusters of large ones; the candidate with the highest fitness wins. With fewer distinct
     boxes than anchors, boxes at evenly spaced area quantiles are used instead.
@@ -175,13 +209,19 @@ def initial_anchors(
         num_anchors: Number of anchors ``K``.
         anchor_t: Width/height ratio bound (for the fitness).
         rng: Random generator.
-        restarts: k-means++ runs per space.
+        restarts: k-means++ runs per space (``"fittest"``).
+        init: ``"kmeans"`` or ``"fittest"`` (`INITS`).
 
     Returns:
         Anchors ``[K, 2]`` in pixels, sorted by area.
     """
+    if init not in INITS:
+        raise ConfigError(f"auto-anchor init must be one of {INITS}, got {init!r}")
     candidates = []
-    if len(np.unique(wh, axis=0)) >= num_anchors:
+    if init == "kmeans" and len(np.unique(wh, axis=0)) >= num_anchors:
+        centres = yolov5_kmeans(wh, num_anchors, rng)
+        candidates = [] if centres is None else [centres.clip(min=MIN_ANCHOR_SIZE)]
+    elif len(np.unique(wh, axis=0)) >= num_anchors:
         pixel = _kmeans_candidates(wh, num_anchors, rng, restarts)
         log = [np.exp(c) for c in _kmeans_candidates(np.log(wh), num_anchors, rng, restarts)]
         candidates = [c.clip(min=MIN_ANCHOR_SIZE) for c in pixel + log if np.isfinite(c).all()]
@@ -267,6 +307,7 @@ def kmean_anchors(
     seed: int = 0,
     progress: bool = True,
     max_boxes: int | None = MAX_FIT_BOXES,
+    init: str = "kmeans",
 ) -> np.ndarray:
     """Computes anchors for boxes: whitened k-means, then genetic evolution.
 
@@ -280,6 +321,7 @@ def kmean_anchors(
         progress: Show a progress bar during evolution.
         max_boxes: Fit on a seeded random subset of this many boxes when there are more (the
             fitness of 50,000 boxes has a standard error near 0.001); None uses all.
+        init: Start of the evolution, ``"kmeans"`` (YOLOv5's) or ``"fittest"`` (`INITS`).
 
     Returns:
         Anchors ``[L, A, 2]`` in pixels, sorted by area, smallest on the finest level.
@@ -297,7 +339,7 @@ def kmean_anchors(
     rng = np.random.default_rng(seed)
     if max_boxes is not None and len(boxes) > max_boxes:
         boxes = boxes[np.sort(rng.choice(len(boxes), max_boxes, replace=False))]
-    initial = initial_anchors(boxes, num_anchors, anchor_t, rng)
+    initial = initial_anchors(boxes, num_anchors, anchor_t, rng, init=init)
     evolved, _ = evolve_anchors(boxes, initial, anchor_t, generations, rng, progress)
     return sort_anchors(evolved, num_levels)
 
@@ -318,6 +360,7 @@ def check_and_fit_anchors(
     bpr_threshold: float = BPR_THRESHOLD,
     progress: bool = True,
     max_boxes: int | None = MAX_FIT_BOXES,
+    init: str = "kmeans",
 ) -> tuple[np.ndarray | torch.Tensor, dict[str, Any]]:
     """Decides the anchors to train with.
 
@@ -341,6 +384,7 @@ def check_and_fit_anchors(
         bpr_threshold: BPR under which ``"check"`` recomputes.
         progress: Show a progress bar during evolution.
         max_boxes: Box subsample size of the fit (see `kmean_anchors`).
+        init: Start of the evolution (see `kmean_anchors`).
 
     Returns:
         ``(anchors, report)``: anchors ``[L, A, 2]`` of the same kind as given (a tensor keeps
@@ -378,7 +422,7 @@ def check_and_fit_anchors(
 
     num_levels, per_level = current.shape[:2]
     fitted = kmean_anchors(
-        boxes, num_levels, per_level, anchor_t, generations, seed, progress, max_boxes
+        boxes, num_levels, per_level, anchor_t, generations, seed, progress, max_boxes, init
     )
     new_bpr, new_aat = anchor_metrics(boxes, fitted, anchor_t)
     report["recomputed"] = True

@@ -42,7 +42,7 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 
-from yoloz.autoanchor import check_autoanchor
+from yoloz.autoanchor import check_anchor_init, check_autoanchor
 from yoloz.checkpoint import load_checkpoint_file, to_plain
 from yoloz.errors import CheckpointError, ConfigError, YolozError
 from yoloz.optim import (
@@ -87,11 +87,15 @@ class YoloZModule(L.LightningModule):
         ema_decay: EMA decay; 0 disables the EMA (the raw weights are evaluated).
         ema_tau: EMA ramp constant in optimiser steps.
         warmup_min_iters: Smallest number of warm-up iterations (100 in YOLOv5).
+        lr_lag: After warm-up, epoch ``e >= 1`` trains at ``lr0 * f(e - 1)`` as in YOLOv5's
+            train.py (its scheduler starts one epoch behind); False: ``f(e)``.
         max_nonfinite_steps: Non-finite losses in a row that stop training.
         autoanchor: Read by `yoloz.callbacks.AutoAnchor` at fit start: True/"check" checks
             the anchors and recomputes them when BPR < 0.98, "force" always recomputes,
             False/"off" keeps them (see `yoloz.callbacks.autoanchor.anchor_mode`).
         anchor_generations: Genetic-evolution generations of auto-anchor.
+        anchor_init: Start of the anchor evolution, ``"kmeans"`` (YOLOv5's) or ``"fittest"``
+            (see `yoloz.autoanchor.initial_anchors`).
         seed: Seed of auto-anchor.
         eval_cfg: NMS settings for validation/test (conf_thres, iou_thres, max_det,
             multi_label); missing keys take their defaults.
@@ -114,9 +118,11 @@ class YoloZModule(L.LightningModule):
         ema_decay: float = MODULE_DEFAULTS["ema_decay"],
         ema_tau: float = MODULE_DEFAULTS["ema_tau"],
         warmup_min_iters: int = MODULE_DEFAULTS["warmup_min_iters"],
+        lr_lag: bool = MODULE_DEFAULTS["lr_lag"],
         max_nonfinite_steps: int = MODULE_DEFAULTS["max_nonfinite_steps"],
         autoanchor: bool | str = MODULE_DEFAULTS["autoanchor"],
         anchor_generations: int = MODULE_DEFAULTS["anchor_generations"],
+        anchor_init: str = MODULE_DEFAULTS["anchor_init"],
         seed: int = 0,
         eval_cfg: Mapping[str, Any] | None = None,
     ) -> None:
@@ -140,9 +146,11 @@ class YoloZModule(L.LightningModule):
                 "ema_decay": float(ema_decay),
                 "ema_tau": float(ema_tau),
                 "warmup_min_iters": int(warmup_min_iters),
+                "lr_lag": bool(lr_lag),
                 "max_nonfinite_steps": int(max_nonfinite_steps),
                 "autoanchor": check_autoanchor(autoanchor),
                 "anchor_generations": int(anchor_generations),
+                "anchor_init": check_anchor_init(anchor_init),
                 "seed": int(seed),
                 "eval_cfg": eval_cfg,
             }
@@ -242,7 +250,8 @@ class YoloZModule(L.LightningModule):
 
         See `yoloz.optim.warmup_values`: per-iteration warm-up of lr, momentum and
         accumulation, then ``initial_lr * f(epoch)`` with the linear or cosine decay ``f`` of
-        ``hyp.lr_schedule``. The values are a function of (iteration, epoch) only, so no
+        ``hyp.lr_schedule`` (``f(epoch - 1)`` from epoch 1 with ``lr_lag``, as YOLOv5). The
+        values are a function of (iteration, epoch) only, so no
         scheduler state is needed and a resumed run continues on the same curve.
 
         Args:
@@ -258,6 +267,8 @@ class YoloZModule(L.LightningModule):
             epoch=self.current_epoch,
             num_warmup=self.num_warmup_iters(),
             hyp=self.hparams.hyp,
+            lr_lag=bool(self.hparams.get("lr_lag", False)),
+            epoch_start=self.current_epoch * max(int(self.trainer.num_training_batches), 1),
             lr_factor=hyp_lr_lambda(self.hparams.hyp, max(int(self.trainer.max_epochs or 1), 1)),
             batch_size=self.hparams.batch_size,
             nominal_batch=self.hparams.nominal_batch_size,

@@ -211,6 +211,8 @@ def warmup_values(
     nominal_batch: int = NOMINAL_BATCH,
     group_names: Sequence[str] = GROUP_NAMES,
     initial_lrs: Sequence[float] | None = None,
+    lr_lag: bool = False,
+    epoch_start: int | None = None,
 ) -> WarmupValues:
     """YOLOv5's warm-up values at one iteration (batches since the start of training).
 
@@ -222,7 +224,11 @@ def warmup_values(
     - accumulation goes from 1 to ``nominal_batch / batch_size``, rounded, at least 1.
 
     Afterwards the lrs are ``initial_lr * lr_factor(epoch)`` (what the per-epoch scheduler
-    sets), momentum is None and accumulation is `accumulate_steps`.
+    sets; ``lr_factor(max(epoch - 1, 0))`` with ``lr_lag``, the value YOLOv5's scheduler holds
+    in epoch ``epoch`` because its train.py starts it at ``last_epoch = -1``; in the epoch where
+    warm-up ends YOLOv5 keeps warm-up's last value, ``lr_factor(epoch)``), momentum is None
+    and accumulation is `accumulate_steps`. Warm-up itself aims at ``lr_factor(epoch)`` in
+    both cases, as YOLOv5's does.
 
     Args:
         iteration: Batches seen since the start of training (0-based).
@@ -235,6 +241,9 @@ def warmup_values(
         nominal_batch: Batch the gradients are accumulated to.
         group_names: Names of the optimiser's groups, in order.
         initial_lrs: Initial lr per group; ``hyp["lr0"]`` for every group when None.
+        lr_lag: YOLOv5's one-epoch lag of the schedule after warm-up.
+        epoch_start: Iteration of the epoch's first batch (``epoch * batches``), to tell the
+            epoch where warm-up ends; None: warm-up ended in an earlier epoch.
 
     Returns:
         The values of this iteration.
@@ -244,6 +253,9 @@ def warmup_values(
         initial_lrs = [float(hyp["lr0"])] * len(group_names)
     targets = [float(lr) * lr_factor(epoch) for lr in initial_lrs]
     if num_warmup <= 0 or iteration > num_warmup:
+        ended_earlier = epoch_start is None or num_warmup < epoch_start
+        if lr_lag and ended_earlier:
+            targets = [float(lr) * lr_factor(max(epoch - 1, 0)) for lr in initial_lrs]
         return WarmupValues(targets, None, accumulate_steps(batch_size, nominal_batch))
     xi = [0.0, float(num_warmup)]
     bias_start = float(hyp["warmup_bias_lr"])
@@ -261,17 +273,14 @@ def warmup_values(
 def apply_warmup(optimizer: torch.optim.Optimizer, values: WarmupValues) -> None:
     """Writes `warmup_values` into the optimiser's groups.
 
-    Sets every group's ``lr``; during warm-up also ``momentum`` (SGD) or ``betas[0]``
-    (Adam/AdamW).
+    Sets every group's ``lr``; during warm-up also ``momentum`` where a group has one (SGD).
+    Adam's beta1 stays at ``hyp.momentum`` throughout, as in YOLOv5, whose warm-up sets only a
+    ``momentum`` key.
     """
     for group, lr in zip(optimizer.param_groups, values.lrs, strict=True):
         group["lr"] = lr
-        if values.momentum is None:
-            continue
-        if "momentum" in group:
+        if values.momentum is not None and "momentum" in group:
             group["momentum"] = values.momentum
-        elif "betas" in group:
-            group["betas"] = (values.momentum, group["betas"][1])
 
 
 def optimizer_warmup_values(
@@ -283,6 +292,8 @@ def optimizer_warmup_values(
     lr_factor: Callable[[float], float],
     batch_size: int,
     nominal_batch: int = NOMINAL_BATCH,
+    lr_lag: bool = False,
+    epoch_start: int | None = None,
 ) -> WarmupValues:
     """`warmup_values` for an optimiser from `build_optimizer` (names and initial lrs)."""
     return warmup_values(
@@ -295,6 +306,8 @@ def optimizer_warmup_values(
         nominal_batch,
         group_names=[str(g.get("name", "")) for g in optimizer.param_groups],
         initial_lrs=[float(g.get("initial_lr", g["lr"])) for g in optimizer.param_groups],
+        lr_lag=lr_lag,
+        epoch_start=epoch_start,
     )
 
 

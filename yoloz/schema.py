@@ -105,9 +105,11 @@ class ModuleSchema:
     ema_decay: float
     ema_tau: float
     warmup_min_iters: int
+    lr_lag: bool
     max_nonfinite_steps: int
     autoanchor: Any  # true, false, "check", "force" or "off" (OmegaConf has no bool | str)
     anchor_generations: int
+    anchor_init: str
     eval_cfg: EvalSchema
 
 

@@ -41,6 +41,9 @@ mixup: 0.0  # probability of mixing two mosaics
 close_mosaic: 0  # switch mosaic off for the last N epochs (0: never)
 
 # Boxes dropped after the geometric transforms (counted; see YoloDataModule.box_filter_counts)
-min_box_side: 1.0  # minimum width and height in pixels; small cones are the point: keep low
-min_box_area_ratio: 0.1  # minimum visible / unclipped area (drops boxes cut off by the crop)
-max_box_aspect: 100.0  # maximum max(w/h, h/w)
+# YOLOv5's box_candidates (wh_thr 2, area_thr 0.1, ar_thr 100): a box is kept when its width
+# and height exceed min_box_side, its visible / unclipped area exceeds min_box_area_ratio and
+# max(w/h, h/w) is below max_box_aspect. Boxes of 2 px or less stay in the image unlabelled.
+min_box_side: 2.0  # pixels; the box must be wider and higher than this
+min_box_area_ratio: 0.1  # visible / unclipped area must exceed this (drops boxes cut off by the crop)
+max_box_aspect: 100.0  # max(w/h, h/w) must be below this

@@ -49,10 +49,8 @@ hyp:
   close_mosaic: 0  # v5.0 keeps mosaic on to the last epoch
 
   # Boxes dropped after the geometric transforms: v5.0's box_candidates (wh_thr 2 px,
-  # ar_thr 20, area_thr 0.1); scratch_low keeps 1 px boxes and aspects up to 100.
-  min_box_side: 2.0  # minimum width and height in pixels
-  min_box_area_ratio: 0.1  # minimum visible / unclipped area
-  max_box_aspect: 20.0  # maximum max(w/h, h/w)
+  # ar_thr 20, area_thr 0.1); scratch_low (v6/v7) allows aspects up to 100.
+  max_box_aspect: 20.0  # max(w/h, h/w) must be below this
 
 module:
   warmup_min_iters: 1000  # v5.0: max(round(warmup_epochs * batches), 1000)

@@ -5,4 +5,5 @@ defaults:
 accelerator: cpu
 devices: 1
 precision: 32-true
+deterministic: true
 benchmark: false

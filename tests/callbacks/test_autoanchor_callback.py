@@ -123,15 +123,17 @@ def test_anchor_mode_follows_the_request():
 
 
 def test_settings_come_from_the_module_unless_given():
-    module = tiny_module(autoanchor="force", anchor_generations=7, seed=3)
+    module = tiny_module(autoanchor="force", anchor_generations=7, seed=3, anchor_init="fittest")
     assert AutoAnchor().settings(module) == {
         "mode": "force",
+        "init": "fittest",
         "generations": 7,
         "seed": 3,
         "anchor_t": 4.0,
     }
     own = AutoAnchor(autoanchor=False, generations=2, seed=1).settings(module)
-    assert own == {"mode": "off", "generations": 2, "seed": 1, "anchor_t": 4.0}
+    assert own == {"mode": "off", "init": "fittest", "generations": 2, "seed": 1, "anchor_t": 4.0}
+    assert AutoAnchor().settings(tiny_module())["init"] == "kmeans"
 
 
 def test_fit_anchors_recomputes_for_auto():

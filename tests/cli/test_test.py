@@ -6,6 +6,7 @@ import subprocess
 import numpy as np
 import pytest
 import torch
+import yaml
 from hydra import compose, initialize_config_module
 
 from yoloz.classes import CONE_CLASSES
@@ -108,6 +109,15 @@ def test_yoloz_test_writes_every_file(trained_run, tmp_path, capsys):
     assert on_disk["config"]["data"]["path"].endswith("data.yaml")  # from the run's config.yaml
     assert on_disk["config"]["ckpt"] == str(trained_run / "best.ckpt")
     assert on_disk["metrics"]["map50"] == results["metrics"]["map50"]
+    # provenance: the training run's fingerprint (from its config.yaml) and the code version
+    from yoloz.provenance import training_fingerprint
+
+    train_config = yaml.safe_load((trained_run / "config.yaml").read_text())
+    origin = on_disk["provenance"]
+    assert origin["fingerprint"] == training_fingerprint(train_config) is not None
+    assert origin["seed"] == train_config["seed"]
+    assert origin["libraries"]["torch"].split("+")[0] == torch.__version__.split("+")[0]
+    assert set(origin["code"]) == {"yoloz", "commit", "dirty"}
 
     predictions = json.loads((out / "predictions.json").read_text())
     num_images = on_disk["num_images"]

@@ -103,17 +103,51 @@ def test_filter_counts_each_reason():
             [-50, 10, -5, 40],  # outside
             [10, 10, 10.5, 40],  # narrower than 1 px
             [-95, 10, 5, 40],  # 5 % visible
-            [0, 0, 200, 1.5],  # aspect 133
-            [2, 2, 3.2, 3.5],  # a 1.2 x 1.5 px box: kept with the default filter
+            [0, 0, 200, 2.5],  # aspect 80 ...
+            [0, 0, 290, 2.5],  # ... and 116
         ],
         np.float32,
     )
     clipped = unclipped.copy()
     clipped[:, [0, 2]] = clipped[:, [0, 2]].clip(0, 300)
     keep, counts = filter_boxes(unclipped, clipped, BoxFilter())
-    assert keep.tolist() == [True, False, False, False, False, True]
+    assert keep.tolist() == [True, False, False, False, True, False]
     assert (counts.kept, counts.outside, counts.small_side) == (2, 1, 1)
     assert (counts.small_area_ratio, counts.aspect) == (1, 1)
+
+
+def yolov5_box_candidates(unclipped: np.ndarray, clipped: np.ndarray) -> np.ndarray:
+    """YOLOv5 v7's box_candidates rule (wh_thr 2, ar_thr 100, area_thr 0.1, eps 1e-16) written
+    from its definition: box1 is the box before clipping, box2 after."""
+    eps = 1e-16
+    w1, h1 = unclipped[:, 2] - unclipped[:, 0], unclipped[:, 3] - unclipped[:, 1]
+    w2, h2 = clipped[:, 2] - clipped[:, 0], clipped[:, 3] - clipped[:, 1]
+    ar = np.maximum(w2 / (h2 + eps), h2 / (w2 + eps))
+    return (w2 > 2) & (h2 > 2) & (w2 * h2 / (w1 * h1 + eps) > 0.1) & (ar < 100)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_default_filter_is_yolov5_box_candidates(seed):
+    rng = np.random.default_rng(seed)
+    n = 4000
+    xy = rng.uniform(-40, 300, (n, 2))
+    # sizes around the thresholds, with exact 2 px sides, exact 0.1 areas and exact aspects
+    wh = np.exp(rng.uniform(np.log(0.5), np.log(120), (n, 2)))
+    wh[: n // 8, 0] = 2.0
+    wh[n // 8 : n // 4, 1] = 2.0
+    wh[n // 4 : n // 3] = [[250.0, 2.5]]
+    unclipped = np.concatenate([xy, xy + wh], 1)
+    clipped = unclipped.copy()
+    clipped[:, [0, 2]] = clipped[:, [0, 2]].clip(0, 256)
+    clipped[:, [1, 3]] = clipped[:, [1, 3]].clip(0, 256)
+    # boxes cut to exactly 10 % of their area
+    cut = slice(n // 3, n // 3 + 50)
+    unclipped[cut] = [[-90.0, 10.0, 10.0, 50.0]]
+    clipped[cut] = [[0.0, 10.0, 10.0, 50.0]]
+    keep, counts = filter_boxes(unclipped, clipped, BoxFilter())
+    expected = yolov5_box_candidates(unclipped, clipped)
+    np.testing.assert_array_equal(keep, expected)
+    assert counts.kept == int(expected.sum()) and 0 < counts.kept < n
 
 
 def test_hsv_zero_gain_is_identity_and_gain_changes_values():

@@ -7,11 +7,11 @@ on global rank 0; the result is broadcast, every rank hands it to the module
 of its checkpoint (and only rewrites the file).
 
 The callback reads its settings from the module's hyperparameters unless given explicitly:
-``autoanchor`` (``module.autoanchor=...`` in the train config), ``anchor_generations`` and
-``seed``; the anchor bound ``anchor_t`` comes from ``hyp``. `yoloz.module.YoloZModule` adds an
-``AutoAnchor()`` that writes no file when the Trainer has none, so a plain
-``Trainer.fit(module)`` keeps auto-anchor; a Trainer given one (the training command's, with
-the run folder) uses that one.
+``autoanchor`` (``module.autoanchor=...`` in the train config), ``anchor_generations``,
+``anchor_init`` and ``seed``; the anchor bound ``anchor_t`` comes from ``hyp``.
+`yoloz.module.YoloZModule` adds an ``AutoAnchor()`` that writes no file when the Trainer has
+none, so a plain ``Trainer.fit(module)`` keeps auto-anchor; a Trainer given one (the training
+command's, with the run folder) uses that one.
 """
 
 from __future__ import annotations
@@ -112,6 +112,7 @@ class AutoAnchor(L.Callback):
         seed = self.seed if self.seed is not None else int(hparams["seed"])
         return {
             "mode": anchor_mode(setting, hparams["model"]),
+            "init": str(hparams.get("anchor_init", "kmeans")),
             "generations": generations,
             "seed": seed,
             "anchor_t": float(hparams["hyp"]["anchor_t"]),
@@ -142,6 +143,7 @@ class AutoAnchor(L.Callback):
             generations=settings["generations"],
             seed=settings["seed"],
             progress=self.progress,
+            init=settings["init"],
         )
         report = to_plain(report)
         log.info("auto-anchor: %s", report.get("message", report))

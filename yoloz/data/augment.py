@@ -98,12 +98,14 @@ class BoxFilter:
     Defaults: the ``hyp`` values ``min_box_side``, ``min_box_area_ratio`` and
     ``max_box_aspect`` (`yoloz.schema.hyp_defaults`); `from_hyp` reads them from a hyp mapping.
 
+    The tests are YOLOv5's ``box_candidates``, strict inequalities included: a box is kept when
+    ``w > min_side and h > min_side and area ratio > min_area_ratio and aspect < max_aspect``.
+
     Attributes:
-        min_side: Minimum width and height in output pixels. A box below it cannot be
-            localised; scratch_low's 1 px keeps every box a detector could see.
-        min_area_ratio: Minimum visible area / area the box would have without clipping; drops
-            boxes that are mostly cut off by the crop (0 disables).
-        max_aspect: Maximum max(w/h, h/w) (thin slivers left by clipping).
+        min_side: Width and height must exceed this many output pixels (YOLOv5: 2).
+        min_area_ratio: Visible area / area the box would have without clipping must exceed
+            this; drops boxes that are mostly cut off by the crop (0: only empty boxes go).
+        max_aspect: max(w/h, h/w) must stay below this (thin slivers left by clipping).
     """
 
     min_side: float = _hyp_default("min_box_side")
@@ -165,11 +167,11 @@ def filter_boxes(
     w = clipped[:, 2] - clipped[:, 0]
     h = clipped[:, 3] - clipped[:, 1]
     outside = (w <= 0) | (h <= 0)
-    small = ~outside & ((w < box_filter.min_side) | (h < box_filter.min_side))
+    small = ~outside & ((w <= box_filter.min_side) | (h <= box_filter.min_side))
     ratio = (w * h) / np.maximum(w_full * h_full, 1e-9)
-    low_area = ~outside & ~small & (ratio < box_filter.min_area_ratio)
+    low_area = ~outside & ~small & (ratio <= box_filter.min_area_ratio)
     aspect = np.maximum(w / np.maximum(h, 1e-9), h / np.maximum(w, 1e-9))
-    thin = ~outside & ~small & ~low_area & (aspect > box_filter.max_aspect)
+    thin = ~outside & ~small & ~low_area & (aspect >= box_filter.max_aspect)
     keep = ~(outside | small | low_area | thin)
     counts = FilterCounts(
         kept=int(keep.sum()),

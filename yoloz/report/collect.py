@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from yoloz.errors import YolozError
+from yoloz.provenance import training_fingerprint
 
 RESULTS_FILE = "results.json"
 #: A sweep's record of its failed jobs (written by ``yoloz-train``'s sweep jobs): a JSON list of
@@ -76,6 +77,10 @@ class Run:
             "no objects in this bin", is missing too).
         variant: The variant name (set by `yoloz.report.variants.name_runs`).
         scale: The scale letter (``n`` .. ``x``, ``?`` for non-standard multiples).
+        fingerprint: The training fingerprint (`yoloz.provenance.training_fingerprint`): from
+            the file's ``provenance``, else computed from its config ("" without one).
+        commit: The code's git commit (``+dirty`` when the checkout had changes), else the
+            yoloz version, "" when unknown.
     """
 
     path: Path
@@ -86,6 +91,8 @@ class Run:
     values: Mapping[str, float] = field(default_factory=dict)
     variant: str = ""
     scale: str = ""
+    fingerprint: str = ""
+    commit: str = ""
 
     @property
     def has_subset(self) -> bool:
@@ -253,6 +260,7 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         gflops=_number(results.get("gflops")),
     )
     lr0 = _number(_lookup(config, "hyp", "lr0"))
+    origin = results.get("provenance") if isinstance(results.get("provenance"), dict) else {}
     return Run(
         path=path,
         name=run_name(root if root is not None else path.parent, path),
@@ -260,4 +268,15 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         config=config,
         lr0=None if math.isnan(lr0) else lr0,
         values={key: values[key] for key in VALUE_KEYS},
+        fingerprint=origin.get("fingerprint") or training_fingerprint(config) or "",
+        commit=code_label(origin.get("code")),
     )
+
+
+def code_label(code: Any) -> str:
+    """``<commit>`` (``+dirty``), else ``yoloz <version>``, else ""."""
+    if not isinstance(code, Mapping):
+        return ""
+    if code.get("commit"):
+        return str(code["commit"])[:12] + ("+dirty" if code.get("dirty") else "")
+    return f"yoloz {code['yoloz']}" if code.get("yoloz") else ""

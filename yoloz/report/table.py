@@ -44,7 +44,7 @@ NUMERIC_COLUMNS = (
     "gflops",
     "latency_total_ms",
 )
-RESULTS_COLUMNS = ("variant", "scale", *NUMERIC_COLUMNS, "run")
+RESULTS_COLUMNS = ("variant", "scale", *NUMERIC_COLUMNS, "fingerprint", "commit", "run")
 # Metrics whose difference to the baseline is judged against the baseline's seed noise.
 COMPARED = ("map50", "map50_small")
 NOISE_FACTOR = 2.0
@@ -183,7 +183,14 @@ def _csv_text(header: Sequence[str], rows: Sequence[Sequence]) -> str:
 def results_csv(runs: Sequence[Run]) -> str:
     """The per-run CSV text: :data:`RESULTS_COLUMNS`, one row per run in report order."""
     records = [
-        [run.variant, run.scale, *(run.values[c] for c in NUMERIC_COLUMNS), run.name]
+        [
+            run.variant,
+            run.scale,
+            *(run.values[c] for c in NUMERIC_COLUMNS),
+            run.fingerprint,
+            run.commit,
+            run.name,
+        ]
         for run in sort_runs(runs)
     ]
     return _csv_text(RESULTS_COLUMNS, records)

@@ -26,6 +26,7 @@ from yoloz.classes import CONE_CLASSES
 from yoloz.config import required
 from yoloz.errors import ConfigError
 from yoloz.models import check_img_size
+from yoloz.provenance import provenance
 from yoloz.tasks.build import build_datamodule, trainer_kwargs
 
 log = logging.getLogger(__name__)
@@ -70,6 +71,7 @@ def run_test(
     config: Mapping[str, Any] | None = None,
     callbacks: Sequence[Any] | None = None,
     loggers: Sequence[Any] | bool = False,
+    training_config: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Tests ``module`` on the test split and writes ``results.json``; shared by the commands.
 
@@ -87,13 +89,16 @@ def run_test(
         config: Resolved config stored under ``"config"`` in the results.
         callbacks: Extra or replacement callbacks.
         loggers: Loggers for the test Trainer (False: none).
+        training_config: The resolved config the model was trained with (its fingerprint goes
+            into ``provenance``); None when unknown.
 
     Returns:
         The results written to ``results.json``: ``model``, ``params``, ``gflops``,
         ``img_size``, ``device``, ``precision``, ``class_names``, ``metrics`` (every key of
         the size-binned mAP, ``per_class``, the test losses), ``latency`` (the latency
         callback's figures), ``latency_ms`` (median batch-1 total), ``model_config``,
-        ``config``.
+        ``config``, ``provenance`` (`yoloz.provenance.provenance`: code version and commit,
+        library versions, the training fingerprint and seed).
     """
     import json
     from pathlib import Path
@@ -149,6 +154,7 @@ def run_test(
         "model_config": to_plain_json(dict(module.hparams.model)),
         "config": to_plain_json(dict(config)) if config is not None else None,
         "backend": "torch",
+        "provenance": provenance(training_config),
     }
     if is_runtime(module.eval_model):
         results.update(
@@ -492,6 +498,7 @@ def finish_test(
         out_dir,
         config=resolved,
         callbacks=[setup.map_callback, latency_callback, outputs, batch_plot],
+        training_config=run_config_of(setup.ckpt),
     )
     results.update(extra or {})
     names = [p.name for p in batch_plot.paths]

@@ -274,7 +274,13 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
             channels_last=bool(cfg.get("latency_channels_last", False)),
         )
         results = run_test(
-            test_module, datamodule, test_trainer, out_dir, config=resolved, callbacks=[latency]
+            test_module,
+            datamodule,
+            test_trainer,
+            out_dir,
+            config=resolved,
+            callbacks=[latency],
+            training_config=resolved,
         )
     say(f"Results saved to {out_dir}")
     return {

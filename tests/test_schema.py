@@ -85,7 +85,7 @@ def test_python_defaults_come_from_the_hyp_file():
     loss = YoloLoss(2, torch.ones(3, 3, 2), [8, 16, 32])
     assert (loss.box_gain, loss.obj_gain, loss.cls_gain) == (hyp["box"], hyp["obj"], hyp["cls"])
     assert (loss.anchor_t, loss.label_smoothing) == (hyp["anchor_t"], hyp["label_smoothing"])
-    assert BoxFilter() == BoxFilter.from_hyp() == BoxFilter(1.0, 0.1, 100.0)
+    assert BoxFilter() == BoxFilter.from_hyp() == BoxFilter(2.0, 0.1, 100.0)
 
 
 def test_no_package_code_reads_hyp_with_a_fallback():

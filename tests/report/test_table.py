@@ -20,7 +20,7 @@ from yoloz.report.table import (
 EXPECTED_COLUMNS = [
     "variant", "scale", "img_size", "epochs", "seed", "map50", "map50_small", "map50_medium",
     "map50_large", "map50_small_input", "map50_subset", "map", "latency_inference_ms", "params",
-    "gflops", "latency_total_ms", "run",
+    "gflops", "latency_total_ms", "fingerprint", "commit", "run",
 ]  # fmt: skip
 
 
@@ -107,6 +107,11 @@ def test_results_csv_columns_and_cells(noisy):
     assert fpn["latency_inference_ms"] == "28" and fpn["latency_total_ms"] == "33"
     assert fpn["params"] == "1769329" and fpn["gflops"] == "0.66"
     assert by_run["lr2-seed0"]["variant"] == "lr×2"
+    # no provenance in these files: the fingerprint is computed from the stored config, so
+    # the seeds of one variant share it and another variant's differs
+    seeds = {by_run[f"yolov5-seed{s}"]["fingerprint"] for s in range(3)}
+    assert len(seeds) == 1 and seeds != {""} and fpn["fingerprint"] not in seeds
+    assert fpn["commit"] == ""
 
 
 def test_summary_csv(noisy):

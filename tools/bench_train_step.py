@@ -22,6 +22,12 @@ two steps alternate (ours, theirs; theirs, ours; ...) and the row gives the medi
 per-round ratios of step time, so a change in the machine's load affects both alike::
 
     python tools/bench_train_step.py --models yolov5_s --img-size 320 --batch 8 --reference
+
+``--deterministic-cost`` instead times our step with deterministic algorithms on (the CPU
+training default) against the same step with them off, alternating in the same way::
+
+    python tools/bench_train_step.py --models yolov5_n --img-size 256 --batch 16 \
+        --deterministic-cost --steps 20
 """
 
 from __future__ import annotations
@@ -139,6 +145,20 @@ def reference_step(name: str, img_size: int, batch: int, dev: torch.device) -> t
     return step, sum(p.numel() for p in model.parameters())
 
 
+def with_determinism(step: Callable[[], None], enabled: bool) -> Callable[[], None]:
+    """``step`` run with ``torch.use_deterministic_algorithms(enabled)``, restored after."""
+
+    def run() -> None:
+        before = torch.are_deterministic_algorithms_enabled()
+        torch.use_deterministic_algorithms(enabled)
+        try:
+            step()
+        finally:
+            torch.use_deterministic_algorithms(before)
+
+    return run
+
+
 def _quartiles(values: list[float]) -> tuple[float, float]:
     if len(values) < 2:
         return values[0], values[0]
@@ -163,16 +183,22 @@ def bench(
     warmup: int,
     device: str,
     reference: bool = False,
+    deterministic_cost: bool = False,
 ) -> dict:
     """Times ``steps`` training steps of one preset after ``warmup`` untimed ones.
 
     With ``reference`` (``yolov5_*`` presets) the upstream step runs alternately with ours and
     the row adds ``reference_step_s`` and ``reference_ratio`` (median of per-round ratios).
+    With ``deterministic_cost`` the "reference" is our own step (a second model) with
+    deterministic algorithms off, ours has them on.
     """
     dev = torch.device(device)
     ours, params = our_step(name, img_size, batch, dev)
     theirs = None
-    if reference and name.startswith("yolov5_"):
+    if deterministic_cost:
+        ours = with_determinism(ours, True)
+        theirs = with_determinism(our_step(name, img_size, batch, dev)[0], False)
+    elif reference and name.startswith("yolov5_"):
         theirs, _ = reference_step(name, img_size, batch, dev)
     walls, cpus, ref_walls, ratios, cpu_ratios = [], [], [], [], []
     for i in range(warmup + steps):
@@ -224,17 +250,32 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="time the upstream YOLOv5 step beside every yolov5_* model (alternating)",
     )
+    parser.add_argument(
+        "--deterministic-cost",
+        action="store_true",
+        help="time our step with deterministic algorithms on against off (alternating)",
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     rows = []
     header = f"{'model':10} {'img':>5} {'batch':>5} {'step s':>8} {'img/s':>7} {'cpu s/img':>9}"
-    if args.reference:
-        header += f" {'YOLOv5 step s':>13} {'ratio to YOLOv5 (quartiles)':>27} {'CPU ratio':>9}"
+    versus = args.reference or args.deterministic_cost
+    other = "non-det." if args.deterministic_cost else "YOLOv5"
+    if versus:
+        header += f" {other + ' step s':>13} {'ratio to ' + other + ' (quartiles)':>27}"
+        header += f" {'CPU ratio':>9}"
     print(header)
     for name in args.models:
         row = bench(
-            name, args.img_size, args.batch, args.steps, args.warmup, args.device, args.reference
+            name,
+            args.img_size,
+            args.batch,
+            args.steps,
+            args.warmup,
+            args.device,
+            args.reference,
+            args.deterministic_cost,
         )
         rows.append(row)
         line = (
@@ -249,9 +290,9 @@ def main(argv: list[str] | None = None) -> int:
                 f" {row['reference_cpu_ratio']:>9.3f}"
             )
         print(line, flush=True)
-    if args.reference:
+    if versus:
         print(
-            "ratio: median over the timed steps of (our step time / YOLOv5's step time), the two "
+            f"ratio: median over the timed steps of (our step time / {other} step time), the two "
             "steps alternating in one process; CPU ratio: the same with process CPU time, less "
             "sensitive to other load on the machine"
         )

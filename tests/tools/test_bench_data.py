@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sys
 
 import pytest
@@ -56,3 +57,15 @@ def test_train_step_ratio_to_yolov5(bench_train_step, capsys):
     assert bench_train_step.main([*argv, "--warmup", "0", "--reference"]) == 0
     out = capsys.readouterr().out
     assert "ratio to YOLOv5" in out and out.splitlines()[1].startswith("yolov5_n")
+
+
+def test_train_step_cost_of_determinism(bench_train_step, capsys, tmp_path):
+    before = bench_train_step.torch.are_deterministic_algorithms_enabled()
+    argv = ["--models", "yolov5_n", "--img-size", "64", "--batch", "2", "--steps", "2"]
+    out_json = tmp_path / "rows.json"
+    assert bench_train_step.main([*argv, "--deterministic-cost", "--json", str(out_json)]) == 0
+    out = capsys.readouterr().out
+    assert "ratio to non-det." in out and out.splitlines()[1].startswith("yolov5_n")
+    (row,) = json.loads(out_json.read_text())
+    assert row["reference_ratio"] > 0 and row["reference_step_s"] > 0
+    assert bench_train_step.torch.are_deterministic_algorithms_enabled() == before

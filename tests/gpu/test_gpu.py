@@ -128,3 +128,35 @@ def test_onnx_export_runs_on_cuda_provider(tmp_path):
     export(model="yolov5_n", img_size=320, out=tmp_path, device="cpu")
     runtime = load_runtime(tmp_path, device="cuda")
     assert "CUDAExecutionProvider" in runtime.session.get_providers()
+
+
+def test_deterministic_gpu_runs_repeat(tmp_path):
+    """``trainer.deterministic=true`` on a GPU: two short fp32 runs of a seed end with equal
+    weights (the README states what the setting costs and what stays nondeterministic)."""
+    from yoloz.cli.train import train_from_overrides
+
+    overrides = [
+        "experiment=none",
+        "model=yolov5_n",
+        "data.synthetic.num_images=64",
+        "img_size=256",
+        "batch_size=16",
+        "nominal_batch_size=16",
+        "workers=2",
+        "trainer=gpu",
+        "trainer.precision=32-true",
+        "trainer.deterministic=true",
+        "trainer.benchmark=false",
+        "trainer.max_epochs=1",
+        "trainer.limit_train_batches=3",
+        "trainer.limit_val_batches=1",
+        "module.anchor_generations=20",
+        "logger=none",
+        "test_after_fit=false",
+    ]
+    weights = []
+    for name in ("a", "b"):
+        train_from_overrides(overrides, output_dir=tmp_path / name)
+        ckpt = torch.load(tmp_path / name / "last.ckpt", map_location="cpu", weights_only=True)
+        weights.append(ckpt["state_dict"])
+    assert [k for k in weights[0] if not torch.equal(weights[0][k], weights[1][k])] == []

@@ -6,7 +6,9 @@ Reads ``<report dir>/runs/<impl>-seed<S>/evaluation.json`` (yoloz's evaluator on
 - ``runs.csv``: one row per run and checkpoint (all-class, yellow+blue and size-bin mAPs, the
   AP50 of every class, the largest anchor);
 - ``summary.md``: per implementation the mean and sample standard deviation over seeds, the
-  difference yoloz - YOLOv5 in units of YOLOv5's seed σ, and whether it lies within two σ;
+  difference yoloz - YOLOv5 in units of YOLOv5's seed σ, whether it lies within two σ, and
+  Welch's t of the two samples; then every measured option (``yoloz_<option>`` runs: one
+  deviation from YOLOv5 switched on) against the default and YOLOv5;
 - ``val_curves.png``: validation mAP@0.5 and box loss by epoch of every run, both
   implementations in one plot (each side's own validation: YOLOv5's val.py, yoloz's COCO mAP).
 
@@ -37,6 +39,12 @@ CURVES = (
     ("val/box_loss", "val/box_loss", "validation box loss"),
 )
 IMPLS = ("yolov5", "yoloz")
+#: Metrics of the options table (an option's runs against the default's and YOLOv5's).
+OPTION_KEYS = (
+    ("map50", "mAP@0.5"),
+    ("map", "mAP@.5:.95"),
+    ("ap50_large_orange", "AP50 large_orange"),
+)
 CHECKPOINTS = ("best", "last")
 
 
@@ -105,11 +113,20 @@ def compare(rows: Sequence[Mapping[str, Any]], key: str) -> dict[str, Any]:
             statistics.stdev(vals) if len(vals) > 1 else None,
             len(vals),
         )
-    mean5, sd5, _ = stats["yolov5"]
-    meanz, _, _ = stats["yoloz"]
+    mean5, sd5, n5 = stats["yolov5"]
+    meanz, sdz, nz = stats["yoloz"]
     diff = None if mean5 is None or meanz is None else meanz - mean5
     within = None if diff is None or not sd5 else abs(diff) <= 2 * sd5
-    return {"stats": stats, "diff": diff, "within": within, "sigmas": (diff / sd5) if sd5 else None}
+    welch = None
+    if diff is not None and sd5 is not None and sdz is not None and (sd5 or sdz):
+        welch = diff / (sd5**2 / n5 + sdz**2 / nz) ** 0.5
+    return {
+        "stats": stats,
+        "diff": diff,
+        "within": within,
+        "sigmas": (diff / sd5) if sd5 else None,
+        "welch_t": welch,
+    }
 
 
 def summary_table(rows: Sequence[Mapping[str, Any]], which: str) -> list[str]:
@@ -117,8 +134,8 @@ def summary_table(rows: Sequence[Mapping[str, Any]], which: str) -> list[str]:
     chosen = [r for r in rows if r["checkpoint"] == which]
     lines = [
         f"| {which} checkpoint, test split | YOLOv5 train.py | yoloz yolov5_n | yoloz - YOLOv5 |"
-        " within 2 σ of YOLOv5 |",
-        "|---|---:|---:|---:|:---:|",
+        " within 2 σ of YOLOv5 | Welch t |",
+        "|---|---:|---:|---:|:---:|---:|",
     ]
     keys = [
         *HEADLINE,
@@ -136,8 +153,38 @@ def summary_table(rows: Sequence[Mapping[str, Any]], which: str) -> list[str]:
         sig = result["sigmas"]
         delta = "" if diff is None else f"{diff:+.3f}" + (f" ({sig:+.1f} σ)" if sig else "")
         verdict = {True: "yes", False: "**no**", None: ""}[result["within"]]
-        lines.append(f"| {label} | {cells[0]} | {cells[1]} | {delta} | {verdict} |")
+        welch = "" if result["welch_t"] is None else f"{result['welch_t']:+.2f}"
+        lines.append(f"| {label} | {cells[0]} | {cells[1]} | {delta} | {verdict} | {welch} |")
     return lines
+
+
+def _mean(rows: Sequence[Mapping[str, Any]], impl: str, key: str) -> float | None:
+    values = [float(r[key]) for r in rows if r["impl"] == impl and r[key] is not None]
+    return statistics.fmean(values) if values else None
+
+
+def options_table(rows: Sequence[Mapping[str, Any]], which: str = "best") -> list[str]:
+    """Markdown lines: each measured option's mean against the default's and YOLOv5's."""
+    chosen = [r for r in rows if r["checkpoint"] == which]
+    options = sorted({r["impl"] for r in chosen} - set(IMPLS))
+    if not options:
+        return []
+    header = " | ".join(f"{label} (Δ to default)" for _, label in OPTION_KEYS)
+    lines = [
+        f"Options (one deviation from YOLOv5 each, {which} checkpoint; seeds in brackets):",
+        "",
+        f"| run | {header} |",
+        "|---|" + "---:|" * len(OPTION_KEYS),
+    ]
+    for impl in ("yolov5", "yoloz", *options):
+        seeds = sorted(r["seed"] for r in chosen if r["impl"] == impl)
+        cells = []
+        for key, _ in OPTION_KEYS:
+            mean, default = _mean(chosen, impl, key), _mean(chosen, "yoloz", key)
+            delta = "" if impl == "yoloz" or default is None else f" ({mean - default:+.3f})"
+            cells.append("" if mean is None else f"{mean:.3f}{delta}")
+        lines.append(f"| {impl} {seeds} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def write_runs_csv(rows: Sequence[Mapping[str, Any]], path: Path) -> None:
@@ -159,6 +206,7 @@ def plot_curves(records: Sequence[Mapping[str, Any]], path: Path, title: str) ->
     import matplotlib.pyplot as plt
 
     colours = {"yolov5": "tab:blue", "yoloz": "tab:orange"}
+    records = [r for r in records if r["impl"] in colours]
     fig, axes = plt.subplots(1, len(CURVES), figsize=(11, 4), dpi=100)
     for ax, (key, _, label) in zip(axes, CURVES, strict=True):
         for record in records:
@@ -197,6 +245,7 @@ def write_report(out_dir: Path, protocol: str) -> list[str]:
     lines += ["Test split, yoloz's evaluator for both (val.py NMS, COCO mAP); mean ± seed σ.", ""]
     for which in CHECKPOINTS:
         lines += [*summary_table(rows, which), ""]
+    lines += options_table(rows)
     (out_dir / "summary.md").write_text("\n".join(lines))
     if records:
         plot_curves(records, out_dir / "val_curves.png", f"protocol {protocol}: validation")

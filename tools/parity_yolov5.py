@@ -29,7 +29,11 @@ Usage::
 
     python tools/parity_yolov5.py run --protocol study --impl yolov5 --seeds 0 1 2
     python tools/parity_yolov5.py run --protocol study --impl yoloz --seeds 0 1 2
+    python tools/parity_yolov5.py run --protocol study --impl yoloz_lr_nolag --seeds 0
     python tools/parity_yolov5.py report --protocol study      # reports/parity/study/
+
+``yoloz_<option>`` trains yoloz with one of `YOLOZ_OPTIONS`, the deviations from YOLOv5 that
+stay available as options (off by default), so their effect is measured the same way.
 
 Run folders (checkpoints) go under ``runs/parity/<protocol>/<impl>-seed<S>``; the small files
 (per-epoch results.csv, the evaluations, anchors) are copied to
@@ -54,7 +58,13 @@ WORK = ROOT / "runs" / "parity"
 REPORTS = ROOT / "reports" / "parity"
 REF_PYTHON = ROOT / "ref" / "bin" / "python"
 NUM_IMAGES, DATA_SEED, IMG_SIZE, EPOCHS, BATCH = 800, 0, 256, 20, 16
-IMPLS = ("yolov5", "yoloz")
+#: yoloz with one deviation from YOLOv5 that stays an option (off by default), to measure it.
+YOLOZ_OPTIONS = {
+    "yoloz_lr_nolag": ["module.lr_lag=false"],
+    "yoloz_anchor_fittest": ["module.anchor_init=fittest"],
+    "yoloz_box_1px": ["hyp.min_box_side=1.0"],
+}
+IMPLS = ("yolov5", "yoloz", *YOLOZ_OPTIONS)
 CHECKPOINTS = ("best", "last")
 CLASS_NAMES = ("yellow", "blue", "orange", "large_orange")
 
@@ -228,7 +238,8 @@ def train(protocol: Protocol, impl: str, seed: int, ref_python: Path, threads: i
         if resume.is_file():
             command += [f"resume={resume}"]
         else:
-            command += [*protocol.yoloz_overrides(), f"seed={seed}", f"hydra.run.dir={run_dir}"]
+            command += [*protocol.yoloz_overrides(), *YOLOZ_OPTIONS.get(impl, [])]
+            command += [f"seed={seed}", f"hydra.run.dir={run_dir}"]
     print(" ".join(command), flush=True)
     subprocess.run(command, check=True, cwd=ROOT, env=env)
     return run_dir
@@ -248,7 +259,7 @@ def module_of(impl: str, path: Path) -> Any:
     from yoloz.models import import_yolov5, model_config
     from yoloz.module import YoloZModule
 
-    if impl == "yoloz":
+    if impl != "yolov5":
         return load_module(path)
     detector = import_yolov5(path)
     module = YoloZModule(

@@ -469,3 +469,31 @@ def test_sigint_before_the_first_step_checkpoint_saves_a_resumable_one(tmp_path)
     assert [r["epoch"] for r in csv.DictReader((run_dir / "results.csv").open())] == ["0"]
     assert f"Results saved to {run_dir}" in out
     assert not (tmp_path / "resume").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "multirun"),
+    [
+        (["-m", "model=yolov5_s,yoloz_s"], True),
+        (["--multirun", "hydra/launcher=parallel", "seed=0,1"], True),
+        (["model=yolov5_s,yoloz_s", "-m"], True),
+        (["-m"], True),
+        (["trainer.max_epochs=3"], False),
+        ([], False),
+        (["--cfg", "job", "hyp.lr0=0.02"], False),
+    ],
+)
+def test_the_quickstart_overrides_keep_the_command_line_parseable(argv, multirun, monkeypatch):
+    """Hydra's own parser accepts what yoloz-train passes it: `-m` anywhere on the line."""
+    from hydra._internal.utils import get_args_parser
+
+    import yoloz.cli.train as train_cli
+
+    monkeypatch.setattr(train_cli, "cuda_available", lambda: False)
+    arguments, note = train_cli.command_overrides(argv)
+    args = get_args_parser().parse_args(arguments)
+    assert bool(args.multirun) == multirun
+    assert args.overrides[0] == "experiment=quickstart_cpu" and note is not None
+    user = [a for a in argv if "=" in a and not a.startswith("-")]
+    if user:
+        assert args.overrides[-len(user) :] == user

@@ -61,12 +61,20 @@ TEST_PREFIX = "test/"
 
 
 def command_overrides(arguments: Sequence[str]) -> tuple[list[str], str | None]:
-    """The overrides a ``yoloz-train`` command line stands for, and the quickstart note."""
+    """The arguments a ``yoloz-train`` command line stands for, and the quickstart note.
+
+    The quickstart's overrides go right before the user's first override (after flags such as
+    ``-m``), or at the end: Hydra's parser takes the overrides as one run of positionals, so
+    overrides on both sides of a flag are an error ("unrecognized arguments").
+    """
     overrides = normalise_overrides(list(arguments))
     extra, note = quickstart_overrides(
         [a for a in overrides if not a.startswith("-")], cuda_available()
     )
-    return [*extra, *overrides], note
+    first = next(
+        (i for i, a in enumerate(overrides) if "=" in a and not a.startswith("-")), len(overrides)
+    )
+    return [*overrides[:first], *extra, *overrides[first:]], note
 
 
 def compose_config(

@@ -215,13 +215,13 @@ def initial_anchors(
     Returns:
         Anchors ``[K, 2]`` in pixels, sorted by area.
     """
-    if init not in INITS:
-        raise ConfigError(f"auto-anchor init must be one of {INITS}, got {init!r}")
+    check_anchor_init(init)
     candidates = []
-    if init == "kmeans" and len(np.unique(wh, axis=0)) >= num_anchors:
+    enough_boxes = len(np.unique(wh, axis=0)) >= num_anchors
+    if enough_boxes and init == "kmeans":
         centres = yolov5_kmeans(wh, num_anchors, rng)
         candidates = [] if centres is None else [centres.clip(min=MIN_ANCHOR_SIZE)]
-    elif len(np.unique(wh, axis=0)) >= num_anchors:
+    elif enough_boxes:
         pixel = _kmeans_candidates(wh, num_anchors, rng, restarts)
         log = [np.exp(c) for c in _kmeans_candidates(np.log(wh), num_anchors, rng, restarts)]
         candidates = [c.clip(min=MIN_ANCHOR_SIZE) for c in pixel + log if np.isfinite(c).all()]

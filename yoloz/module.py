@@ -267,7 +267,7 @@ class YoloZModule(L.LightningModule):
             epoch=self.current_epoch,
             num_warmup=self.num_warmup_iters(),
             hyp=self.hparams.hyp,
-            lr_lag=bool(self.hparams.get("lr_lag", False)),
+            lr_lag=bool(self.hparams.lr_lag),
             epoch_start=self.current_epoch * max(int(self.trainer.num_training_batches), 1),
             lr_factor=hyp_lr_lambda(self.hparams.hyp, max(int(self.trainer.max_epochs or 1), 1)),
             batch_size=self.hparams.batch_size,

@@ -33,7 +33,6 @@ IGNORED = {
         "fast_dev_run",
         "limit_test_batches",
         "benchmark",
-        "default_root_dir",
     },
 }
 #: Keys that hold file locations: a dataset's path names the data; everything else is a place.

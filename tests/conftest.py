@@ -1,7 +1,9 @@
+import contextlib
 import importlib.util
+import logging
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
 
@@ -109,3 +111,48 @@ def _untrained_checkpoint(root: Path, img_size: int = 128) -> Path:
 def untrained_checkpoint() -> Callable[..., Path]:
     """``untrained_checkpoint(folder, img_size=128)``: a fresh yolov5_n checkpoint file."""
     return _untrained_checkpoint
+
+
+@pytest.fixture
+def run_command(monkeypatch, capsys, tmp_path) -> Callable[..., tuple[int, str, str]]:
+    """Runs a command's ``main`` in this process, from ``tmp_path``: (status, stdout, stderr).
+
+    The console script calls the same ``main``; in-process the imports are paid once per test
+    session instead of once per call.
+    """
+    import importlib
+    import sys
+
+    def run(command: str, *args: str) -> tuple[int, str, str]:
+        module = importlib.import_module(f"yoloz.cli.{command.removeprefix('yoloz-')}")
+        monkeypatch.chdir(tmp_path)
+        monkeypatch.setattr(sys, "argv", [command, *args])
+        status = 0
+        with _logging_restored():  # a Hydra job configures logging onto the captured streams
+            try:
+                module.main()
+            except SystemExit as stop:
+                code = stop.code
+                status = code if isinstance(code, int) else (0 if code is None else 1)
+        out, err = capsys.readouterr()
+        return status, out, err
+
+    return run
+
+
+@contextlib.contextmanager
+def _logging_restored() -> Iterator[None]:
+    """Puts back every logger's handlers, level and disabled flag as they were before."""
+    loggers = [logging.getLogger(), *map(logging.getLogger, list(logging.root.manager.loggerDict))]
+    saved = [(lg, lg.handlers[:], lg.level, lg.disabled, lg.propagate) for lg in loggers]
+    try:
+        yield
+    finally:
+        for lg, handlers, level, disabled, propagate in saved:
+            lg.handlers[:] = handlers
+            lg.setLevel(level)
+            lg.disabled, lg.propagate = disabled, propagate
+        for name in list(logging.root.manager.loggerDict):
+            lg = logging.getLogger(name)
+            if all(lg is not s[0] for s in saved):
+                lg.handlers.clear()

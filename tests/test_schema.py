@@ -212,16 +212,25 @@ def train_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.parametrize(("override", "message"), BAD_OVERRIDES.items())
-def test_the_command_prints_one_line_and_exits_2(override, message, tmp_path):
+def test_the_console_script_prints_one_line_and_exits_2(tmp_path):
+    override, message = next(iter(BAD_OVERRIDES.items()))
     proc = train_cli(override, cwd=tmp_path)
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert proc.stderr.strip().splitlines() == [f"error: {message}"]
     assert proc.stdout == ""
 
 
-def test_the_command_prints_every_hyp_key(tmp_path):
-    proc = train_cli("hyp=scratch_v5", cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    hyp = yaml.safe_load(proc.stdout)["hyp"]
+@pytest.mark.parametrize(("override", "message"), BAD_OVERRIDES.items())
+def test_the_command_prints_one_line_and_exits_2(override, message, run_command):
+    status, out, err = run_command("yoloz-train", "experiment=none", override, "--cfg", "job")
+    assert status == 2, err[-2000:]
+    assert err.strip().splitlines() == [f"error: {message}"]
+    assert out == ""
+
+
+def test_the_command_prints_every_hyp_key(run_command):
+    args = ("experiment=none", "hyp=scratch_v5", "--cfg", "job")
+    status, out, err = run_command("yoloz-train", *args)
+    assert status == 0, err[-2000:]
+    hyp = yaml.safe_load(out)["hyp"]
     assert list(hyp) == keys("hyp") and hyp["balance"] is None and hyp["lrf"] == 0.2

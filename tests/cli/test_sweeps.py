@@ -116,26 +116,7 @@ def test_optuna_lr_composes_with_the_four_knobs():
 
 
 @plugin("hydra_optuna_sweeper")
-def test_two_trial_optuna_sweep_optimises_the_returned_metric(tmp_path):
-    sweep_dir, _ = sweep(
-        tmp_path,
-        "hparams_search=optuna_lr",
-        "hydra.sweeper.n_trials=2",
-        f"hydra.sweep.dir={tmp_path / 'sweep'}",
-    )
-    jobs = sorted(p for p in sweep_dir.iterdir() if p.is_dir() and p.name.isdigit())
-    assert [p.name for p in jobs] == ["0", "1"]
-    scores = [best_score(job) for job in jobs]
-    found = yaml.safe_load((sweep_dir / "optimization_results.yaml").read_text())
-    assert found["best_value"] == pytest.approx(max(scores))
-    assert set(found["best_params"]) == set(KNOBS)
-    trial = yaml.safe_load((jobs[0] / "config.yaml").read_text())
-    assert 0.001 <= trial["hyp"]["lr0"] <= 0.05 and 0.0 <= trial["hyp"]["mosaic"] <= 1.0
-    assert not (sweep_dir / "failed.json").exists()
-
-
-@plugin("hydra_optuna_sweeper")
-def test_a_failed_trial_is_told_to_optuna_and_the_search_goes_on(tmp_path):
+def test_an_optuna_search_optimises_the_returned_metric_past_a_failed_trial(tmp_path):
     sweep_dir, _ = sweep(
         tmp_path,
         "hparams_search=optuna_lr",
@@ -150,55 +131,44 @@ def test_a_failed_trial_is_told_to_optuna_and_the_search_goes_on(tmp_path):
     assert jobs == ["0", "1", "2"] and sorted(done + [str(e["job"]) for e in failed]) == jobs
     found = yaml.safe_load((sweep_dir / "optimization_results.yaml").read_text())
     assert found["best_params"]["img_size"] == 64
+    assert set(found["best_params"]) == {*KNOBS, "img_size"}
+    assert found["best_value"] == pytest.approx(max(best_score(sweep_dir / j) for j in done))
+    trial = yaml.safe_load((sweep_dir / done[0] / "config.yaml").read_text())
+    assert 0.001 <= trial["hyp"]["lr0"] <= 0.05 and 0.0 <= trial["hyp"]["mosaic"] <= 1.0
 
 
 # ------------------------------------------------------------------------------ failed jobs
 
 
-def test_a_failing_job_is_recorded_and_the_sweep_goes_on(tmp_path):
-    sweep_dir, err = sweep(tmp_path, "img_size=65,64", f"hydra.sweep.dir={tmp_path / 'sweep'}")
+@plugin("hydra_joblib_launcher")
+def test_a_failing_job_is_recorded_and_the_parallel_sweep_goes_on(tmp_path):
+    """The joblib launcher, loader workers inside its jobs, and a job that fails beside them."""
+    sweep_dir, err = sweep(
+        tmp_path,
+        "hydra/launcher=parallel",
+        "workers=2",
+        "img_size=65,64",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}",
+    )
     (entry,) = json.loads((sweep_dir / "failed.json").read_text())
     assert entry["job"] == 0 and "img_size=65" in entry["overrides"]
     assert entry["error"].startswith("error: ") and "multiple of the stride 32" in entry["error"]
     assert entry["status"] == 2 and "\n" not in entry["error"]
     assert json.loads((sweep_dir / "0" / "failed.json").read_text()) == [entry]
-    assert (sweep_dir / "1" / "results.json").is_file()  # the next job ran
+    assert (sweep_dir / "1" / "results.json").is_file()  # the other job ran
+    assert yaml.safe_load((sweep_dir / "1" / "config.yaml").read_text())["workers"] == 2
     assert entry["error"] in err and "Traceback" not in err
 
 
-def test_a_single_run_still_ends_with_one_line_and_status_2(tmp_path):
-    env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
-    env.pop("YOLOZ_TRACEBACK", None)
-    proc = subprocess.run(
-        [sys.executable, "-m", "yoloz.cli.train", *TINY, "img_size=65"],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-    assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines()[-1].startswith("error: ")
-    assert not list(tmp_path.rglob("failed.json"))
+def test_a_single_run_still_ends_with_one_line_and_status_2(run_command, monkeypatch):
+    monkeypatch.delenv("YOLOZ_TRACEBACK", raising=False)
+    status, _, err = run_command("yoloz-train", *TINY, "img_size=65")
+    assert status == 2
+    assert err.strip().splitlines()[-1].startswith("error: ")
+    assert not list(Path.cwd().rglob("failed.json"))
 
 
 # ------------------------------------------------------------------------------ launchers
-
-
-@plugin("hydra_joblib_launcher")
-def test_joblib_runs_two_jobs_with_loader_workers(tmp_path):
-    sweep_dir, _ = sweep(
-        tmp_path,
-        "hydra/launcher=parallel",
-        "workers=2",
-        "seed=0,1",
-        f"hydra.sweep.dir={tmp_path / 'sweep'}",
-    )
-    for job in ("0", "1"):
-        assert (sweep_dir / job / "results.json").is_file(), job
-        assert yaml.safe_load((sweep_dir / job / "config.yaml").read_text())["workers"] == 2
-    assert not (sweep_dir / "failed.json").exists()
 
 
 @plugin("hydra_submitit_launcher")

@@ -366,10 +366,9 @@ def test_known_top_level_and_trainer_keys_pass_the_key_check():
 
 
 @pytest.mark.parametrize("override", ["img_sise=320", "trainer.max_epoch=3"])
-def test_cli_reports_hydra_level_mistakes_on_one_line(override, tmp_path):
-    proc = run_cli([override, f"hydra.run.dir={tmp_path / 'run'}"], tmp_path)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 2, err
+def test_cli_reports_hydra_level_mistakes_on_one_line(override, tmp_path, run_command):
+    status, _, err = run_command("yoloz-train", override, f"hydra.run.dir={tmp_path / 'run'}")
+    assert status == 2, err
     lines = [line for line in err.strip().splitlines() if not line.startswith("yoloz-train: ")]
     assert (
         len(lines) == 1
@@ -397,7 +396,35 @@ def steps_in(path: Path) -> tuple[int, int, bool]:
     return int(ckpt["global_step"]), int(ckpt["epoch"]), bool(mid_epoch)
 
 
-def test_sigkill_mid_epoch_then_resume_ends_like_an_uninterrupted_run(tmp_path):
+def interrupt_mid_epoch(victims: dict[Path, tuple[subprocess.Popen, signal.Signals]]) -> None:
+    """Sends each victim its signal once its ``last.ckpt`` is a mid-epoch one of step 2 to 5.
+
+    The victims are watched together, so each one is stopped early in its first epoch.
+    """
+    waiting = dict(victims)
+    deadline = time.time() + 400
+    while waiting and time.time() < deadline:
+        for last, (victim, sig) in list(waiting.items()):
+            if victim.poll() is not None:
+                del waiting[last]
+                continue
+            try:
+                step, _, mid_epoch = steps_in(last) if last.is_file() else (0, 0, False)
+            except Exception:  # being written
+                continue
+            if 2 <= step <= 5 and mid_epoch:
+                victim.send_signal(sig)
+                del waiting[last]
+        time.sleep(0.05)
+
+
+def same_weights(a: Path, b: Path) -> bool:
+    """Whether two checkpoints hold bit-identical model and EMA tensors."""
+    sa, sb = (torch.load(p, weights_only=True, map_location="cpu")["state_dict"] for p in (a, b))
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+def test_sigkill_or_sigint_mid_epoch_then_resume_is_bit_identical_to_no_interruption(tmp_path):
     common = [
         *TINY,
         "trainer.max_epochs=2",
@@ -405,37 +432,32 @@ def test_sigkill_mid_epoch_then_resume_ends_like_an_uninterrupted_run(tmp_path):
         "test_after_fit=false",
         "trainer.limit_val_batches=1",
     ]
-    reference = run_cli([*common, f"hydra.run.dir={tmp_path / 'ref'}"], tmp_path)
-    killed_dir = tmp_path / "killed"
-    victim = run_cli([*common, f"hydra.run.dir={killed_dir}"], tmp_path)
-    last = killed_dir / "last.ckpt"
-    deadline = time.time() + 400
-    while time.time() < deadline and victim.poll() is None:
-        if last.is_file():
-            try:
-                step, _, mid_epoch = steps_in(last)
-            except Exception:  # being written
-                time.sleep(0.05)
-                continue
-            if step >= 2 and mid_epoch:
-                victim.send_signal(signal.SIGKILL)
-                break
-        time.sleep(0.05)
-    victim.wait(timeout=60)
-    assert victim.returncode == -signal.SIGKILL, "training ended before it could be killed"
-    step_at_kill, _, killed_mid_epoch = steps_in(last)
-    _, ref_err = reference.communicate(timeout=400)
-    assert reference.returncode == 0, ref_err[-2000:]
-    resumed = run_cli([f"resume={last}", f"hydra.run.dir={tmp_path / 'resume'}"], tmp_path)
-    _, err = resumed.communicate(timeout=400)
-    assert resumed.returncode == 0, err[-2000:]
+    folders = {"ref": None, "killed": signal.SIGKILL, "stopped": signal.SIGINT}
+    procs = {f: run_cli([*common, f"hydra.run.dir={tmp_path / f}"], tmp_path) for f in folders}
+    interrupt_mid_epoch(
+        {tmp_path / f / "last.ckpt": (procs[f], sig) for f, sig in folders.items() if sig}
+    )
+    outputs = {folder: proc.communicate(timeout=400) for folder, proc in procs.items()}
+    assert procs["ref"].returncode == 0, outputs["ref"][1][-2000:]
+    assert procs["killed"].returncode == -signal.SIGKILL, "training ended before it was killed"
+    assert procs["stopped"].returncode == 128 + signal.SIGINT, outputs["stopped"][1][-2000:]
+    stopped_last = tmp_path / "stopped" / "last.ckpt"
+    assert f"interrupted: saved {stopped_last}" in outputs["stopped"][0]
+    assert f"yoloz-train resume={stopped_last}" in outputs["stopped"][0]
     ref_step, ref_epoch, _ = steps_in(tmp_path / "ref" / "last.ckpt")
-    end_step, end_epoch, _ = steps_in(last)
-    assert step_at_kill < ref_step and killed_mid_epoch
-    assert (end_step, end_epoch) == (ref_step, ref_epoch)
-    # nothing lost, nothing twice: the per-epoch rows of both runs, and no stray run folder
+    for folder in ("killed", "stopped"):
+        last = tmp_path / folder / "last.ckpt"
+        step_at_stop, _, mid_epoch = steps_in(last)
+        assert step_at_stop < ref_step and mid_epoch, folder
+        resumed = run_cli([f"resume={last}", f"hydra.run.dir={tmp_path / 'resume'}"], tmp_path)
+        out, err = resumed.communicate(timeout=400)
+        assert resumed.returncode == 0, err[-2000:]
+        assert f"Results saved to {tmp_path / folder}" in out
+        assert steps_in(last)[:2] == (ref_step, ref_epoch), folder
+        assert same_weights(last, tmp_path / "ref" / "last.ckpt"), folder
+    # nothing lost, nothing twice: the per-epoch rows of every run, and no stray run folder
     assert not (tmp_path / "resume").exists()
-    for folder in ("ref", "killed"):
+    for folder in folders:
         rows = list(csv.DictReader((tmp_path / folder / "metrics.csv").open()))
         val_epochs = [r["epoch"] for r in rows if r.get("val/map50") not in (None, "")]
         assert val_epochs == ["0", "1"], folder
@@ -445,7 +467,7 @@ def test_sigkill_mid_epoch_then_resume_ends_like_an_uninterrupted_run(tmp_path):
         assert [r["epoch"] for r in results_rows] == ["0", "1"], folder
 
 
-def test_sigint_before_the_first_step_checkpoint_saves_a_resumable_one(tmp_path):
+def test_sigint_before_the_first_step_stops_at_once_with_a_resumable_checkpoint(tmp_path):
     common = [*TINY, "trainer.max_epochs=1", "ckpt_every_n_steps=1000", "test_after_fit=false"]
     run_dir = tmp_path / "run"
     victim = run_cli([*common, "trainer.limit_val_batches=1", f"hydra.run.dir={run_dir}"], tmp_path)

@@ -6,7 +6,12 @@ from omegaconf import OmegaConf, open_dict
 
 from yoloz.config import compose
 from yoloz.data import DatasetError
-from yoloz.data.datamodule import UnpaddedDistributedSampler, YoloDataModule, default_hyp
+from yoloz.data.datamodule import (
+    TrainSampler,
+    UnpaddedDistributedSampler,
+    YoloDataModule,
+    default_hyp,
+)
 from yoloz.models import size_divisibility
 from yoloz.tasks.build import build_datamodule
 
@@ -211,6 +216,24 @@ def test_val_loader_under_a_distributed_sampler_pads_mixed_shapes(
         assert len(batch["meta"]) == 2
 
 
+def test_train_order_is_a_function_of_seed_and_epoch_and_resumes_mid_epoch():
+    epochs: list[int] = []
+    sampler = TrainSampler(range(10), epochs.append, seed=3)
+    torch.manual_seed(0)
+    first = list(sampler)
+    torch.manual_seed(1)  # the global torch state does not enter
+    assert list(TrainSampler(range(10), epochs.append, seed=3)) == first
+    assert {e for e, _ in first} == {0} and sorted(p for _, p in first) == list(range(10))
+    sampler.set_epoch(1)
+    second = list(sampler)
+    assert epochs == [1] and {e for e, _ in second} == {1} and second != first
+    sampler.skip_next(4)
+    assert list(sampler) == second[4:]  # once
+    assert list(sampler) == second
+    shares = [list(TrainSampler(range(10), epochs.append, 2, r, seed=3)) for r in range(2)]
+    assert sorted(p for share in shares for _, p in share) == list(range(10))
+
+
 @pytest.mark.parametrize("group", [1, 3, 4])
 @pytest.mark.parametrize("world", [2, 3, 4, 8])
 @pytest.mark.parametrize("n", [2, 5, 7, 8, 10, 33, 101])
@@ -267,7 +290,7 @@ def test_ddp_two_processes_use_the_epoch_aware_distributed_sampler(tmp_path):
     script.write_text(
         textwrap.dedent(f"""
         import lightning as L, torch
-        from yoloz.data.datamodule import EpochDistributedSampler, YoloDataModule
+        from yoloz.data.datamodule import TrainSampler, YoloDataModule
 
         class M(L.LightningModule):
             def __init__(self):
@@ -275,7 +298,7 @@ def test_ddp_two_processes_use_the_epoch_aware_distributed_sampler(tmp_path):
                 self.w = torch.nn.Parameter(torch.zeros(1))
             def training_step(self, batch, i):
                 sampler = self.trainer.train_dataloader.sampler
-                assert isinstance(sampler, EpochDistributedSampler), type(sampler)
+                assert isinstance(sampler, TrainSampler), type(sampler)
                 mosaic = all(m["mosaic"] for m in batch["meta"])
                 assert mosaic == (self.current_epoch == 0), (self.current_epoch, mosaic)
                 return self.w.sum() * 0 + batch["images"].float().mean() * self.w.sum()

@@ -133,19 +133,25 @@ def test_collate_pads_and_normalises_to_the_batch_size():
     torch.testing.assert_close(batch["targets"], torch.tensor([[0, 1, 0.25, 1 / 6, 0.5, 1 / 3]]))
 
 
-def test_same_seed_same_augmentation(tmp_path, red_rect_dataset):
+def test_augmentation_is_a_function_of_seed_epoch_and_image(tmp_path, red_rect_dataset):
+    """Not of the torch seed, the process, the call order or the worker that draws it."""
     index = red_rect_dataset(tmp_path)
-    runs = []
-    for _ in range(2):
-        torch.manual_seed(123)
-        ds = YoloDataset(index, img_size=128, augment=True, hyp={}, seed=5)
-        runs.append([ds[i] for i in range(3)])
-    for s1, s2 in zip(*runs, strict=True):
+
+    def draw(seed: int, keys: list) -> list[dict]:
+        torch.manual_seed(len(keys) * 7 + seed)  # any global state: it must not matter
+        ds = YoloDataset(index, img_size=128, augment=True, hyp={}, seed=seed)
+        return [ds[k] for k in keys]
+
+    forward = draw(5, [(0, 0), (0, 1), (1, 0)])
+    backward = draw(5, [(1, 0), (0, 1), (0, 0)])[::-1]
+    for s1, s2 in zip(forward, backward, strict=True):
         assert torch.equal(s1["image"], s2["image"])
         np.testing.assert_array_equal(s1["labels"], s2["labels"])
-    torch.manual_seed(124)
-    other = YoloDataset(index, img_size=128, augment=True, hyp={}, seed=5)[0]
-    assert not torch.equal(other["image"], runs[0][0]["image"])
+    assert not torch.equal(forward[0]["image"], forward[2]["image"])  # epoch 1 differs
+    assert not torch.equal(draw(6, [(0, 0)])[0]["image"], forward[0]["image"])  # seed differs
+    ds = YoloDataset(index, img_size=128, augment=True, hyp={}, seed=5)
+    ds.set_epoch(1)
+    assert torch.equal(ds[0]["image"], forward[2]["image"])  # an integer key uses set_epoch's
 
 
 def test_mosaic_switch(tmp_path, red_rect_dataset):

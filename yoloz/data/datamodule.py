@@ -12,7 +12,7 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, RandomSampler
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from yoloz.checkpoint import to_plain
 from yoloz.data.augment import FilterCounts
@@ -39,36 +39,70 @@ def _distributed() -> bool:
     return torch.distributed.is_available() and torch.distributed.is_initialized()
 
 
-class EpochRandomSampler(RandomSampler):
-    """Random order; Lightning's per-epoch ``set_epoch`` call is forwarded to ``on_epoch``."""
+class TrainSampler(DistributedSampler):
+    """Training order as a function of ``(seed, epoch)``, resumable in the middle of an epoch.
 
-    def __init__(self, data_source: Dataset, on_epoch: Callable[[int], None]) -> None:
-        super().__init__(data_source)
-        self._on_epoch = on_epoch
+    Torch's ``DistributedSampler`` shuffle (a permutation drawn from ``seed + epoch``), also for
+    a single process (``num_replicas=1``), so the order does not depend on the global torch
+    random state and a resumed run sees the same order. Each item is ``(epoch, position)``:
+    `yoloz.data.dataset.YoloDataset` keys its augmentation on both, so the epoch reaches loader
+    workers with the key. :meth:`skip_next` drops the first positions of the next iteration
+    once (the batches a resumed epoch has already trained on). Lightning's per-epoch
+    ``set_epoch`` call is forwarded to ``on_epoch`` (mosaic closing); being a
+    ``DistributedSampler``, Lightning keeps it under DDP instead of injecting its own.
 
-    def set_epoch(self, epoch: int) -> None:
-        """Called by Lightning before the epoch's iterator (and its workers) starts."""
-        self._on_epoch(epoch)
-
-
-class EpochDistributedSampler(DistributedSampler):
-    """DistributedSampler that also forwards ``set_epoch`` (Lightning keeps it as given)."""
+    Args:
+        dataset: The training dataset (``len`` is needed).
+        on_epoch: Called with the epoch by :meth:`set_epoch`.
+        num_replicas: World size.
+        rank: Global rank of this process.
+        seed: Base seed of the order.
+    """
 
     def __init__(
         self,
         dataset: Dataset,
         on_epoch: Callable[[int], None],
-        num_replicas: int,
-        rank: int,
-        seed: int,
+        num_replicas: int = 1,
+        rank: int = 0,
+        seed: int = 0,
     ) -> None:
         super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed)
         self._on_epoch = on_epoch
+        self._skip = 0
 
     def set_epoch(self, epoch: int) -> None:
         """Reshuffles for the epoch and updates the epoch-dependent augmentation."""
         super().set_epoch(epoch)
         self._on_epoch(epoch)
+
+    def skip_next(self, positions: int) -> None:
+        """The next iteration starts after its first ``positions`` items (once)."""
+        self._skip = max(0, int(positions))
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:  # type: ignore[override]
+        skip, self._skip = self._skip, 0
+        epoch = int(self.epoch)
+        for j, position in enumerate(super().__iter__()):
+            if j >= skip:
+                yield epoch, int(position)
+
+
+def resume_position(trainer: L.Trainer | None) -> tuple[int, int]:
+    """(epoch, training batches of it already done) where a fit (re)starts.
+
+    A fresh fit gives ``(0, 0)``; one restored from a checkpoint taken in the middle of an epoch
+    gives that epoch and the batches whose training step had finished (Lightning's progress
+    counter ``processed``: a checkpoint written at ``on_train_batch_end`` counts its batch).
+    """
+    if trainer is None:
+        return 0, 0
+    fit_loop = trainer.fit_loop
+    epoch = int(trainer.current_epoch)
+    if not fit_loop.restarting:
+        return epoch, 0
+    done = int(fit_loop.epoch_loop.batch_progress.current.processed)
+    return epoch, done
 
 
 class UnpaddedDistributedSampler(DistributedSampler):
@@ -338,12 +372,13 @@ class YoloDataModule(L.LightningDataModule):
         """
         dataset = self._dataset("train")
         trainer = self.trainer
-        if trainer is not None and trainer.world_size > 1:
-            sampler: torch.utils.data.Sampler = EpochDistributedSampler(
-                dataset, self.set_epoch, trainer.world_size, trainer.global_rank, self.seed
-            )
-        else:
-            sampler = EpochRandomSampler(dataset, self.set_epoch)
+        replicas, rank = (1, 0) if trainer is None else (trainer.world_size, trainer.global_rank)
+        sampler = TrainSampler(dataset, self.set_epoch, replicas, rank, self.seed)
+        epoch, batches_done = resume_position(trainer)
+        sampler.set_epoch(epoch)
+        sampler.skip_next(batches_done * self.batch_size)
+        if batches_done:
+            log.info("resuming epoch %d after its first %d batches", epoch, batches_done)
         return self._loader(dataset, self.batch_size, sampler)
 
     def _eval_loader(self, split: str) -> DataLoader:

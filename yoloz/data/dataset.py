@@ -144,8 +144,11 @@ class YoloDataset(Dataset):
     mixup; output ``img_size`` x ``img_size``. Evaluation: letterbox to a stride-aligned shape
     (per batch when ``rect`` is set), no augmentation; meta holds the original boxes.
 
-    Randomness comes from a numpy generator seeded by ``seed``, the process's torch seed (which
-    differs per loader worker and follows ``lightning.seed_everything``) and the DDP rank.
+    Randomness is a function of ``(seed, epoch, image)``: each training sample draws from a numpy
+    generator seeded by ``seed``, the epoch and the image's index, so the augmentation does not
+    depend on the number of loader workers, on the DDP rank or on whether the run was resumed.
+    The epoch comes with the key (the training samplers of `yoloz.data.datamodule` yield
+    ``(epoch, position)``) or, for a plain integer key, from :meth:`set_epoch`.
     Mosaic can be switched off at run time by :meth:`set_mosaic`; the switch and the drop
     counters live in shared memory so persistent loader workers see and update them.
 
@@ -213,8 +216,7 @@ class YoloDataset(Dataset):
         self._mosaic_on = torch.ones(1, dtype=torch.int64).share_memory_()
         self._drops = torch.zeros(_COUNTER_SLOTS, 5, dtype=torch.int64).share_memory_()
         self._drops_view: tuple[int, np.ndarray] | None = None
-        self._rng: np.random.Generator | None = None
-        self._rng_key: tuple[int, int] | None = None
+        self.epoch = 0
         self._cache: list[np.ndarray] | None = None
         self._disk: DiskImageCache | None = None
         what = f"{index.split} image cache"
@@ -252,13 +254,13 @@ class YoloDataset(Dataset):
 
     # ----------------------------------------------------------------- randomness
 
-    def _generator(self) -> np.random.Generator:
-        key = (os.getpid(), torch.initial_seed())
-        if self._rng is None or key != self._rng_key:
-            rank = int(os.environ.get("RANK", os.environ.get("LOCAL_RANK", 0)))
-            self._rng = np.random.default_rng([self.seed, key[1] % (2**63), rank])
-            self._rng_key = key
-        return self._rng
+    def set_epoch(self, epoch: int) -> None:
+        """The epoch whose augmentation integer keys get (keys ``(epoch, position)`` carry it)."""
+        self.epoch = int(epoch)
+
+    def sample_generator(self, epoch: int, i: int) -> np.random.Generator:
+        """The augmentation randomness of image ``i`` in ``epoch``: the same in every process."""
+        return np.random.default_rng([self.seed, epoch, i])
 
     def _count(self, counts: FilterCounts) -> None:
         # A numpy view of the shared counters (made once per process: a worker's tensor is its
@@ -335,10 +337,11 @@ class YoloDataset(Dataset):
 
     # ----------------------------------------------------------------- samples
 
-    def __getitem__(self, position: int) -> dict[str, Any]:
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
+        epoch, position = key if isinstance(key, tuple) else (self.epoch, key)
         i = int(self.order[position])
         if self.augment:
-            return self._train_sample(i)
+            return self._train_sample(i, int(epoch))
         return self._eval_sample(i, tuple(int(v) for v in self.batch_shapes[position]))
 
     def _eval_sample(self, i: int, shape: tuple[int, int]) -> dict[str, Any]:
@@ -357,8 +360,8 @@ class YoloDataset(Dataset):
         boxes[:, [2, 4]] = boxes[:, [2, 4]] * ratio[1] + pad[1]
         return {"image": to_chw_rgb(img), "labels": boxes, "meta": meta}
 
-    def _train_sample(self, i: int) -> dict[str, Any]:
-        rng = self._generator()
+    def _train_sample(self, i: int, epoch: int) -> dict[str, Any]:
+        rng = self.sample_generator(epoch, i)
         use_mosaic = self.mosaic_enabled and rng.random() < self._mosaic_p
         meta = self._base_meta(i)
         if use_mosaic:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import signal
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,7 @@ import lightning as L
 import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 from lightning.pytorch.callbacks import Callback, ModelSummary, ProgressBar
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from yoloz.callbacks import AutoAnchor, LatencyCallback
@@ -254,16 +256,21 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
     interrupt = next(c for c in callbacks if isinstance(c, InterruptCheckpoint))
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
-    except (SystemExit, KeyboardInterrupt):
+    except (SystemExit, KeyboardInterrupt) as stop:
         if interrupt.saved_path is not None:
             say(f"interrupted: saved {interrupt.saved_path}; continue with:")
             say(f"  {resume_command(interrupt.saved_path)}")
+        if isinstance(stop, SIGTERMException):  # exit as a signal ends a process: 128 + signal
+            code = 128 + (signal.SIGINT if interrupt.stop_requested else signal.SIGTERM)
+            raise SystemExit(code) from None
         raise
 
     best = best_checkpoint(trainer)
     last = out_dir / "last.ckpt"
     results: dict[str, Any] = {}
-    if cfg.get("test_after_fit", True) and not trainer.interrupted:
+    if interrupt.stop_requested:  # Ctrl-C in the last batch: the fit had nothing left to do
+        say("interrupted in the last training batch: training is complete; test skipped")
+    elif cfg.get("test_after_fit", True) and not trainer.interrupted:
         test_module = YoloZModule.load_from_checkpoint(best) if best is not None else module
         if best is None:
             log.warning("no best.ckpt (no validation ran): testing the final weights")

@@ -75,6 +75,13 @@ module:
   # Start of the anchor evolution: kmeans (YOLOv5's whitened k-means, lowest distortion of 30
   # runs) or fittest (the fittest of k-means++ starts in pixel and log space; README).
   anchor_init: kmeans
+  # Speed only (yoloz.acceleration; README, Training speed): true, false or auto, which picks
+  # what was measured to help on the device. channels_last: the memory format of model and
+  # batches (auto: on); compile: torch.compile of the training forward (auto: on for CUDA with
+  # Triton, off on the CPU); optimizer_impl: fused, foreach, for_loop or auto (fused).
+  channels_last: auto
+  compile: auto
+  optimizer_impl: auto
   eval_cfg:
     conf_thres: 0.001
     iou_thres: 0.6

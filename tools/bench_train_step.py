@@ -23,6 +23,15 @@ per-round ratios of step time, so a change in the machine's load affects both al
 
     python tools/bench_train_step.py --models yolov5_s --img-size 320 --batch 8 --reference
 
+Our step is the module's own, with its speed settings (`yoloz.acceleration`, ``auto``
+unless ``--eager`` turns them off). ``--deterministic`` runs both sides with deterministic
+algorithms, as both training commands do on the CPU (YOLOv5's train.py calls
+``init_seeds(deterministic=True)``; ours also drops torch's NaN fill of new tensors).
+``--versus-eager`` times our step against itself with the speed settings off::
+
+    python tools/bench_train_step.py --models yolov5_n --img-size 256 --batch 16 \
+        --versus-eager --deterministic --steps 10
+
 ``--deterministic-cost`` instead times our step with deterministic algorithms on (the CPU
 training default) against the same step with them off, alternating in the same way::
 
@@ -38,15 +47,15 @@ import math
 import statistics
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import torch
 from reference_yolov5 import model_yaml, quiet_upstream, require_yolov5
 
 from yoloz.models import model_config
 from yoloz.module import YoloZModule
-from yoloz.optim import build_optimizer
 
 HYP = {
     "lr0": 0.01,
@@ -84,18 +93,43 @@ def batch_data(batch: int, img_size: int, dev: torch.device) -> tuple[torch.Tens
     return images.to(dev, torch.uint8), random_targets(batch, 20, generator).to(dev)
 
 
-def our_step(name: str, img_size: int, batch: int, dev: torch.device) -> tuple[Callable, int]:
-    """One yoloz training step of a preset as a callable, and the model's parameter count."""
-    module = YoloZModule(model_config(name), NUM_CLASSES, ["a", "b", "c", "d"], HYP, img_size)
+#: Our step as it ran before the speed settings: contiguous memory, torch's per-tensor loops.
+EAGER = {"channels_last": False, "compile": False, "optimizer_impl": "for_loop"}
+
+
+def our_step(
+    name: str,
+    img_size: int,
+    batch: int,
+    dev: torch.device,
+    speed: Mapping[str, Any] | None = None,
+) -> tuple[Callable, int]:
+    """One yoloz training step of a preset as a callable, and the model's parameter count.
+
+    The step is the module's own: `YoloZModule.prepare_training` (memory format, compilation),
+    its batch conversion and training forward, its optimiser (kernels of ``optimizer_impl``)
+    and EMA. ``speed`` overrides the module's speed settings (default: ``auto``).
+    """
+    module = YoloZModule(
+        model_config(name),
+        NUM_CLASSES,
+        ["a", "b", "c", "d"],
+        HYP,
+        img_size,
+        batch_size=batch,
+        nominal_batch_size=batch,
+        **dict(speed or {}),
+    )
     module = module.to(dev).train()
+    module.prepare_training(dev)
     model = module.model
     loss_fn = module.build_loss().to(dev)
-    optimizer = build_optimizer(model, HYP, batch_size=batch, nominal_batch=batch)
+    optimizer = module.configure_optimizers()
     images, targets = batch_data(batch, img_size, dev)
 
     def step() -> None:
-        x = images.float() / 255.0
-        loss, _ = loss_fn(model(x), targets)
+        x = module.batch_images({"images": images})
+        loss, _ = loss_fn(module.train_forward(x), targets)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm=10.0)
         optimizer.step()
@@ -145,16 +179,23 @@ def reference_step(name: str, img_size: int, batch: int, dev: torch.device) -> t
     return step, sum(p.numel() for p in model.parameters())
 
 
-def with_determinism(step: Callable[[], None], enabled: bool) -> Callable[[], None]:
-    """``step`` run with ``torch.use_deterministic_algorithms(enabled)``, restored after."""
+def with_determinism(step: Callable[[], None], enabled: bool, fill: bool = True) -> Callable:
+    """``step`` run with ``torch.use_deterministic_algorithms(enabled)``, restored after.
+
+    ``fill``: torch's NaN fill of new tensors in deterministic mode (on by default in torch;
+    yoloz's training turns it off, `yoloz.acceleration.fast_deterministic_mode`).
+    """
 
     def run() -> None:
         before = torch.are_deterministic_algorithms_enabled()
+        filled = torch.utils.deterministic.fill_uninitialized_memory
         torch.use_deterministic_algorithms(enabled)
+        torch.utils.deterministic.fill_uninitialized_memory = fill
         try:
             step()
         finally:
             torch.use_deterministic_algorithms(before)
+            torch.utils.deterministic.fill_uninitialized_memory = filled
 
     return run
 
@@ -184,22 +225,36 @@ def bench(
     device: str,
     reference: bool = False,
     deterministic_cost: bool = False,
+    deterministic: bool = False,
+    eager: bool = False,
+    versus_eager: bool = False,
+    speed: Mapping[str, Any] | None = None,
 ) -> dict:
     """Times ``steps`` training steps of one preset after ``warmup`` untimed ones.
 
     With ``reference`` (``yolov5_*`` presets) the upstream step runs alternately with ours and
     the row adds ``reference_step_s`` and ``reference_ratio`` (median of per-round ratios).
     With ``deterministic_cost`` the "reference" is our own step (a second model) with
-    deterministic algorithms off, ours has them on.
+    deterministic algorithms off, ours has them on. ``deterministic`` runs both sides with
+    deterministic algorithms, as both training commands do on the CPU (ours without torch's NaN
+    fill of new tensors). ``eager`` times our step with the speed settings off (`EAGER`);
+    ``versus_eager`` puts that eager step on the other side instead of YOLOv5's. ``speed``
+    overrides our step's speed settings (default ``auto``).
     """
     dev = torch.device(device)
-    ours, params = our_step(name, img_size, batch, dev)
+    ours, params = our_step(name, img_size, batch, dev, EAGER if eager else speed)
     theirs = None
     if deterministic_cost:
-        ours = with_determinism(ours, True)
+        ours = with_determinism(ours, True, fill=False)
         theirs = with_determinism(our_step(name, img_size, batch, dev)[0], False)
+    elif versus_eager:
+        theirs, _ = our_step(name, img_size, batch, dev, EAGER)
     elif reference and name.startswith("yolov5_"):
         theirs, _ = reference_step(name, img_size, batch, dev)
+    if deterministic and not deterministic_cost:
+        ours = with_determinism(ours, True, fill=False)  # as yoloz trains on the CPU
+        if theirs is not None:  # YOLOv5's train.py: init_seeds(deterministic=True)
+            theirs = with_determinism(theirs, True, fill=not versus_eager)
     walls, cpus, ref_walls, ratios, cpu_ratios = [], [], [], [], []
     for i in range(warmup + steps):
         if theirs is not None and i % 2:
@@ -251,6 +306,17 @@ def main(argv: list[str] | None = None) -> int:
         help="time the upstream YOLOv5 step beside every yolov5_* model (alternating)",
     )
     parser.add_argument(
+        "--deterministic",
+        action="store_true",
+        help="both steps with deterministic algorithms, as both train.py commands run on the CPU",
+    )
+    parser.add_argument("--eager", action="store_true", help="our step with the speed settings off")
+    parser.add_argument(
+        "--versus-eager",
+        action="store_true",
+        help="time our step against itself with the speed settings off (alternating)",
+    )
+    parser.add_argument(
         "--deterministic-cost",
         action="store_true",
         help="time our step with deterministic algorithms on against off (alternating)",
@@ -260,8 +326,8 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     rows = []
     header = f"{'model':10} {'img':>5} {'batch':>5} {'step s':>8} {'img/s':>7} {'cpu s/img':>9}"
-    versus = args.reference or args.deterministic_cost
-    other = "non-det." if args.deterministic_cost else "YOLOv5"
+    versus = args.reference or args.deterministic_cost or args.versus_eager
+    other = "non-det." if args.deterministic_cost else "eager" if args.versus_eager else "YOLOv5"
     if versus:
         header += f" {other + ' step s':>13} {'ratio to ' + other + ' (quartiles)':>27}"
         header += f" {'CPU ratio':>9}"
@@ -276,6 +342,9 @@ def main(argv: list[str] | None = None) -> int:
             args.device,
             args.reference,
             args.deterministic_cost,
+            args.deterministic,
+            args.eager,
+            args.versus_eager,
         )
         rows.append(row)
         line = (

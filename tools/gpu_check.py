@@ -8,8 +8,10 @@ Run on a CUDA machine (about 5 minutes on one recent GPU)::
 
 Prints the GPU, the versions, the tier's outcome, the quickstart's epoch time, mAP@0.5 and
 small-object mAP@0.5 (yoloz_s, synthetic cones, 640 px, mixed precision, ``--epochs``
-epochs), and batch-1 fp16 latency of yolov5_s and yoloz_s at 640 (eager; TensorRT when
-installed). Exits 1 when CUDA is missing or a step fails.
+epochs), the training step of yolov5_s at 640, batch 16, in each speed mode against the
+eager step (`tools/bench_train_step.py`: channels-last, compiled, as ``auto`` picks), and
+batch-1 fp16 latency of yolov5_s and yoloz_s at 640 (eager; TensorRT when installed). Exits 1
+when CUDA is missing or a step fails.
 """
 
 from __future__ import annotations
@@ -107,6 +109,29 @@ def fp16_latency(folder: Path) -> dict[str, Any]:
     return out
 
 
+def train_step_figures() -> dict[str, Any]:
+    """Step time of yolov5_s at 640, batch 16, per speed mode, and its ratio to eager fp32."""
+    sys.path.insert(0, str(ROOT / "tools"))
+    import bench_train_step
+
+    modes = {
+        "channels_last": {"channels_last": True, "compile": False},
+        "auto": {},
+        "compiled": {"channels_last": True, "compile": True},
+    }
+    out: dict[str, Any] = {}
+    for label, speed in modes.items():
+        try:
+            row = bench_train_step.bench(
+                "yolov5_s", 640, 16, 10, 3, "cuda", versus_eager=True, speed=speed
+            )
+        except Exception as exc:  # noqa: BLE001 - a figure missing, not the whole check
+            out[label] = f"failed: {type(exc).__name__}: {exc}"
+            continue
+        out[label] = {"step_s": row["step_s"], "ratio_to_eager": row["reference_ratio"]}
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     if not torch.cuda.is_available():
@@ -122,6 +147,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         figures["tier"] = run_tier()
     with tempfile.TemporaryDirectory() as tmp:
         figures["quickstart"] = run_quickstart(args.epochs, args.images, Path(tmp) / "run")
+        figures["train_step"] = train_step_figures()
         figures["latency"] = fp16_latency(Path(tmp) / "exports")
     print(json.dumps(figures, indent=2, default=str))
     if args.json_path:

@@ -33,6 +33,7 @@ that way and rebuilds the model from the stored hyperparameters, without Hydra.
 from __future__ import annotations
 
 import logging
+import time
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -42,6 +43,14 @@ import lightning as L
 import torch
 from torch import Tensor, nn
 
+from yoloz.acceleration import (
+    check_optimizer_impl,
+    check_switch,
+    fast_deterministic_mode,
+    optimizer_kwargs,
+    use_channels_last,
+    use_compile,
+)
 from yoloz.autoanchor import check_anchor_init, check_autoanchor
 from yoloz.checkpoint import load_checkpoint_file, to_plain
 from yoloz.errors import CheckpointError, ConfigError, YolozError
@@ -96,6 +105,10 @@ class YoloZModule(L.LightningModule):
         anchor_generations: Genetic-evolution generations of auto-anchor.
         anchor_init: Start of the anchor evolution, ``"kmeans"`` (YOLOv5's) or ``"fittest"``
             (see `yoloz.autoanchor.initial_anchors`).
+        channels_last: Train in the channels-last memory format: True, False or ``"auto"``
+            (see `yoloz.acceleration`; speed only).
+        compile: ``torch.compile`` the training forward: True, False or ``"auto"``.
+        optimizer_impl: ``"fused"``, ``"foreach"``, ``"for_loop"`` or ``"auto"``.
         seed: Seed of auto-anchor.
         eval_cfg: NMS settings for validation/test (conf_thres, iou_thres, max_det,
             multi_label); missing keys take their defaults.
@@ -123,6 +136,9 @@ class YoloZModule(L.LightningModule):
         autoanchor: bool | str = MODULE_DEFAULTS["autoanchor"],
         anchor_generations: int = MODULE_DEFAULTS["anchor_generations"],
         anchor_init: str = MODULE_DEFAULTS["anchor_init"],
+        channels_last: bool | str = MODULE_DEFAULTS["channels_last"],
+        compile: bool | str = MODULE_DEFAULTS["compile"],
+        optimizer_impl: str = MODULE_DEFAULTS["optimizer_impl"],
         seed: int = 0,
         eval_cfg: Mapping[str, Any] | None = None,
     ) -> None:
@@ -151,6 +167,9 @@ class YoloZModule(L.LightningModule):
                 "autoanchor": check_autoanchor(autoanchor),
                 "anchor_generations": int(anchor_generations),
                 "anchor_init": check_anchor_init(anchor_init),
+                "channels_last": check_switch("channels_last", channels_last),
+                "compile": check_switch("compile", compile),
+                "optimizer_impl": check_optimizer_impl(optimizer_impl),
                 "seed": int(seed),
                 "eval_cfg": eval_cfg,
             }
@@ -166,6 +185,9 @@ class YoloZModule(L.LightningModule):
         #: Report of the last auto-anchor check (set by `yoloz.callbacks.AutoAnchor`; saved in
         #: checkpoints).
         self.anchor_report: dict[str, Any] | None = None
+        self.memory_format = torch.contiguous_format  # set for the fit by `setup`
+        self._compiled_model: nn.Module | None = None  # not a submodule: no state_dict keys
+        self._compile_pending = False
         self._iteration = 0  # batches seen since the start of the fit, across epochs
         self._last_opt_iteration = -1
         self._nonfinite_in_a_row = 0
@@ -201,13 +223,67 @@ class YoloZModule(L.LightningModule):
         return self.loss_fn
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        """Builds the three-group optimiser of `yoloz.optim.build_optimizer`."""
+        """Builds the three-group optimiser of `yoloz.optim.build_optimizer`.
+
+        Its kernels follow ``optimizer_impl`` (`yoloz.acceleration.optimizer_kwargs`).
+        """
+        hyp = self.hparams.hyp
         return build_optimizer(
             self.model,
-            self.hparams.hyp,
+            hyp,
             batch_size=self.hparams.batch_size,
             nominal_batch=self.hparams.nominal_batch_size,
+            impl=optimizer_kwargs(
+                self.hparams.get("optimizer_impl", "auto"),
+                hyp["optimizer"],
+                grad_scaler=self._grad_scaler_in_use(),
+            ),
         )
+
+    def _grad_scaler_in_use(self) -> bool:
+        """Whether the trainer's precision plugin scales the loss (fp16 mixed precision)."""
+        plugin = getattr(self._trainer, "precision_plugin", None)
+        return getattr(plugin, "scaler", None) is not None
+
+    # ------------------------------------------------------------------------ speed
+
+    def setup(self, stage: str) -> None:
+        """For a fit, applies the speed settings for the trainer's device (`prepare_training`)."""
+        if stage == "fit" and self._trainer is not None:
+            self.prepare_training(self.trainer.strategy.root_device)
+
+    def prepare_training(self, device: torch.device) -> None:
+        """Memory format and compilation of the training step on ``device``.
+
+        Channels-last converts the model and its EMA (batches follow in `training_step` and
+        validation); compilation wraps the model for the training forward only (the EMA, which
+        validation runs, stays eager). Idempotent.
+        """
+        hp = self.hparams
+        channels_last = use_channels_last(hp.get("channels_last", False), device)
+        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.model.to(memory_format=self.memory_format)
+        if self.ema is not None:
+            self.ema.module.to(memory_format=self.memory_format)
+        if use_compile(hp.get("compile", False), device) and self._compiled_model is None:
+            self._compiled_model = torch.compile(self.model)
+            self._compile_pending = True
+
+    def train_forward(self, images: Tensor) -> list[Tensor]:
+        """The training forward (compiled when `prepare_training` compiled it)."""
+        if self._compiled_model is None:
+            return self.model(images)
+        if not self._compile_pending:
+            return self._compiled_model(images)
+        start = time.perf_counter()  # the first call compiles: its time is told once
+        out = self._compiled_model(images)
+        self._compile_pending = False
+        log.info("torch.compile: first training forward took %.1f s", time.perf_counter() - start)
+        return out
+
+    def on_fit_start(self) -> None:
+        """Deterministic algorithms without torch's NaN fill of new tensors (see acceleration)."""
+        fast_deterministic_mode()
 
     # -------------------------------------------------------------------------- auto-anchor
 
@@ -297,8 +373,8 @@ class YoloZModule(L.LightningModule):
         optimizer = self.optimizers()
         iteration = self._iteration
         accumulate = self.apply_schedule(optimizer.optimizer, iteration)
-        images = batch["images"].float() / 255.0
-        preds = self.model(images)
+        images = self.batch_images(batch)
+        preds = self.train_forward(images)
         loss, parts = self._loss()(preds, batch["targets"].to(images.dtype))
         finite = bool(torch.isfinite(loss).item())
         finite = bool(self.trainer.strategy.reduce_boolean_decision(finite, all=True))
@@ -320,6 +396,10 @@ class YoloZModule(L.LightningModule):
         for j, group in enumerate(optimizer.optimizer.param_groups):
             self.log(f"lr/pg{j}", group["lr"], batch_size=bs)
         return loss.detach()
+
+    def batch_images(self, batch: Mapping[str, Any]) -> Tensor:
+        """Float [B, 3, H, W] in [0, 1] from the batch's uint8 images, in `memory_format`."""
+        return batch["images"].contiguous(memory_format=self.memory_format).float() / 255.0
 
     def _optimizer_step(self, optimizer: Any) -> None:
         optimizer.step()
@@ -360,7 +440,7 @@ class YoloZModule(L.LightningModule):
         from yoloz.ops import evaluation_outputs
 
         model = self.eval_model
-        images = batch["images"].float() / 255.0
+        images = self.batch_images(batch)
         raw = model.forward_raw(images)
         bs = images.shape[0]
         if batch.get("targets") is not None:

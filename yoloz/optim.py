@@ -102,6 +102,7 @@ def build_optimizer(
     hyp: Mapping[str, Any],
     batch_size: int,
     nominal_batch: int = NOMINAL_BATCH,
+    impl: Mapping[str, bool] | None = None,
 ) -> torch.optim.Optimizer:
     """Builds YOLOv5's optimiser.
 
@@ -112,6 +113,8 @@ def build_optimizer(
             `yoloz.schema.complete_hyp`. Adam's beta1 is ``momentum``, beta2 0.999.
         batch_size: Batch size per optimiser micro-step (the global batch under DDP).
         nominal_batch: Batch the gradients are accumulated to.
+        impl: torch's kernel choice, ``{"fused": True}`` or ``{"foreach": bool}``
+            (`yoloz.acceleration.optimizer_kwargs`); None: torch's default.
 
     Returns:
         The optimiser with groups ``bias`` (decay 0), ``weight`` (scaled decay), ``norm``
@@ -126,13 +129,14 @@ def build_optimizer(
         {"params": params[group], "name": group, "weight_decay": decay if group == "weight" else 0}
         for group in GROUP_NAMES
     ]
+    kernels = dict(impl or {})
     if name == "SGD":
         nesterov = bool(hyp["nesterov"])
-        optimizer = torch.optim.SGD(groups, lr=lr0, momentum=momentum, nesterov=nesterov)
+        optimizer = torch.optim.SGD(groups, lr=lr0, momentum=momentum, nesterov=nesterov, **kernels)
     elif name == "Adam":
-        optimizer = torch.optim.Adam(groups, lr=lr0, betas=(momentum, 0.999))
+        optimizer = torch.optim.Adam(groups, lr=lr0, betas=(momentum, 0.999), **kernels)
     elif name == "AdamW":
-        optimizer = torch.optim.AdamW(groups, lr=lr0, betas=(momentum, 0.999))
+        optimizer = torch.optim.AdamW(groups, lr=lr0, betas=(momentum, 0.999), **kernels)
     else:
         raise ConfigError(f"hyp.optimizer must be one of {OPTIMIZERS}, got {name!r}")
     for group in optimizer.param_groups:
@@ -378,15 +382,32 @@ class ModelEMA(nn.Module):
         self.updates += 1
         d = self.decay_at(int(self.updates))
         source = unwrap_model(model).state_dict()
-        for name, value in self.module.state_dict().items():
-            if not value.dtype.is_floating_point:
-                continue
-            incoming = source[name].detach().to(device=value.device, dtype=value.dtype)
-            if name.rsplit(".", 1)[-1] in self.copy_names:
-                value.copy_(incoming)
-            else:
-                value.mul_(d).add_(incoming, alpha=1.0 - d)
+        state = self.module.state_dict()
+        averaged, copied = self._entry_names(state)
+        for name in copied:
+            state[name].copy_(source[name])
+        ema = [state[name] for name in averaged]
+        incoming = [source[name].detach() for name in averaged]
+        if all(
+            a.device == b.device and a.dtype == b.dtype for a, b in zip(ema, incoming, strict=True)
+        ):
+            # Two multi-tensor kernels instead of two per tensor; the same arithmetic.
+            torch._foreach_mul_(ema, d)
+            torch._foreach_add_(ema, incoming, alpha=1.0 - d)
+        else:
+            for value, new in zip(ema, incoming, strict=True):
+                value.mul_(d).add_(new.to(device=value.device, dtype=value.dtype), alpha=1.0 - d)
         return d
+
+    def _entry_names(self, state: Mapping[str, Tensor]) -> tuple[list[str], list[str]]:
+        """Names of the floating-point entries averaged and of those copied (cached)."""
+        key = tuple(state)
+        if getattr(self, "_names_key", None) != key:
+            floats = [name for name, value in state.items() if value.dtype.is_floating_point]
+            copied = [n for n in floats if n.rsplit(".", 1)[-1] in self.copy_names]
+            self._names = ([n for n in floats if n not in set(copied)], copied)
+            self._names_key = key
+        return self._names
 
     def forward(self, *args: Any, **kwargs: Any) -> Any:
         """Runs the averaged model."""

@@ -4,7 +4,9 @@ Every ``results.json`` carries `provenance`: the yoloz version with the git comm
 checkout it runs from (and whether that checkout had uncommitted changes), the versions of
 Python, torch, torchvision, Lightning and NumPy, and `training_fingerprint` of the run's
 composed config. Two runs with the same fingerprint and seed trained the same model on the same
-data with the same recipe; with deterministic training (the CPU default) they are the same run.
+data with the same recipe; with deterministic training (the CPU default) and the same speed
+settings (``module.channels_last``, ``compile``, ``optimizer_impl``, which change float rounding
+only and are left out of the fingerprint) they are the same run.
 """
 
 from __future__ import annotations
@@ -20,11 +22,12 @@ from pathlib import Path
 from typing import Any
 
 #: Top-level keys of the training config that change what is learnt, and for the nodes among
-#: them the keys that do not (run bookkeeping, speed-only loader settings).
+#: them the keys that do not (run bookkeeping, speed-only loader and training-step settings).
 FINGERPRINT_KEYS = ("model", "hyp", "data", "module", "trainer")
 FINGERPRINT_SCALARS = ("img_size", "batch_size", "nominal_batch_size", "init_from")
 IGNORED = {
     "data": {"num_workers", "pin_memory", "persistent_workers", "progress", "scan_cache", "seed"},
+    "module": {"channels_last", "compile", "optimizer_impl"},
     "trainer": {
         "_target_",
         "enable_progress_bar",
@@ -54,7 +57,7 @@ def fingerprint_values(config: Mapping[str, Any]) -> dict[str, Any]:
     The model, hyp, data (without loader speed settings), module and trainer (without display
     and logging settings) nodes, and the image size, batch sizes and initial weights. Left out:
     the seed (recorded beside the fingerprint), tags, paths, loggers, callbacks, the test after
-    fit and its latency settings, worker counts.
+    fit and its latency settings, worker counts, and the training step's speed settings.
 
     Args:
         config: A resolved ``train`` config as plain containers.

@@ -110,6 +110,9 @@ class ModuleSchema:
     autoanchor: Any  # true, false, "check", "force" or "off" (OmegaConf has no bool | str)
     anchor_generations: int
     anchor_init: str
+    channels_last: Any  # true, false or "auto"
+    compile: Any  # true, false or "auto"
+    optimizer_impl: str
     eval_cfg: EvalSchema
 
 

@@ -467,6 +467,7 @@ def test_sigkill_or_sigint_mid_epoch_then_resume_is_bit_identical_to_no_interrup
         assert [r["epoch"] for r in results_rows] == ["0", "1"], folder
 
 
+@pytest.mark.slow
 def test_sigint_before_the_first_step_stops_at_once_with_a_resumable_checkpoint(tmp_path):
     common = [*TINY, "trainer.max_epochs=1", "ckpt_every_n_steps=1000", "test_after_fit=false"]
     run_dir = tmp_path / "run"

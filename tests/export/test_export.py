@@ -284,11 +284,9 @@ def test_cli_exports_a_checkpoint_beside_it(trained_run, tmp_path):
 def test_cli_bad_input_is_one_line(tmp_path):
     not_ckpt = tmp_path / "x.ckpt"
     not_ckpt.write_text("hello")
-    for args, message in [
-        ((f"ckpt={not_ckpt}",), "not a readable checkpoint"),
-        (("model=yolov5_n", "format=coreml"), "unknown format 'coreml'"),
-        (("model=yolov5_n", "img_size=100"), "multiple of 32"),
-    ]:
+    # The other option errors go through the same report_errors face
+    # (test_bad_options_are_one_line_errors); the console script is run once.
+    for args, message in [((f"ckpt={not_ckpt}",), "not a readable checkpoint")]:
         done = _cli(*args, "hydra.run.dir=" + str(tmp_path / "h"), cwd=tmp_path)
         lines = done.stderr.strip().splitlines()
         assert done.returncode == 2 and len(lines) == 1 and message in lines[0], done.stderr

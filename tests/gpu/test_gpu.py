@@ -160,3 +160,57 @@ def test_deterministic_gpu_runs_repeat(tmp_path):
         ckpt = torch.load(tmp_path / name / "last.ckpt", map_location="cpu", weights_only=True)
         weights.append(ckpt["state_dict"])
     assert [k for k in weights[0] if not torch.equal(weights[0][k], weights[1][k])] == []
+
+
+@pytest.mark.parametrize(
+    ("precision", "channels_last", "compile"),
+    [
+        ("32-true", False, False),
+        ("32-true", True, False),
+        ("16-mixed", True, False),
+        ("bf16-mixed", True, False),
+        ("16-mixed", True, True),
+    ],
+)
+def test_training_step_speed_modes_learn_on_a_gpu(precision, channels_last, compile):
+    """Each speed mode a GPU user expects: a few steps with a finite, falling loss."""
+    from yoloz.models import model_config
+    from yoloz.module import YoloZModule
+
+    if compile:
+        pytest.importorskip("triton")
+    device = torch.device("cuda")
+    torch.manual_seed(0)
+    module = YoloZModule(
+        model_config("yolov5_n"),
+        4,
+        ["a", "b", "c", "d"],
+        {"lr0": 0.01},
+        320,
+        batch_size=8,
+        nominal_batch_size=8,
+        channels_last=channels_last,
+        compile=compile,
+        autoanchor=False,
+    ).to(device)
+    module.prepare_training(device)
+    dtype = {"16-mixed": torch.float16, "bf16-mixed": torch.bfloat16}.get(precision)
+    scaler = torch.amp.GradScaler("cuda") if dtype is torch.float16 else None
+    optimizer = torch.optim.SGD(module.model.parameters(), lr=0.01, momentum=0.9)
+    loss_fn = module.build_loss()
+    images = torch.randint(0, 256, (8, 3, 320, 320), dtype=torch.uint8, device=device)
+    targets = torch.tensor([[i, i % 4, 0.5, 0.5, 0.1, 0.15] for i in range(8)], device=device)
+    losses = []
+    for _ in range(5):
+        with torch.autocast("cuda", dtype=dtype or torch.float32, enabled=dtype is not None):
+            preds = module.train_forward(module.batch_images({"images": images}))
+            loss, _ = loss_fn(preds, targets)
+        (scaler.scale(loss) if scaler else loss).backward()
+        if scaler:
+            scaler.step(optimizer)
+            scaler.update()
+        else:
+            optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        losses.append(float(loss))
+    assert all(math.isfinite(v) for v in losses) and losses[-1] < losses[0]

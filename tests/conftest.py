@@ -6,6 +6,7 @@ import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import pytest
 import torch
@@ -156,3 +157,24 @@ def _logging_restored() -> Iterator[None]:
             lg = logging.getLogger(name)
             if all(lg is not s[0] for s in saved):
                 lg.handlers.clear()
+
+
+@pytest.fixture
+def make_tiny_module() -> Callable[..., Any]:
+    """A factory of small `YoloZModule`s: yolov5_n, the four cone classes, 64 px; keywords
+    replace the defaults (``hyp`` holds the YOLOv5 SGD recipe's values)."""
+    from yoloz.models import model_config
+    from yoloz.module import YoloZModule
+
+    def make(**kwargs: Any) -> YoloZModule:
+        args = {
+            "model": model_config("yolov5_n"),
+            "num_classes": 4,
+            "class_names": ["yellow", "blue", "orange", "large_orange"],
+            "hyp": {"lr0": 0.01, "lrf": 0.01, "momentum": 0.937, "weight_decay": 0.0005},
+            "img_size": 64,
+            "batch_size": 16,
+        }
+        return YoloZModule(**{**args, **kwargs})
+
+    return make

@@ -1,4 +1,6 @@
 import copy
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 import torch
@@ -12,7 +14,6 @@ from yoloz.acceleration import (
     use_compile,
 )
 from yoloz.errors import ConfigError
-from yoloz.models import model_config
 from yoloz.module import YoloZModule
 from yoloz.optim import ModelEMA
 
@@ -21,19 +22,14 @@ CUDA = torch.device("cuda")
 HYP = {"lr0": 0.01, "warmup_epochs": 1.0, "optimizer": "AdamW"}
 
 
-def tiny_module(**kwargs) -> YoloZModule:
-    args = {
-        "model": model_config("yolov5_n"),
-        "num_classes": 4,
-        "class_names": ["yellow", "blue", "orange", "large_orange"],
-        "hyp": HYP,
-        "img_size": 64,
-        "batch_size": 4,
-        "nominal_batch_size": 4,
-        "autoanchor": False,
-        "warmup_min_iters": 2,
-    }
-    return YoloZModule(**{**args, **kwargs})
+#: The settings these tests train with (``make_tiny_module`` keywords).
+SMALL = {
+    "hyp": HYP,
+    "batch_size": 4,
+    "nominal_batch_size": 4,
+    "autoanchor": False,
+    "warmup_min_iters": 2,
+}
 
 
 # ------------------------------------------------------------------------------ the switches
@@ -47,13 +43,13 @@ def test_switches_take_true_false_or_auto(value, expected):
     assert check_switch("compile", value) == expected
 
 
-def test_bad_switch_values_name_the_key():
+def test_bad_switch_values_name_the_key(make_tiny_module):
     with pytest.raises(ConfigError, match="module.compile must be true, false or auto"):
         check_switch("compile", "sometimes")
     with pytest.raises(ConfigError, match="module.optimizer_impl must be one of auto, fused"):
         check_optimizer_impl("turbo")
     with pytest.raises(ConfigError, match="module.channels_last"):
-        tiny_module(channels_last="maybe")
+        make_tiny_module(**SMALL, channels_last="maybe")
 
 
 def test_auto_choices_follow_the_device(monkeypatch):
@@ -83,9 +79,9 @@ def test_optimizer_kernels():
 # ------------------------------------------------------------------------------ same results
 
 
-def test_ema_update_equals_the_per_tensor_formula_bit_for_bit():
+def test_ema_update_equals_the_per_tensor_formula_bit_for_bit(make_tiny_module):
     torch.manual_seed(0)
-    model = tiny_module().model
+    model = make_tiny_module(**SMALL).model
     ema = ModelEMA(model, decay=0.9999, tau=3.0)
     ema.module.to(memory_format=torch.channels_last)  # mixed formats, as in a channels-last fit
     expected = copy.deepcopy(ema.module).state_dict()
@@ -109,10 +105,10 @@ def test_ema_update_equals_the_per_tensor_formula_bit_for_bit():
     assert all(torch.equal(got[k], expected[k]) for k in expected)
 
 
-def train_steps(steps: int, **module_kwargs) -> list[torch.Tensor]:
+def train_steps(make: Callable[..., YoloZModule], steps: int, **kwargs: Any) -> list[torch.Tensor]:
     """Parameters after ``steps`` optimiser steps on fixed random batches (no trainer)."""
     torch.manual_seed(0)
-    module = tiny_module(**module_kwargs)
+    module = make(**{**SMALL, **kwargs})
     module.prepare_training(CPU)
     optimizer = module.configure_optimizers()
     loss_fn = module.build_loss()
@@ -128,16 +124,16 @@ def train_steps(steps: int, **module_kwargs) -> list[torch.Tensor]:
     return [p.detach().clone() for p in module.model.parameters()]
 
 
-def test_no_nan_fill_of_new_tensors_changes_nothing():
+def test_no_nan_fill_of_new_tensors_changes_nothing(make_tiny_module):
     """Deterministic mode without torch's fill of uninitialised memory: the same bits."""
     before = torch.are_deterministic_algorithms_enabled()
     fill = torch.utils.deterministic.fill_uninitialized_memory
     try:
         torch.use_deterministic_algorithms(True)
-        filled = train_steps(3)
+        filled = train_steps(make_tiny_module, 3)
         acceleration.fast_deterministic_mode()
         assert not torch.utils.deterministic.fill_uninitialized_memory
-        unfilled = train_steps(3)
+        unfilled = train_steps(make_tiny_module, 3)
     finally:
         torch.use_deterministic_algorithms(before)
         torch.utils.deterministic.fill_uninitialized_memory = fill
@@ -145,7 +141,9 @@ def test_no_nan_fill_of_new_tensors_changes_nothing():
 
 
 @pytest.mark.parametrize("optimizer", ["SGD", "AdamW"])
-def test_foreach_equals_the_loop_and_fast_mode_stays_within_float_tolerance(optimizer):
+def test_foreach_equals_the_loop_and_fast_mode_stays_within_float_tolerance(
+    optimizer, make_tiny_module
+):
     """foreach: the same bits. Channels-last and fused kernels: float rounding only.
 
     With SGD the weights stay within 1e-5 of the eager loop's after four steps. Adam's first
@@ -154,12 +152,18 @@ def test_foreach_equals_the_loop_and_fast_mode_stays_within_float_tolerance(opti
     after the first step, and whole runs are compared by their metrics (README).
     """
     hyp = {**HYP, "optimizer": optimizer}
-    loop = train_steps(4, hyp=hyp, channels_last=False, optimizer_impl="for_loop")
-    foreach = train_steps(4, hyp=hyp, channels_last=False, optimizer_impl="foreach")
+    loop = train_steps(make_tiny_module, 4, hyp=hyp, channels_last=False, optimizer_impl="for_loop")
+    foreach = train_steps(
+        make_tiny_module, 4, hyp=hyp, channels_last=False, optimizer_impl="foreach"
+    )
     assert all(torch.equal(a, b) for a, b in zip(loop, foreach, strict=True))
     steps = 4 if optimizer == "SGD" else 1
-    loop = train_steps(steps, hyp=hyp, channels_last=False, optimizer_impl="for_loop")
-    fast = train_steps(steps, hyp=hyp)  # the defaults: channels-last, fused kernels
+    loop = train_steps(
+        make_tiny_module, steps, hyp=hyp, channels_last=False, optimizer_impl="for_loop"
+    )
+    fast = train_steps(
+        make_tiny_module, steps, hyp=hyp
+    )  # the defaults: channels-last, fused kernels
     diffs = torch.cat([(a - b).abs().flatten() for a, b in zip(loop, fast, strict=True)])
     if optimizer == "SGD":
         assert float(diffs.max()) < 1e-5
@@ -169,8 +173,8 @@ def test_foreach_equals_the_loop_and_fast_mode_stays_within_float_tolerance(opti
         assert float(diffs.max()) <= 2 * HYP["lr0"] * 1.01
 
 
-def test_channels_last_reaches_the_model_the_ema_and_the_batches():
-    module = tiny_module()
+def test_channels_last_reaches_the_model_the_ema_and_the_batches(make_tiny_module):
+    module = make_tiny_module(**SMALL)
     module.prepare_training(CPU)
     convs = [m.weight for m in module.model.modules() if isinstance(m, torch.nn.Conv2d)]
     assert all(w.is_contiguous(memory_format=torch.channels_last) for w in convs)
@@ -178,7 +182,7 @@ def test_channels_last_reaches_the_model_the_ema_and_the_batches():
     assert all(w.is_contiguous(memory_format=torch.channels_last) for w in ema_convs)
     images = module.batch_images({"images": torch.zeros(2, 3, 64, 64, dtype=torch.uint8)})
     assert images.is_contiguous(memory_format=torch.channels_last) and images.dtype == torch.float32
-    plain = tiny_module(channels_last=False)
+    plain = make_tiny_module(**SMALL, channels_last=False)
     plain.prepare_training(CPU)
     assert all(
         m.weight.is_contiguous() for m in plain.model.modules() if isinstance(m, torch.nn.Conv2d)

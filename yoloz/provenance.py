@@ -36,6 +36,7 @@ IGNORED = {
         "fast_dev_run",
         "limit_test_batches",
         "benchmark",
+        "profiler",
     },
 }
 #: Keys that hold file locations: a dataset's path names the data; everything else is a place.

@@ -41,6 +41,9 @@ module:
   autoanchor: true
   anchor_generations: 1000
   anchor_init: kmeans
+  channels_last: auto
+  compile: auto
+  optimizer_impl: auto
   eval_cfg:
     conf_thres: 0.001
     iou_thres: 0.6
@@ -56,9 +59,9 @@ img_size: 256
 batch_size: 16
 nominal_batch_size: 16
 workers: 2
-resume: null
+resume: /work/main/runs/parity/study/yoloz-seed0/last.ckpt
 init_from: null
-test_after_fit: false
+test_after_fit: true
 latency_images: 100
 latency_warmup: 10
 latency_channels_last: false
@@ -153,16 +156,17 @@ trainer:
   num_sanity_val_steps: 0
   deterministic: true
   benchmark: false
-  enable_progress_bar: true
+  enable_progress_bar: false
   enable_model_summary: false
   fast_dev_run: false
   limit_train_batches: null
   limit_val_batches: null
   limit_test_batches: null
+  profiler: simple
 callbacks:
   model_checkpoint:
     _target_: yoloz.callbacks.RunCheckpoint
-    dirpath: /work/main/runs/parity/study/yoloz-seed0
+    dirpath: /tmp/wholerun/after
     filename: best
     monitor: val/map50
     mode: max
@@ -173,7 +177,7 @@ callbacks:
     save_on_train_epoch_end: false
   last_checkpoint:
     _target_: yoloz.callbacks.RunCheckpoint
-    dirpath: /work/main/runs/parity/study/yoloz-seed0
+    dirpath: /tmp/wholerun/after
     filename: last
     monitor: null
     save_top_k: 1
@@ -183,20 +187,20 @@ callbacks:
     _target_: yoloz.callbacks.SizeBinnedMAPCallback
   results:
     _target_: yoloz.callbacks.ResultsCallback
-    dirpath: /work/main/runs/parity/study/yoloz-seed0
+    dirpath: /tmp/wholerun/after
     plot: true
     verbose: true
   labels_plot:
     _target_: yoloz.callbacks.run_plots.LabelsPlot
-    dirpath: /work/main/runs/parity/study/yoloz-seed0
+    dirpath: /tmp/wholerun/after
   train_batch_plot:
     _target_: yoloz.callbacks.run_plots.TrainBatchPlot
-    dirpath: /work/main/runs/parity/study/yoloz-seed0
+    dirpath: /tmp/wholerun/after
     num_batches: 3
 logger:
   csv:
     _target_: yoloz.callbacks.csv_history.CSVLogger
-    save_dir: /work/main/runs/parity/study/yoloz-seed0
+    save_dir: /tmp/wholerun/after
     name: ''
     version: ''
     flush_logs_every_n_steps: 1

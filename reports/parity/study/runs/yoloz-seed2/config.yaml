@@ -41,6 +41,9 @@ module:
   autoanchor: true
   anchor_generations: 1000
   anchor_init: kmeans
+  channels_last: auto
+  compile: auto
+  optimizer_impl: auto
   eval_cfg:
     conf_thres: 0.001
     iou_thres: 0.6

@@ -268,6 +268,7 @@ def tiny_run(tmp_path_factory, untrained_checkpoint) -> dict[str, Path]:
     return {"ckpt": root / "tiny.ckpt", "data": data, "images": data.parent / "images" / "test"}
 
 
+@pytest.mark.slow
 def test_yoloz_detect_slices(tiny_run, tmp_path):
     out = tmp_path / "out"
     done = subprocess.run(

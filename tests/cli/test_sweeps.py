@@ -171,6 +171,7 @@ def test_a_single_run_still_ends_with_one_line_and_status_2(run_command, monkeyp
 # ------------------------------------------------------------------------------ launchers
 
 
+@pytest.mark.slow
 @plugin("hydra_submitit_launcher")
 def test_submitit_local_executor_runs_two_jobs(tmp_path):
     sweep_dir, _ = sweep(

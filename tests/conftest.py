@@ -153,9 +153,10 @@ def _logging_restored() -> Iterator[None]:
             lg.handlers[:] = handlers
             lg.setLevel(level)
             lg.disabled, lg.propagate = disabled, propagate
+        known = {id(entry[0]) for entry in saved}
         for name in list(logging.root.manager.loggerDict):
             lg = logging.getLogger(name)
-            if all(lg is not s[0] for s in saved):
+            if id(lg) not in known:  # made during the run
                 lg.handlers.clear()
 
 

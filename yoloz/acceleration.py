@@ -31,8 +31,11 @@ AUTO = "auto"
 OPTIMIZER_IMPLS = ("fused", "foreach", "for_loop")
 
 
-def _switch(name: str, value: Any) -> bool | str:
-    """``true``/``false``/``auto`` (OmegaConf has no bool | str, so strings are accepted too)."""
+def check_switch(name: str, value: Any) -> bool | str:
+    """Validates a ``true``/``false``/``auto`` module value (ConfigError otherwise).
+
+    OmegaConf has no bool | str type, so the strings are accepted too.
+    """
     if isinstance(value, bool):
         return value
     text = str(value).strip().lower()
@@ -43,11 +46,6 @@ def _switch(name: str, value: Any) -> bool | str:
     if text == AUTO:
         return AUTO
     raise ConfigError(f"module.{name} must be true, false or auto, got {value!r}")
-
-
-def check_switch(name: str, value: Any) -> bool | str:
-    """Validates a ``true``/``false``/``auto`` module value (ConfigError otherwise)."""
-    return _switch(name, value)
 
 
 def check_optimizer_impl(value: Any) -> str:
@@ -61,7 +59,7 @@ def check_optimizer_impl(value: Any) -> str:
 
 def use_channels_last(value: Any, device: torch.device) -> bool:
     """Whether training runs in the channels-last memory format on ``device``."""
-    choice = _switch("channels_last", value)
+    choice = check_switch("channels_last", value)
     return bool(device.type in ("cpu", "cuda")) if choice == AUTO else bool(choice)
 
 
@@ -78,7 +76,7 @@ def use_compile(value: Any, device: torch.device) -> bool:
     Raises:
         ConfigError: ``true`` where no compiler is available.
     """
-    choice = _switch("compile", value)
+    choice = check_switch("compile", value)
     if choice == AUTO:
         return device.type == "cuda" and compiler_available(device)
     if choice and not compiler_available(device):

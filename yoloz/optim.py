@@ -404,8 +404,9 @@ class ModelEMA(nn.Module):
         key = tuple(state)
         if getattr(self, "_names_key", None) != key:
             floats = [name for name, value in state.items() if value.dtype.is_floating_point]
-            copied = [n for n in floats if n.rsplit(".", 1)[-1] in self.copy_names]
-            self._names = ([n for n in floats if n not in set(copied)], copied)
+            copy = [n.rsplit(".", 1)[-1] in self.copy_names for n in floats]
+            averaged = [n for n, c in zip(floats, copy, strict=True) if not c]
+            self._names = (averaged, [n for n, c in zip(floats, copy, strict=True) if c])
             self._names_key = key
         return self._names
 

@@ -3,7 +3,7 @@
 #   yoloz-export ckpt=runs/train/<run>/best.ckpt                       # ONNX, beside the ckpt
 #   yoloz-export ckpt=best.ckpt format=openvino img_size=640
 #   yoloz-export ckpt=best.ckpt format=onnx int8=true calib=path/to/data.yaml
-#   yoloz-export model=yoloz_s format=onnx dynamic=true               # random weights
+#   yoloz-export model=yoloz_s format=onnx dynamic=false   # random weights, 1x3x640x640 input
 # The export folder (out=...) holds model.onnx | model.torchscript | model.xml + model.bin |
 # model.engine and metadata.yaml; run it with yoloz-test/yoloz-detect backend=... or
 # yoloz.Predictor(folder).
@@ -23,15 +23,18 @@ format: onnx
 # Input long side (square), or [height, width]; null: the checkpoint's training size (640).
 img_size: null
 batch: 1
-# Batch, height and width symbolic (any input size; Predictor pads less).
-dynamic: false
+# Batch, height and width symbolic, so the export letterboxes as the checkpoint does and gives
+# its detections. null: dynamic, except with nms=true (a fixed batch). false: a fixed
+# batch x 3 x img_size x img_size input; every image is letterboxed into that square, and
+# detections drift from the checkpoint's (see the README's Export section).
+dynamic: null
 # fp16 (onnx/torchscript/tensorrt: device=cuda; openvino: fp16 weights).
 half: false
 # onnxslim on the ONNX graph.
 simplify: false
 # NMS in the graph: output [batch, max_det, 6] (x1, y1, x2, y2, score, class; zero rows after the
 # last) for a runtime of your own, at these detection settings. yoloz-test/yoloz-detect take the
-# default nms=false export (decoded [B, N, 5 + nc]) and run yoloz's NMS. Needs dynamic=false.
+# default nms=false export (decoded [B, N, 5 + nc]) and run yoloz's NMS. A fixed shape.
 nms: false
 conf_thres: 0.25
 iou_thres: 0.45

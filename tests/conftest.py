@@ -15,6 +15,28 @@ TOOLS = Path(__file__).resolve().parents[1] / "tools"
 
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 
+#: A tiny training run: yolov5_n at 64 px, batches of 4 (nominal 4), no loader workers, 20
+#: anchor-fit generations, 2 warm-up iterations, quiet output. Tests add their data size and
+#: budget (epochs, batches, latency images) through ``tiny_overrides``.
+TINY_OVERRIDES = (
+    "model=yolov5_n",
+    "img_size=64",
+    "batch_size=4",
+    "nominal_batch_size=4",
+    "workers=0",
+    "+data.progress=false",
+    "module.anchor_generations=20",
+    "module.warmup_min_iters=2",
+    "trainer.enable_progress_bar=false",
+    "trainer.enable_model_summary=false",
+)
+
+
+@pytest.fixture(scope="session")
+def tiny_overrides() -> tuple[str, ...]:
+    """`TINY_OVERRIDES`: ``train_from_overrides([*tiny_overrides, "trainer.max_epochs=1"])``."""
+    return TINY_OVERRIDES
+
 
 @pytest.fixture(autouse=True)
 def _isolated_cache(tmp_path_factory, monkeypatch):
@@ -44,8 +66,8 @@ def load_tool() -> Callable[[str], ModuleType]:
 @pytest.fixture(scope="session")
 def trained_run(tmp_path_factory) -> Path:
     """A one-epoch yolov5_n run at 64 px on 12 synthetic images: best.ckpt and config.yaml."""
-    from yoloz.cli.train import train_from_overrides
     from yoloz.data.synthetic import SyntheticConfig, generate_dataset
+    from yoloz.tasks.api import train_from_overrides
 
     root = tmp_path_factory.getbasetemp()
     data_yaml = generate_dataset(
@@ -58,13 +80,9 @@ def trained_run(tmp_path_factory) -> Path:
         mp.setenv("YOLOZ_CACHE_DIR", str(root / "yoloz-cache"))
         result = train_from_overrides(
             [
-                "model=yolov5_n",
+                *TINY_OVERRIDES,
                 f"data={data_yaml}",
-                "img_size=64",
-                "batch_size=4",
-                "workers=0",
                 "trainer.max_epochs=1",
-                "module.anchor_generations=20",
                 "logger=none",
                 "test_after_fit=false",
                 "data.persistent_workers=false",
@@ -162,8 +180,9 @@ def _logging_restored() -> Iterator[None]:
 
 @pytest.fixture
 def make_tiny_module() -> Callable[..., Any]:
-    """A factory of small `YoloZModule`s: yolov5_n, the four cone classes, 64 px; keywords
-    replace the defaults (``hyp`` holds the YOLOv5 SGD recipe's values)."""
+    """A factory of small `YoloZModule`s: yolov5_n, the four cone classes, 64 px, batch 16;
+    keywords replace the defaults (``hyp`` holds the YOLOv5 SGD recipe's values, which are
+    scratch_low's: the module fills the other keys from there)."""
     from yoloz.models import model_config
     from yoloz.module import YoloZModule
 

@@ -1,43 +1,19 @@
-"""The layout's rules, checked on the source: commands are leaves, Hydra lives in one module."""
+"""The layout's rules, checked on the source and its import graph (every import counts)."""
 
 import ast
 from pathlib import Path
 
 import pytest
 
-from yoloz.cli.common import quickstart_overrides
 from yoloz.config import compose, read_option
+from yoloz.tasks.api import quickstart_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = ROOT / "yoloz"
 
 
-def imported_modules(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text())
-    names: set[str] = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names.update(alias.name for alias in node.names)
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            names.add(node.module)
-    return names
-
-
 def python_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.rglob("*.py") if "__pycache__" not in p.parts)
-
-
-@pytest.mark.parametrize("path", python_files(PACKAGE / "cli"), ids=lambda p: p.name)
-def test_a_command_imports_the_package_and_common_only(path):
-    cli_imports = {m for m in imported_modules(path) if m.startswith("yoloz.cli")}
-    assert cli_imports <= {"yoloz.cli.common"}, cli_imports
-
-
-def test_nothing_outside_the_commands_imports_them():
-    outside = [p for p in python_files(PACKAGE) if "cli" not in p.relative_to(PACKAGE).parts]
-    outside += python_files(ROOT / "tools")
-    for path in outside:
-        assert not any(m.startswith("yoloz.cli") for m in imported_modules(path)), path
 
 
 def test_hydra_is_composed_in_one_module():
@@ -81,3 +57,114 @@ def test_the_command_picks_and_names_the_quickstart(on_gpu):
 def test_packaged_option_files_are_read_through_the_config_module():
     hyp = read_option("hyp", "scratch_low")
     assert hyp["lr0"] == 0.01 and hyp["mosaic"] == 1.0
+
+
+# ------------------------------------------------------------------------ the import graph
+
+
+def module_name(path: Path) -> str:
+    """``yoloz/export/runtime.py`` -> ``yoloz.export.runtime``; a package's ``__init__`` is it."""
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+PACKAGE_FILES = {module_name(p): p for p in python_files(PACKAGE)}
+
+
+def imported_files(path: Path) -> set[str]:
+    """The package files one file imports: every import, in functions and TYPE_CHECKING too.
+
+    ``from yoloz.export import runtime`` names the file ``yoloz.export.runtime``; ``from
+    yoloz.export import export`` names the package's face ``yoloz.export``.
+    """
+    package = module_name(path) if path.name == "__init__.py" else module_name(path.parent)
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:  # relative: resolved against the importing file's package
+                parent = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*parent, base] if base else parent)
+            for alias in node.names:
+                child = f"{base}.{alias.name}"
+                found.add(child if child in PACKAGE_FILES else base)
+    return {_owning_file(name) for name in found if name.split(".")[0] == "yoloz"} - {
+        module_name(path)
+    }
+
+
+def _owning_file(name: str) -> str:
+    """The package file an imported dotted name lives in (``yoloz.ops.nms`` -> ``yoloz.ops``)."""
+    while name not in PACKAGE_FILES and "." in name:
+        name = name.rsplit(".", 1)[0]
+    return name
+
+
+IMPORTS = {name: imported_files(path) for name, path in PACKAGE_FILES.items()}
+
+
+def reachable(start: str) -> set[str]:
+    """Every package file ``start`` imports, directly or through others."""
+    seen: set[str] = set()
+    todo = [start]
+    while todo:
+        for name in IMPORTS.get(todo.pop(), set()):
+            if name not in seen:
+                seen.add(name)
+                todo.append(name)
+    return seen
+
+
+def test_the_graph_sees_function_local_and_type_checking_imports():
+    assert "yoloz.module" in IMPORTS["yoloz.loading"]
+    assert "yoloz.inference" in IMPORTS["yoloz"]  # under TYPE_CHECKING only
+    assert {"yoloz.export.exporter", "yoloz.export.runtime"} <= IMPORTS["yoloz.export"]
+
+
+def test_no_two_files_of_the_package_import_each_other():
+    loops = sorted(
+        (name, other)
+        for name in IMPORTS
+        for other in reachable(name)
+        if other != name and name in reachable(other) and name < other
+    )
+    assert not loops, f"import loops (a function-local import is one too): {loops}"
+
+
+@pytest.mark.parametrize("name", sorted(n for n in PACKAGE_FILES if n.startswith("yoloz.cli.")))
+def test_a_command_imports_the_package_and_common_only(name):
+    commands = {m for m in IMPORTS[name] if m.startswith("yoloz.cli")}
+    assert commands <= {"yoloz.cli.common"}, commands
+
+
+def test_nothing_outside_the_commands_imports_them():
+    outside = [p for n, p in PACKAGE_FILES.items() if not n.startswith("yoloz.cli")]
+    for path in [*outside, *python_files(ROOT / "tools")]:
+        assert not any(m.startswith("yoloz.cli") for m in imported_files(path)), path
+
+
+def test_the_training_module_never_reaches_prediction_or_export_code():
+    above = ("yoloz.inference", "yoloz.sources", "yoloz.slicing", "yoloz.export", "yoloz.tasks")
+    reached = sorted(m for m in reachable("yoloz.module") if m.startswith(above))
+    assert not reached, reached
+
+
+def test_callbacks_and_low_floors_never_import_what_runs_them():
+    for name in PACKAGE_FILES:
+        if name.startswith("yoloz.callbacks"):
+            assert "yoloz.module" not in reachable(name), name
+    for floor in ("yoloz.detections", "yoloz.ops", "yoloz.outputs", "yoloz.export.formats"):
+        above = {"yoloz.module", "yoloz.inference", "yoloz.loading", "yoloz.tasks"}
+        assert not reachable(floor) & above, floor
+
+
+def test_hydra_is_imported_by_config_and_the_task_builder_only():
+    allowed = {"yoloz.config", "yoloz.tasks.build"}  # build: hydra.utils.instantiate
+    for name, path in PACKAGE_FILES.items():
+        tree = ast.parse(path.read_text())
+        modules = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        modules |= {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        if any(m == "hydra" or m.startswith("hydra.") for m in modules):
+            assert name in allowed, name

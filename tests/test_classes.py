@@ -1,10 +1,14 @@
+import pytest
+
 from yoloz.classes import (
     CONE_CLASSES,
     FSOCO_CLASSES,
     STUDY_SUBSET,
+    default_class_subset,
     normalise_class_name,
+    resolve_class_subset,
 )
-from yoloz.evaluate import default_class_subset
+from yoloz.errors import ConfigError
 from yoloz.viz import CONE_COLORS
 
 
@@ -28,3 +32,19 @@ def test_fsoco_titles_map_to_the_class_ids_of_their_names():
 def test_every_cone_class_has_its_colour():
     assert list(CONE_COLORS) == list(CONE_CLASSES)
     assert normalise_class_name("Big Orange") == "large_orange"
+
+
+def test_class_subsets():
+    assert normalise_class_name("Yellow-Cone") == "yellow"
+    assert normalise_class_name("large orange") == "large_orange"
+    assert default_class_subset(["yellow", "blue", "orange", "large_orange"]) == ["yellow", "blue"]
+    fsoco = ["blue_cone", "yellow_cone", "orange_cone", "large_orange_cone"]
+    assert default_class_subset(fsoco) == ["yellow_cone", "blue_cone"]
+    assert default_class_subset(["car", "person"]) is None
+    assert resolve_class_subset("auto", fsoco) == ["yellow_cone", "blue_cone"]
+    assert resolve_class_subset(None, fsoco) is None
+    assert resolve_class_subset("none", fsoco) is None
+    assert resolve_class_subset(["orange_cone"], fsoco) == ["orange_cone"]
+    assert resolve_class_subset("blue_cone", fsoco) == ["blue_cone"]
+    with pytest.raises(ConfigError, match=r"\['white'\] are not classes"):
+        resolve_class_subset(["white"], fsoco)

@@ -11,25 +11,16 @@ import pytest
 import yaml
 
 from yoloz.callbacks import SizeBinnedMAPCallback
-from yoloz.cli.train import compose_config
 from yoloz.module import YoloZModule
+from yoloz.tasks.api import compose_config
 
-TINY = [
-    "model=yolov5_n",
-    "img_size=64",
-    "batch_size=4",
-    "nominal_batch_size=4",
-    "workers=0",
+#: This file's additions to ``tiny_overrides``.
+EXTRA = [
     # 33 images split 21:5:7: odd val and test splits, which a padded DistributedSampler over
     # 2 processes would round up to 6 and 8 by repeating an image.
     "data.synthetic.num_images=33",
-    "+data.progress=false",
     # The same eval batches in 1 and 2 processes (batch losses are batch means).
     "+data.val_batch_size=2",
-    "module.anchor_generations=20",
-    "module.warmup_min_iters=2",
-    "trainer.enable_progress_bar=false",
-    "trainer.enable_model_summary=false",
     "trainer.max_epochs=1",
     "trainer.limit_train_batches=2",
     "latency_images=2",
@@ -42,11 +33,12 @@ def last_val_row(path: Path) -> dict[str, float]:
     return {k: float(v) for k, v in rows[-1].items() if k.startswith("val/") and v != ""}
 
 
-def test_ddp_on_cpu_validates_like_one_process(tmp_path):
+def test_ddp_on_cpu_validates_like_one_process(tmp_path, tiny_overrides):
     """2 gloo processes evaluate every val/test image once: metrics equal one process's."""
+    tiny = [*tiny_overrides, *EXTRA]
     run_dir = tmp_path / "ddp"
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
-    args = [*TINY, "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2"]
+    args = [*tiny, "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2"]
     proc = subprocess.run(
         [sys.executable, "-m", "yoloz.cli.train", *args, f"hydra.run.dir={run_dir}"],
         cwd=tmp_path,
@@ -63,9 +55,10 @@ def test_ddp_on_cpu_validates_like_one_process(tmp_path):
     assert "map50" in results["metrics"] and results["model"] == "yolov5_n"
 
     # the same weights, validated and tested in one process on the same data
-    cfg = compose_config([*TINY], tmp_path / "single")
-    datamodule = hydra.utils.instantiate(cfg.data, batch_size=4)
+    cfg = compose_config(tiny, tmp_path / "single")
     module = YoloZModule.load_from_checkpoint(run_dir / "best.ckpt")
+    stride = module.eval_model.size_divisibility
+    datamodule = hydra.utils.instantiate(cfg.data, batch_size=4, stride=stride)
     map_callback = SizeBinnedMAPCallback(print_table=False)
     trainer = L.Trainer(
         accelerator="cpu",

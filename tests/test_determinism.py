@@ -88,7 +88,7 @@ def test_the_cpu_default_config_makes_the_loss_backward_bit_identical(restore_de
 @pytest.mark.slow
 def test_two_runs_of_a_seed_are_bit_identical(tmp_path, restore_determinism):
     """End to end through the command's composition: two 3-step runs, equal weights."""
-    from yoloz.cli.train import train_from_overrides
+    from yoloz.tasks.api import train_from_overrides
 
     torch.set_num_threads(2)
 

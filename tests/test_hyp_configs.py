@@ -10,9 +10,9 @@ import pytest
 import torch
 import yaml
 
-from yoloz.cli.train import compose_config
 from yoloz.optim import lr_lambda
 from yoloz.schema import keys
+from yoloz.tasks.api import compose_config
 from yoloz.tasks.build import build_module
 
 HYP_DIR = Path(__file__).resolve().parents[1] / "conf" / "hyp"

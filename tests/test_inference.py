@@ -9,8 +9,9 @@ from torch import nn
 import yoloz
 from yoloz.classes import CONE_CLASSES
 from yoloz.data.augment import letterbox
+from yoloz.detections import Detections
 from yoloz.errors import ConfigError
-from yoloz.inference import Detections, Predictor, SourceError, yolo_label_lines
+from yoloz.inference import Predictor
 from yoloz.models import model_config, size_divisibility
 from yoloz.module import YoloZModule
 from yoloz.ops import (
@@ -20,6 +21,8 @@ from yoloz.ops import (
     boxes_to_original,
     non_max_suppression,
 )
+from yoloz.sources import SourceError
+from yoloz.tasks.detect import yolo_label_lines
 
 CONE_NAMES = list(CONE_CLASSES)
 IMG_SIZE = 64
@@ -242,6 +245,7 @@ def test_trainer_predict_equals_the_predictor(tmp_path):
     module = tiny_module(confident=True)
     datamodule = YoloDataModule(
         img_size=IMG_SIZE,
+        stride=module.eval_model.size_divisibility,
         batch_size=2,
         num_workers=0,
         predict_source=folder,
@@ -270,7 +274,7 @@ def test_label_rows_without_confidence_and_unsupported_sources():
     assert yolo_label_lines(det, (100, 200), conf=False) == [
         "2 0.100000 0.400000 0.100000 0.400000"
     ]
-    from yoloz.inference import list_sources
+    from yoloz.sources import list_sources
 
     for source in ("0", "1", "http://host/video.mp4", "RTSP://cam/1"):
         with pytest.raises(SourceError, match="not supported"):

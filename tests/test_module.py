@@ -27,26 +27,13 @@ HYP = {
 }
 
 
-def tiny_module(**kwargs) -> YoloZModule:
-    args = {
-        "model": model_config("yolov5_n"),
-        "num_classes": 4,
-        "class_names": ["yellow", "blue", "orange", "large_orange"],
-        "hyp": HYP,
-        "img_size": 64,
-        "batch_size": 16,
-    }
-    args.update(kwargs)
-    return YoloZModule(**args)
-
-
 # ------------------------------------------------------------------------------ module basics
 
 
-def test_hparams_are_plain_and_model_is_built():
+def test_hparams_are_plain_and_model_is_built(make_tiny_module):
     from omegaconf import OmegaConf
 
-    module = tiny_module(hyp=OmegaConf.create(HYP))
+    module = make_tiny_module(hyp=OmegaConf.create(HYP))
     assert isinstance(module.hparams.hyp, dict)
     assert module.hparams.model["name"] == "yolov5_n"
     assert module.model.num_classes == 4
@@ -56,19 +43,19 @@ def test_hparams_are_plain_and_model_is_built():
         assert not isinstance(value, torch.nn.Module)
 
 
-def test_loss_gains_scaled_per_model():
-    module = tiny_module(img_size=320)
+def test_loss_gains_scaled_per_model(make_tiny_module):
+    module = make_tiny_module(img_size=320)
     loss = module.build_loss()
     assert loss.box_gain == pytest.approx(0.05)
     assert loss.cls_gain == pytest.approx(0.5 * 4 / 80)
     assert loss.obj_gain == pytest.approx((320 / 640) ** 2)
-    module4 = tiny_module(model={**model_config("yolov5_n"), "levels": [2, 3, 4, 5]})
+    module4 = make_tiny_module(model={**model_config("yolov5_n"), "levels": [2, 3, 4, 5]})
     loss4 = module4.build_loss()
     assert loss4.box_gain == pytest.approx(0.05 * 3 / 4)
 
 
-def test_ema_update_follows_the_ramp():
-    module = tiny_module()
+def test_ema_update_follows_the_ramp(make_tiny_module):
+    module = make_tiny_module()
     name = next(n for n, v in module.model.state_dict().items() if v.dtype.is_floating_point)
     before = module.ema.module.state_dict()[name].clone()
     with torch.no_grad():
@@ -80,14 +67,14 @@ def test_ema_update_follows_the_ramp():
     assert int(module.ema.updates) == 1
 
 
-def test_autoanchor_setting_is_validated():
-    assert tiny_module(autoanchor="force").hparams.autoanchor == "force"
+def test_autoanchor_setting_is_validated(make_tiny_module):
+    assert make_tiny_module(autoanchor="force").hparams.autoanchor == "force"
     with pytest.raises(ConfigError, match="autoanchor must be"):
-        tiny_module(autoanchor="sometimes")
+        make_tiny_module(autoanchor="sometimes")
 
 
-def test_set_anchors_updates_model_ema_and_loss(tmp_path):
-    module = tiny_module()
+def test_set_anchors_updates_model_ema_and_loss(tmp_path, make_tiny_module):
+    module = make_tiny_module()
     module._loss()
     anchors = module.model.head.anchors.detach().clone() * 1.5
     module.set_anchors(anchors)
@@ -108,10 +95,10 @@ def test_set_anchors_updates_model_ema_and_loss(tmp_path):
     np.testing.assert_allclose(read_anchors_yaml(tmp_path / "anchors.yaml"), anchors.numpy())
 
 
-def test_module_declares_autoanchor_only_when_the_trainer_has_none(tmp_path):
+def test_module_declares_autoanchor_only_when_the_trainer_has_none(tmp_path, make_tiny_module):
     from yoloz.callbacks import AutoAnchor
 
-    module = tiny_module()
+    module = make_tiny_module()
     module.trainer = tiny_trainer(tmp_path)
     (declared,) = module.configure_callbacks()
     assert isinstance(declared, AutoAnchor) and declared.path is None
@@ -129,8 +116,8 @@ def save_plain_checkpoint(module: YoloZModule, path: Path) -> None:
     )
 
 
-def test_load_from_checkpoint_round_trip(tmp_path):
-    module = tiny_module()
+def test_load_from_checkpoint_round_trip(tmp_path, make_tiny_module):
+    module = make_tiny_module()
     with torch.no_grad():
         module.ema.module.head.anchors.mul_(1.5)
     path = tmp_path / "m.ckpt"
@@ -150,9 +137,9 @@ class _Payload:
         return (Path.write_text, (self.marker, "pwned"))
 
 
-def test_malicious_pickle_is_not_executed(tmp_path):
+def test_malicious_pickle_is_not_executed(tmp_path, make_tiny_module):
     marker = tmp_path / "marker.txt"
-    module = tiny_module()
+    module = make_tiny_module()
     path = tmp_path / "evil.ckpt"
     torch.save(
         {
@@ -171,8 +158,8 @@ def test_malicious_pickle_is_not_executed(tmp_path):
     assert marker.read_text() == "pwned"
 
 
-def test_nonfinite_losses_skip_then_stop():
-    module = tiny_module(max_nonfinite_steps=3)
+def test_nonfinite_losses_skip_then_stop(make_tiny_module):
+    module = make_tiny_module(max_nonfinite_steps=3)
     with pytest.warns(RuntimeWarning, match="non-finite"):
         module._skip_nonfinite(torch.tensor(float("nan")), None)
         module._skip_nonfinite(torch.tensor(float("inf")), None)
@@ -192,6 +179,7 @@ def tiny_datamodule(tmp_path, batch_size=4, **kwargs):
     return YoloDataModule(
         "synthetic",
         img_size=64,
+        stride=32,
         batch_size=batch_size,
         num_workers=0,
         synthetic={"num_images": 40},
@@ -243,10 +231,10 @@ class RecordOptimiser:
         self.callback = _Recorder()
 
 
-def test_optimizer_groups_warmup_and_accumulation_via_the_module(tmp_path):
+def test_optimizer_groups_warmup_and_accumulation_via_the_module(tmp_path, make_tiny_module):
     from yoloz.optim import hyp_lr_lambda, warmup_values
 
-    module = tiny_module(batch_size=4, nominal_batch_size=8, warmup_min_iters=4, img_size=64)
+    module = make_tiny_module(batch_size=4, nominal_batch_size=8, warmup_min_iters=4, img_size=64)
     optimizer = module.configure_optimizers()
     assert [g["name"] for g in optimizer.param_groups] == ["bias", "weight", "norm"]
     decays = [g["weight_decay"] for g in optimizer.param_groups]
@@ -276,12 +264,12 @@ def test_optimizer_groups_warmup_and_accumulation_via_the_module(tmp_path):
     assert int(module.ema.updates) == trainer.global_step
 
 
-def test_tiny_training_run_lowers_the_loss(tmp_path):
+def test_tiny_training_run_lowers_the_loss(tmp_path, make_tiny_module):
     import lightning as L
 
     L.seed_everything(0)
     hyp = {**HYP, "warmup_epochs": 0.0}
-    module = tiny_module(
+    module = make_tiny_module(
         hyp=hyp, batch_size=4, nominal_batch_size=4, ema_decay=0.0, autoanchor=False
     )
     datamodule = tiny_datamodule(tmp_path)
@@ -302,8 +290,8 @@ def test_tiny_training_run_lowers_the_loss(tmp_path):
     assert loss_now() < 0.97 * before
 
 
-def test_nonfinite_loss_stops_training_with_a_clear_error(tmp_path):
-    module = tiny_module(batch_size=4, max_nonfinite_steps=2)
+def test_nonfinite_loss_stops_training_with_a_clear_error(tmp_path, make_tiny_module):
+    module = make_tiny_module(batch_size=4, max_nonfinite_steps=2)
 
     class NanLoss(torch.nn.Module):
         anchors = module.model.head.anchors
@@ -347,7 +335,7 @@ def four_image_dataset(root: Path) -> Path:
 
 @pytest.mark.slow
 def test_overfitting_four_images_reaches_high_map(tmp_path):
-    from yoloz.cli.train import train_from_overrides
+    from yoloz.tasks.api import train_from_overrides
 
     data = four_image_dataset(tmp_path / "four")
     no_augmentation = [
@@ -464,14 +452,14 @@ def test_mixed_precision_clips_unscaled_gradients(tmp_path):
 # ------------------------------------------------------------------ evaluation NMS settings
 
 
-def test_validation_nms_follows_yolov5_val(monkeypatch):
+def test_validation_nms_follows_yolov5_val(monkeypatch, make_tiny_module):
     from hydra import compose, initialize_config_module
 
     import yoloz.ops
-    from yoloz.cli.train import compose_config
+    from yoloz.tasks.api import compose_config
 
     expected = {"conf_thres": 0.001, "iou_thres": 0.6, "max_det": 300, "multi_label": True}
-    module = tiny_module()
+    module = make_tiny_module()
     assert module.hparams.eval_cfg == expected
     assert dict(compose_config([]).module.eval_cfg) == expected
     with initialize_config_module("yoloz.conf", version_base="1.3"):

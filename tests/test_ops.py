@@ -2,6 +2,7 @@ import pytest
 import torch
 
 from yoloz.ops import (
+    DEFAULT_IMG_SIZE,
     boxes_to_input,
     boxes_to_original,
     clip_boxes,
@@ -164,3 +165,16 @@ def test_detections_and_targets_to_metric_format():
     assert pred["scores"].tolist() == pytest.approx([0.9])
     (tgt,) = targets_from_meta([meta])
     assert tgt["boxes"].shape == (1, 4) and tgt["labels"].tolist() == [3]
+
+
+def test_the_default_input_size_is_the_training_configs():
+    import inspect
+
+    from yoloz.config import compose
+    from yoloz.data.datamodule import YoloDataModule
+
+    assert DEFAULT_IMG_SIZE == compose("train").img_size == 640
+    default = inspect.signature(YoloDataModule).parameters["img_size"].default
+    assert default == DEFAULT_IMG_SIZE
+    for overlay in ("none", "quickstart_gpu", "study_yolov5", "study_yoloz"):
+        assert compose("train", [f"experiment={overlay}"]).img_size == DEFAULT_IMG_SIZE

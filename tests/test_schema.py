@@ -14,7 +14,6 @@ import yaml
 from omegaconf import OmegaConf
 
 from yoloz import ops
-from yoloz.cli.train import compose_config
 from yoloz.config import read_config, read_option
 from yoloz.data.augment import BoxFilter
 from yoloz.errors import ConfigError
@@ -29,6 +28,7 @@ from yoloz.schema import (
     keys,
     module_defaults,
 )
+from yoloz.tasks.api import compose_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -45,6 +45,19 @@ def test_the_yaml_files_hold_a_value_for_every_schema_key():
     module = read_config("train")["module"]
     assert list(module) == keys("module")
     assert list(module["eval_cfg"]) == keys("module.eval_cfg")
+
+
+def test_the_schema_reads_its_yaml_without_the_config_module():
+    """`yoloz.config` builds on the schema; the schema imports nothing of it, not even lazily."""
+    import ast
+
+    from yoloz import config, schema
+
+    tree = ast.parse(Path(schema.__file__).read_text())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert "yoloz.config" not in imported and "yoloz" not in imported
+    assert config.read_config is schema.read_config
 
 
 def test_the_dataclasses_repeat_no_value():

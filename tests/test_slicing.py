@@ -362,7 +362,7 @@ def test_yoloz_test_sliced_has_the_keys_of_the_plain_test(tiny_run, tmp_path):
 def test_yoloz_test_sliced_runs_an_export(tiny_run, tmp_path):
     pytest.importorskip("onnxruntime")
     from yoloz.export import export
-    from yoloz.tasks.test import evaluate
+    from yoloz.tasks.sliced_test import evaluate_sliced as evaluate
 
     exported = export(ckpt=tiny_run["ckpt"], format="onnx", out=tmp_path / "onnx", check=False)
     common = {"data": "yolo", "data.path": tiny_run["data"], **FAST, "slice.enabled": True}
@@ -384,7 +384,7 @@ def test_yoloz_test_sliced_runs_an_export(tiny_run, tmp_path):
 
 
 def test_yoloz_test_sliced_errors_are_one_line(tiny_run, tmp_path, capsys):
-    from yoloz.tasks.test import evaluate
+    from yoloz.tasks.sliced_test import evaluate_sliced as evaluate
 
     cfg = make_test_cfg(
         ckpt=tiny_run["ckpt"],

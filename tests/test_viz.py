@@ -2,7 +2,7 @@ import numpy as np
 import torch
 
 from yoloz.classes import CONE_CLASSES
-from yoloz.inference import Detections
+from yoloz.detections import Detections
 from yoloz.viz import (
     CONE_COLORS,
     MISS_COLOR,

@@ -33,7 +33,9 @@ import numpy as np
 from yoloz.autoanchor import MODES, anchor_metrics, check_and_fit_anchors
 from yoloz.checkpoint import read_anchors_yaml, write_anchors_yaml
 from yoloz.errors import ConfigError, report_errors
+from yoloz.models import size_divisibility
 from yoloz.models.levels import stride_of
+from yoloz.ops import DEFAULT_IMG_SIZE
 
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
@@ -41,7 +43,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
         description="Fit anchors to a dataset (k-means + genetic evolution, as YOLOv5).",
     )
     parser.add_argument("data", help='path of a data.yaml, or "synthetic" for the cones')
-    parser.add_argument("--img-size", type=int, default=640, help="training image size")
+    parser.add_argument(
+        "--img-size", type=int, default=DEFAULT_IMG_SIZE, help="training image size"
+    )
     parser.add_argument("--levels", type=int, nargs="+", default=[3, 4, 5], help="e.g. 2 3 4 5")
     parser.add_argument("--anchors-per-level", type=int, default=3)
     parser.add_argument("--anchors", type=Path, help="anchors.yaml of the current anchors")
@@ -54,11 +58,13 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def training_box_sizes(data: str, img_size: int, progress: bool) -> np.ndarray:
+def training_box_sizes(data: str, img_size: int, stride: int, progress: bool) -> np.ndarray:
     """``[N, 2]`` training box sizes in pixels at the training size."""
     from yoloz.data.datamodule import YoloDataModule
 
-    datamodule = YoloDataModule(data=data, img_size=img_size, num_workers=0, progress=progress)
+    datamodule = YoloDataModule(
+        data=data, img_size=img_size, stride=stride, num_workers=0, progress=progress
+    )
     return np.asarray(datamodule.train_box_sizes(), dtype=np.float64)
 
 
@@ -91,7 +97,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     if args.img_size <= 0 or args.anchors_per_level < 1 or args.generations < 0:
         raise ConfigError("--img-size and --anchors-per-level must be positive, --generations >= 0")
-    wh = training_box_sizes(args.data, args.img_size, progress=not args.no_progress)
+    stride = size_divisibility({"levels": list(args.levels)})
+    wh = training_box_sizes(args.data, args.img_size, stride, progress=not args.no_progress)
     before = current_anchors(args)
     bpr, aat = anchor_metrics(wh, before, args.anchor_t)
     print(f"{len(wh)} training boxes at image size {args.img_size}, anchor_t {args.anchor_t}")

@@ -45,6 +45,8 @@ from yoloz.data.dataset import YoloDataset
 from yoloz.data.formats.yolo import SplitIndex, load_data_config, scan_split
 from yoloz.data.synthetic import ensure_synthetic_dataset
 from yoloz.data.tools import run_tool
+from yoloz.models import model_config, size_divisibility
+from yoloz.ops import DEFAULT_IMG_SIZE
 from yoloz.schema import complete_hyp
 
 #: hyp keys YOLOv5's dataset reads; copy_paste (not in yoloz) is off.
@@ -91,7 +93,6 @@ def step_wait_share(dm: YoloDataModule, preset: str, steps: int) -> tuple[float,
         (seconds waiting for data, seconds computing, share of the step spent waiting), summed
         over the timed steps (the first batch and step are a warm-up).
     """
-    from yoloz.models import model_config  # noqa: PLC0415  (only for this measurement)
     from yoloz.module import YoloZModule  # noqa: PLC0415
 
     names = dm.class_names
@@ -119,12 +120,15 @@ def step_wait_share(dm: YoloDataModule, preset: str, steps: int) -> tuple[float,
 def throughput(args: argparse.Namespace, data: Path) -> None:
     """Prints loader images/s per (cache, workers) and, with a model, the data wait share."""
     torch.set_num_threads(args.threads)
+    preset = "yolov5_n" if args.model.lower() == "none" else args.model
+    stride = size_divisibility(model_config(preset))
     last: YoloDataModule | None = None
     for cache in args.cache:
         for workers in args.workers:
             dm = YoloDataModule(
                 str(data),
                 img_size=args.img_size,
+                stride=stride,
                 batch_size=args.batch_size,
                 num_workers=workers,
                 cache_images=None if cache == "none" else cache,
@@ -147,6 +151,7 @@ def throughput(args: argparse.Namespace, data: Path) -> None:
         dm = YoloDataModule(
             str(data),
             img_size=args.img_size,
+            stride=stride,
             batch_size=args.batch_size,
             num_workers=2,
             cache_images=None if args.cache[-1] == "none" else args.cache[-1],
@@ -343,7 +348,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--images", type=int, default=200, help="synthetic dataset size")
     parser.add_argument("--width", type=int, default=640, help="synthetic image width")
     parser.add_argument("--height", type=int, default=384, help="synthetic image height")
-    parser.add_argument("--img-size", type=int, default=640)
+    parser.add_argument("--img-size", type=int, default=DEFAULT_IMG_SIZE)
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--workers", type=int, nargs="+", default=[0, 2])
     parser.add_argument("--batches", type=int, default=10)

@@ -15,9 +15,10 @@ reference measured on the same machine at the same moment.
 
 With ``--backend onnxruntime openvino`` (and ``torchscript``) each model is also exported by
 `yoloz.export.export` (the same fused weights, fixed 1x3xSxS input, self-checked) and timed
-through `yoloz.runtime` in the same rounds; ``--int8`` adds the static int8 export of each ONNX
-Runtime / OpenVINO model (calibrated on ``--calib-images`` images of ``--calib``). Their rows
-give the median of the per-round ratios to the eager model (and int8 to its fp32 export).
+through `yoloz.export.runtime` in the same rounds; ``--int8`` adds the static int8 export of
+each ONNX Runtime / OpenVINO model (calibrated on ``--calib-images`` images of ``--calib``).
+Their rows give the median of the per-round ratios to the eager model (and int8 to its fp32
+export).
 
 Example::
 
@@ -50,9 +51,11 @@ from torch import nn
 
 import yoloz
 from yoloz.config import compose, config_options
+from yoloz.export.formats import BACKENDS, FORMATS
 from yoloz.models import model_config, size_divisibility
 from yoloz.models.builder import build_model_from_config
 from yoloz.models.summary import count_gflops, count_parameters
+from yoloz.ops import DEFAULT_IMG_SIZE
 
 
 @dataclass
@@ -81,7 +84,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help=f"presets ({', '.join(yoloz.list_models())}), experiment overlays (study_fpn, ...) "
         "or `study` for every study_* experiment",
     )
-    parser.add_argument("--img-size", type=int, default=640, help="square input size (pixels)")
+    parser.add_argument(
+        "--img-size", type=int, default=DEFAULT_IMG_SIZE, help="square input size (pixels)"
+    )
     parser.add_argument(
         "--scale",
         default="s",
@@ -219,9 +224,12 @@ def prepare(
 
 
 REFERENCE_PREFIX = "reference "
-#: Runtimes ``--backend`` offers besides eager torch, and the export format each runs.
-RUNTIME_BACKENDS = {"onnxruntime": "onnx", "openvino": "openvino", "torchscript": "torchscript"}
-INT8_BACKENDS = ("onnxruntime", "openvino")
+#: Runtimes ``--backend`` offers besides eager torch (those that run on the CPU), and the
+#: export format each runs (its own); int8 where that format offers it.
+RUNTIME_BACKENDS = {
+    name: backend.formats[0] for name, backend in BACKENDS.items() if name != "tensorrt"
+}
+INT8_BACKENDS = tuple(name for name, fmt in RUNTIME_BACKENDS.items() if FORMATS[fmt].int8)
 
 
 def backend_row(name: str, backend: str, int8: bool = False) -> str:
@@ -233,8 +241,7 @@ def prepare_runtimes(
     name: str, model: nn.Module, args: argparse.Namespace, folder: Path
 ) -> dict[str, tuple[object, str, bool]]:
     """Exports a fused model for every ``--backend`` (and int8); returns row -> runtime."""
-    from yoloz.export import export
-    from yoloz.runtime import load_runtime
+    from yoloz.export import export, load_runtime
 
     runtimes: dict[str, tuple[object, str, bool]] = {}
     for backend in [b for b in args.backend if b != "torch"]:
@@ -245,6 +252,7 @@ def prepare_runtimes(
                 model=model,
                 format=RUNTIME_BACKENDS[backend],
                 img_size=args.img_size,
+                dynamic=False,
                 out=out,
                 int8=int8,
                 calib=args.calib if int8 else None,

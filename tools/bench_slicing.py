@@ -1,7 +1,7 @@
 r"""Small-object mAP and latency of a checkpoint with and without sliced inference.
 
 Every setting runs through `yoloz.Predictor` on the test images at their full resolution, with
-the evaluation NMS (score 0.001, IoU 0.6, at most 300 boxes, multi-label) and the same
+the evaluation NMS (the ``EVAL_*`` settings of `yoloz.ops`, multi-label) and the same
 `yoloz.metrics.SizeBinnedMAP` as ``yoloz-test`` (size bins in original pixels). A setting is
 ``whole`` (the whole image letterboxed to the model's image size, what ``yoloz-test`` and
 ``yoloz-detect`` do without ``slice``), ``whole@N`` (the whole image at input size N), ``T``
@@ -32,16 +32,25 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
+from yoloz.classes import default_class_subset
 from yoloz.data.dataset import normalised_to_pixels
 from yoloz.errors import ConfigError, report_errors
-from yoloz.evaluate import default_class_subset
-from yoloz.inference import Predictor, read_image_bgr
+from yoloz.inference import Predictor
 from yoloz.metrics import SizeBinnedMAP
+from yoloz.metrics.keys import (
+    MAP,
+    MAP50,
+    MAP50_MEDIUM,
+    MAP50_SMALL,
+    MAP50_SMALL_SUBSET,
+    MAP50_SUBSET,
+)
 from yoloz.ops import EVAL_CONF_THRES, EVAL_IOU_THRES, EVAL_MAX_DET, EVAL_MULTI_LABEL
 from yoloz.slicing import SliceOptions, tile_windows
+from yoloz.sources import read_image_bgr
 from yoloz.tasks.test import build_test_datamodule, data_node
 
-METRIC_KEYS = ("map50", "map50_small", "map50_medium", "map50_subset", "map50_small_subset", "map")
+METRIC_KEYS = (MAP50, MAP50_SMALL, MAP50_MEDIUM, MAP50_SUBSET, MAP50_SMALL_SUBSET, MAP)
 
 
 def parse_setting(text: str, overlap: float, default_size: int) -> dict[str, Any]:
@@ -61,7 +70,7 @@ def parse_setting(text: str, overlap: float, default_size: int) -> dict[str, Any
 
 def split_images(ckpt: Path, img_size: int, stride: int) -> tuple[list[Path], list[np.ndarray]]:
     """The checkpoint's test images and their labels ``[n, 5]`` (class, x1, y1, x2, y2) px."""
-    from yoloz.evaluate import load_module
+    from yoloz.loading import load_module
 
     module = load_module(ckpt)
     node, _ = data_node(OmegaConf.create({"data": None}), ckpt, list(module.hparams.class_names))
@@ -170,8 +179,8 @@ def main() -> int:
     print(header)
     for row in rows:
         print(
-            f"{row['setting']:<12}{row['passes_per_image']:>7.1f}{row['map50']:>8.3f}"
-            f"{row['map50_small']:>8.3f}{row.get('map50_subset', float('nan')):>8.3f}"
+            f"{row['setting']:<12}{row['passes_per_image']:>7.1f}{row[MAP50]:>8.3f}"
+            f"{row[MAP50_SMALL]:>8.3f}{row.get(MAP50_SUBSET, float('nan')):>8.3f}"
             f"{row['latency_ms']:>8.1f}"
         )
     if args.out is not None:

@@ -56,6 +56,7 @@ from reference_yolov5 import model_yaml, quiet_upstream, require_yolov5
 
 from yoloz.models import model_config
 from yoloz.module import YoloZModule
+from yoloz.ops import DEFAULT_IMG_SIZE
 
 HYP = {
     "lr0": 0.01,
@@ -293,7 +294,7 @@ def bench(
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="+", default=["yolov5_s", "yoloz_s"])
-    parser.add_argument("--img-size", type=int, default=640)
+    parser.add_argument("--img-size", type=int, default=DEFAULT_IMG_SIZE)
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--steps", type=int, default=3, help="timed steps per model")
     parser.add_argument("--warmup", type=int, default=1, help="untimed steps first")

@@ -31,8 +31,9 @@ import torch
 from torchvision.ops import box_iou
 
 from yoloz.errors import CheckpointError, report_errors
-from yoloz.inference import Predictor, SourceError, list_sources, read_image_bgr
+from yoloz.inference import Predictor
 from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES, DETECT_MAX_DET
+from yoloz.sources import SourceError, list_sources, read_image_bgr
 from yoloz.viz import MISS_COLOR, class_colors, draw_box, draw_detections, line_width_for, to_bgr
 
 TITLE_HEIGHT_FRACTION = 0.06

@@ -100,10 +100,16 @@ def fp16_latency(folder: Path) -> dict[str, Any]:
             import tensorrt  # noqa: F401
         except ImportError:
             continue
-        from yoloz.export import export
-        from yoloz.runtime import load_runtime
+        from yoloz.export import export, load_runtime
 
-        export(model=name, format="tensorrt", half=True, device="cuda", out=folder / name)
+        export(
+            model=name,
+            format="tensorrt",
+            half=True,
+            dynamic=False,
+            device="cuda",
+            out=folder / name,
+        )
         runtime = load_runtime(folder / name, device="cuda")
         out[f"{name} tensorrt fp16 ms"] = timer.measure(runtime, images(), "cuda")["inference_ms"]
     return out

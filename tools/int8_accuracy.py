@@ -26,9 +26,10 @@ from typing import Any
 from yoloz.config import compose
 from yoloz.errors import report_errors
 from yoloz.export import export
+from yoloz.metrics.keys import MAP, MAP50, MAP50_SMALL
 from yoloz.tasks.test import evaluate
 
-KEYS = ("map50", "map50_small", "map")
+KEYS = (MAP50, MAP50_SMALL, MAP)
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -97,8 +98,13 @@ def rows_of(ckpt: Path, args: argparse.Namespace, tmp: Path) -> list[dict[str, A
     eager = rows[0]
     for row in rows:
         for key in KEYS:
-            row[f"{key}_drop_points"] = 100 * (eager[key] - row[key])
+            row[drop(key)] = 100 * (eager[key] - row[key])
     return rows
+
+
+def drop(key: str) -> str:
+    """The row key of a figure's drop from the eager model, in points (``map50_drop_points``)."""
+    return f"{key}_drop_points"
 
 
 def format_rows(rows: Sequence[dict[str, Any]]) -> str:
@@ -110,9 +116,9 @@ def format_rows(rows: Sequence[dict[str, Any]]) -> str:
     ]
     for row in rows:
         lines.append(
-            f"| {row['model']} | {row['backend']} | {row['precision']} | {row['map50']:.4f} | "
-            f"{row['map50_small']:.4f} | {row['map']:.4f} | {row['map50_drop_points']:+.2f} | "
-            f"{row['map50_small_drop_points']:+.2f} | {row['latency_ms']:.1f} |"
+            f"| {row['model']} | {row['backend']} | {row['precision']} | {row[MAP50]:.4f} | "
+            f"{row[MAP50_SMALL]:.4f} | {row[MAP]:.4f} | {row[drop(MAP50)]:+.2f} | "
+            f"{row[drop(MAP50_SMALL)]:+.2f} | {row['latency_ms']:.1f} |"
         )
     return "\n".join(lines)
 

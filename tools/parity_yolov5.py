@@ -255,7 +255,7 @@ def checkpoint_path(impl: str, run_dir: Path, which: str) -> Path:
 
 def module_of(impl: str, path: Path) -> Any:
     """A `YoloZModule` evaluating the checkpoint's (EMA) weights."""
-    from yoloz.evaluate import load_module
+    from yoloz.loading import load_module
     from yoloz.models import import_yolov5, model_config
     from yoloz.module import YoloZModule
 
@@ -284,6 +284,7 @@ def evaluate(impl: str, run_dir: Path, which: str, out_dir: Path) -> dict[str, A
     datamodule = YoloDataModule(
         "synthetic",
         img_size=IMG_SIZE,
+        stride=module.eval_model.size_divisibility,
         batch_size=BATCH,
         num_workers=2,
         synthetic={"num_images": NUM_IMAGES, "seed": DATA_SEED},

@@ -8,6 +8,9 @@ test task, the default class subset, the cone colours of `yoloz.viz`) imports th
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
+
+from yoloz.errors import ConfigError
 
 #: The cone classes in class-id order.
 CONE_CLASSES: tuple[str, ...] = ("yellow", "blue", "orange", "large_orange")
@@ -24,3 +27,43 @@ def normalise_class_name(name: str) -> str:
     text = re.sub(r"[^a-z0-9]+", "_", str(name).lower()).strip("_")
     text = re.sub(r"_?cones?$", "", text) or text
     return CONE_ALIASES.get(text, text)
+
+
+def default_class_subset(class_names: Sequence[str]) -> list[str] | None:
+    """The study's class subset for a dataset: its yellow and blue classes, if it has both.
+
+    The subset is `yoloz.classes.STUDY_SUBSET`; names match after
+    `~yoloz.classes.normalise_class_name` (FSOCO's ``yellow_cone`` counts as yellow).
+
+    Returns:
+        The dataset's own spelling of the two names, or None when either is missing.
+    """
+    by_key = {normalise_class_name(n): str(n) for n in class_names}
+    if all(key in by_key for key in STUDY_SUBSET):
+        return [by_key[key] for key in STUDY_SUBSET]
+    return None
+
+
+def resolve_class_subset(
+    request: str | Sequence[str] | None, class_names: Sequence[str]
+) -> list[str] | None:
+    """Turns a ``class_subset`` config value into class names.
+
+    Args:
+        request: ``"auto"`` (see `default_class_subset`), None (no subset) or class names.
+        class_names: The dataset's classes.
+
+    Raises:
+        ConfigError: If a requested name is not a class of the dataset.
+    """
+    if request is None or (isinstance(request, str) and request.lower() in ("", "none", "null")):
+        return None
+    if isinstance(request, str) and request.lower() == "auto":
+        return default_class_subset(class_names)
+    names = [request] if isinstance(request, str) else [str(n) for n in request]
+    unknown = [n for n in names if n not in class_names]
+    if unknown:
+        raise ConfigError(
+            f"class_subset names {unknown} are not classes of the dataset ({list(class_names)})"
+        )
+    return names or None

@@ -1,31 +1,45 @@
 """The one place that knows Hydra: the config module, resolvers, composition and option files.
 
 Every other part of yoloz asks this module: the model builder composes presets with
-:func:`compose`, `yoloz.schema` reads the packaged ``hyp`` and ``module`` defaults with
-:func:`read_config`, the commands run through :func:`run_hydra` and tools list a group with
-:func:`config_options`. :func:`register_schemas` stores `yoloz.schema`'s typed nodes in Hydra's
-ConfigStore, and :func:`check_overrides` turns a misspelled ``hyp.*``/``module.*`` override, a
-misspelled top-level key (``img_sise=320``) or ``trainer.*`` key (``trainer.max_epoch=3``) into
-one line naming the close matches (in :func:`compose` and :func:`run_hydra`, before Hydra
-composes).
+:func:`compose`, the commands run through :func:`run_hydra` (after :func:`normalise_overrides`
+rewrote their conveniences) and read the running job with :func:`hydra_job`, and tools list a
+group with :func:`config_options`. :func:`register_schemas` stores `yoloz.schema`'s typed nodes
+in Hydra's ConfigStore, and :func:`check_overrides` turns a misspelled ``hyp.*``/``module.*``
+override, a misspelled top-level key (``img_sise=320``) or ``trainer.*`` key
+(``trainer.max_epoch=3``) into one line naming the close matches (in :func:`compose` and
+:func:`run_hydra`, before Hydra composes).
 
 The config tree ``conf/`` is installed as the package ``yoloz.conf`` (see pyproject.toml), so the
-same code finds it in editable and regular installs.
+same code finds it in editable and regular installs. Its files are read as plain YAML by
+`yoloz.schema.read_config` (the schema's defaults come from them; :func:`read_config` here is the
+same function): this module imports `yoloz.schema`, which imports nothing of this one.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from importlib import resources
+from pathlib import Path
 from typing import Any
 
 import yaml
 
-#: The package holding the config tree, and the same as a Hydra search path.
-CONFIG_MODULE = "yoloz.conf"
+from yoloz.errors import ConfigError, report_errors
+from yoloz.schema import (
+    CONFIG_MODULE,
+    check_key,
+    check_value,
+    hyp_schema,
+    module_schema,
+    read_config,
+    unknown_key_error,
+)
+
+#: The config tree's package (`yoloz.schema.CONFIG_MODULE`) as a Hydra search path.
 CONFIG_PATH = f"pkg://{CONFIG_MODULE}"
 #: Hydra's compatibility level for every command, composition and test.
 VERSION_BASE = "1.3"
@@ -110,9 +124,6 @@ def _schema_error(message: str) -> Exception | None:
     """Hydra's error for an unknown key of a schema node in a config file, as one line."""
     import re
 
-    from yoloz.errors import ConfigError
-    from yoloz.schema import check_key
-
     found = re.search(r"Key '[^']+' not in '\w+Schema'\s+full_key: (\S+)", message)
     if found is None:
         return None
@@ -136,13 +147,6 @@ def config_options(group: str) -> list[str]:
     )
 
 
-def read_config(name: str) -> dict[str, Any]:
-    """One config file of the tree as a plain dict (safe YAML; e.g. ``"train"``, ``"hyp/x"``)."""
-    *folders, stem = name.split("/")
-    text = resources.files(CONFIG_MODULE).joinpath(*folders, f"{stem}.yaml").read_text()
-    return yaml.safe_load(text) or {}
-
-
 def read_option(group: str, option: str) -> dict[str, Any]:
     """One option file of a group as a plain dict (safe YAML; e.g. ``("hyp", "scratch_low")``)."""
     return read_config(f"{group}/{option}")
@@ -161,10 +165,8 @@ def register_schemas() -> None:
     """
     from hydra.core.config_store import ConfigStore
 
-    from yoloz import schema
-
     store = ConfigStore.instance()
-    for node, make in (("hyp", schema.hyp_schema), ("module", schema.module_schema)):
+    for node, make in (("hyp", hyp_schema), ("module", module_schema)):
         store.store(group=SCHEMA_GROUP, name=node, node=make(), package=node)
 
 
@@ -201,9 +203,6 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from hydra.core.override_parser.types import OverrideType
     from hydra.errors import HydraException
-
-    from yoloz.errors import ConfigError
-    from yoloz.schema import check_key, check_value
 
     parser = OverridesParser.create()
     for text in overrides:
@@ -290,9 +289,6 @@ def _trainer_arguments() -> list[str]:
 
 def _check_tree_key(name: str, key: str) -> None:
     """Raises a one-line `ConfigError` for an unknown top-level or `TREE_NODES` key."""
-    from yoloz.errors import ConfigError
-    from yoloz.schema import unknown_key_error
-
     known = _tree_keys(name)
     root, _, rest = key.partition(".")
     if not known or "/" in key or root == "hydra":
@@ -339,14 +335,30 @@ def run_hydra(
     """
     import hydra
 
-    from yoloz.errors import report_errors
-
     register_resolvers()
     arguments = list(sys.argv[1:] if arguments is None else arguments)
     report_errors(check_overrides)(name, _overrides_of(arguments))
     main = hydra.main(version_base=VERSION_BASE, config_path=CONFIG_PATH, config_name=name)(task)
     with _command_line(arguments):
         main()
+
+
+def hydra_job() -> Any | None:
+    """The running Hydra job's own config (``HydraConfig``), or None outside a Hydra application.
+
+    Commands and tasks read the job's overrides, folders and run mode through it.
+    """
+    from hydra.core.hydra_config import HydraConfig
+
+    return HydraConfig.get() if HydraConfig.initialized() else None
+
+
+def is_multirun() -> bool:
+    """Whether the running Hydra job is one job of a sweep (``--multirun``)."""
+    from hydra.types import RunMode
+
+    job = hydra_job()
+    return job is not None and job.mode == RunMode.MULTIRUN
 
 
 def _overrides_of(arguments: Sequence[str]) -> list[str]:
@@ -367,11 +379,60 @@ def _overrides_of(arguments: Sequence[str]) -> list[str]:
     return [*known.overrides, *(a for a in extra if not a.startswith("-"))]
 
 
+#: ``data=<file>`` is a YOLO ``data.yaml`` when the value ends so (or names an existing file).
+DATA_FILE_SUFFIXES = (".yaml", ".yml")
+#: The data option and key a ``data=<file>`` override becomes (``data=yolo data.path=<file>``).
+DATA_FILE_OPTION = "yolo"
+DATA_FILE_KEY = "path"
+#: The sliced-inference node of ``yoloz-detect`` and ``yoloz-test`` (``slice=true``).
+SLICE_KEY = "slice"
+
+
+def normalise_overrides(overrides: Sequence[str]) -> list[str]:
+    """Rewrites command-line conveniences into plain Hydra overrides.
+
+    ``data=<path>.yaml`` (or any existing file) becomes ``data=yolo data.path=<absolute path>``;
+    ``slice=true`` / ``slice=false`` become ``slice.enabled=...`` (the switch of the sliced
+    inference node, which keeps its other keys settable: ``slice=true slice.size=320``);
+    everything else passes through unchanged.
+
+    Args:
+        overrides: Command-line arguments after the program name.
+
+    Returns:
+        The overrides Hydra receives.
+    """
+    out: list[str] = []
+    for arg in overrides:
+        key, sep, value = arg.partition("=")
+        if sep and key in ("data", "+data") and _looks_like_file(value):
+            path = Path(value).expanduser()
+            out.append(f"data={DATA_FILE_OPTION}")
+            out.append(f"data.{DATA_FILE_KEY}={_quote(str(path.resolve()))}")
+        elif sep and key == SLICE_KEY and value.strip().lower() in ("true", "false"):
+            out.append(f"{SLICE_KEY}.enabled={value.strip().lower()}")
+        else:
+            out.append(arg)
+    return out
+
+
+def _looks_like_file(value: str) -> bool:
+    return value.lower().endswith(DATA_FILE_SUFFIXES) or (
+        ("/" in value or os.sep in value) and Path(value).expanduser().is_file()
+    )
+
+
+def _quote(value: str) -> str:
+    """Quotes a value for Hydra's override grammar when it holds special characters."""
+    if any(c in value for c in " ,=[]{}()'\"\\:$"):
+        escaped = value.replace("\\", "\\\\").replace("'", "\\'")
+        return f"'{escaped}'"
+    return value
+
+
 def required(cfg: Any, key: str, usage: str) -> Any:
     """Returns ``cfg[key]``, or raises a one-line `ConfigError` naming ``usage`` when unset."""
     from omegaconf import OmegaConf
-
-    from yoloz.errors import ConfigError
 
     if key not in cfg or OmegaConf.is_missing(cfg, key) or cfg[key] in (None, ""):
         raise ConfigError(f"{key} is required: {usage}")

@@ -52,8 +52,13 @@ from yoloz.acceleration import (
     use_compile,
 )
 from yoloz.autoanchor import check_anchor_init, check_autoanchor
+from yoloz.callbacks.autoanchor import AutoAnchor
 from yoloz.checkpoint import load_checkpoint_file, to_plain
+from yoloz.detections import predict_batch
 from yoloz.errors import CheckpointError, ConfigError, YolozError
+from yoloz.loss import YoloLoss
+from yoloz.models import build_model_from_config
+from yoloz.ops import DEFAULT_IMG_SIZE, evaluation_outputs
 from yoloz.optim import (
     ModelEMA,
     apply_warmup,
@@ -124,7 +129,7 @@ class YoloZModule(L.LightningModule):
         num_classes: int,
         class_names: Sequence[str],
         hyp: Mapping[str, Any],
-        img_size: int = 640,
+        img_size: int = DEFAULT_IMG_SIZE,
         batch_size: int = 16,
         nominal_batch_size: int = 64,
         clip_grad_norm: float | None = MODULE_DEFAULTS["clip_grad_norm"],
@@ -175,8 +180,6 @@ class YoloZModule(L.LightningModule):
             }
         )
         self.automatic_optimization = False
-        from yoloz.models import build_model_from_config
-
         self.model = build_model_from_config(model, int(num_classes))
         self.ema: ModelEMA | None = (
             ModelEMA(self.model, decay=ema_decay, tau=ema_tau) if ema_decay > 0 else None
@@ -191,8 +194,30 @@ class YoloZModule(L.LightningModule):
         self._iteration = 0  # batches seen since the start of the fit, across epochs
         self._last_opt_iteration = -1
         self._nonfinite_in_a_row = 0
+        #: NMS settings of validation and test (``eval_cfg`` unless `set_evaluation` changed
+        #: them for a test); the stored hyperparameters keep what the model was trained with.
+        self.eval_settings: dict[str, Any] = dict(eval_cfg)
+        #: Long side of the test input (the training image size unless `set_evaluation`).
+        self.eval_img_size = int(img_size)
 
     # ----------------------------------------------------------------------------- building
+
+    def set_evaluation(
+        self, eval_cfg: Mapping[str, Any] | None = None, img_size: int | None = None
+    ) -> None:
+        """Evaluates with other NMS settings or input size (``yoloz-test``'s options).
+
+        The stored hyperparameters stay those of the training run, so a checkpoint saved
+        afterwards and the test's ``results.json`` still say how the model was trained.
+
+        Args:
+            eval_cfg: Keys of ``module.eval_cfg`` to replace (conf_thres, iou_thres, ...).
+            img_size: Long side of the test input.
+        """
+        if eval_cfg:
+            self.eval_settings = complete("module.eval_cfg", {**self.eval_settings, **eval_cfg})
+        if img_size is not None:
+            self.eval_img_size = int(img_size)
 
     @property
     def eval_model(self) -> nn.Module:
@@ -201,8 +226,6 @@ class YoloZModule(L.LightningModule):
 
     def build_loss(self) -> nn.Module:
         """Builds `yoloz.loss.YoloLoss` for the current anchors with per-model gain scaling."""
-        from yoloz.loss import YoloLoss
-
         head = self.model.head
         return YoloLoss.from_hyp(
             self.hparams.hyp,
@@ -301,8 +324,6 @@ class YoloZModule(L.LightningModule):
         A plain ``Trainer.fit(module)`` thereby keeps auto-anchor; a Trainer given its own
         ``AutoAnchor`` (e.g. the training command's, writing ``anchors.yaml``) keeps that one.
         """
-        from yoloz.callbacks.autoanchor import AutoAnchor
-
         if any(isinstance(cb, AutoAnchor) for cb in self.trainer.callbacks):
             return []
         return [AutoAnchor()]
@@ -437,8 +458,6 @@ class YoloZModule(L.LightningModule):
     # ----------------------------------------------------------------------- val and test
 
     def _eval_step(self, batch: Mapping[str, Any], stage: str) -> dict[str, Any]:
-        from yoloz.ops import evaluation_outputs
-
         model = self.eval_model
         images = self.batch_images(batch)
         raw = model.forward_raw(images)
@@ -452,7 +471,7 @@ class YoloZModule(L.LightningModule):
             self.log(f"{stage}/loss", loss / bs, sync_dist=True, batch_size=weight, prog_bar=True)
             for name, value in zip(("box", "obj", "cls"), parts, strict=True):
                 self.log(f"{stage}/{name}_loss", value, sync_dist=True, batch_size=weight)
-        return evaluation_outputs(model.head.decode(raw), batch["meta"], self.hparams.eval_cfg)
+        return evaluation_outputs(model.head.decode(raw), batch["meta"], self.eval_settings)
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> dict[str, Any]:
         """Val loss (logged as ``val/loss``) and detections in original-image pixels.
@@ -484,11 +503,9 @@ class YoloZModule(L.LightningModule):
             dataloader_idx: Index of the prediction loader.
 
         Returns:
-            One `yoloz.inference.Detections` per image on the CPU: ``boxes`` [n, 4] xyxy
+            One `yoloz.detections.Detections` per image on the CPU: ``boxes`` [n, 4] xyxy
             original pixels, ``scores`` [n], ``labels`` [n], ``names``, ``path``, ``orig_shape``.
         """
-        from yoloz.inference import predict_batch
-
         return predict_batch(self, batch["images"], batch["meta"], self.hparams.class_names)
 
     def forward(self, images: Tensor) -> Tensor:

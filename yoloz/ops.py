@@ -1,10 +1,14 @@
-"""Box conversions, non-maximum suppression and the letterbox inverse.
+"""Box conversions, non-maximum suppression and the letterbox inverse, with their defaults.
 
 Frames: the network sees a letterboxed image ("input" pixels); a dataset's labels and a
 user's image live in "original" pixels. The data pipeline records, per image, ``ratio =
 (gain_w, gain_h)`` and ``pad = (left, top)`` such that ``x_input = x_orig * gain_w + left`` and
 ``y_input = y_orig * gain_h + top``. :func:`boxes_to_input` and :func:`boxes_to_original` are
 the two directions of that mapping.
+
+This module imports nothing of yoloz, so every floor (data, models, metrics, callbacks,
+inference, export) reads the shared defaults here: the network input size
+(:data:`DEFAULT_IMG_SIZE`) and the settings of the two uses of NMS (``EVAL_*``, ``DETECT_*``).
 """
 
 from __future__ import annotations
@@ -15,6 +19,10 @@ from typing import Any
 import torch
 from torch import Tensor
 from torchvision.ops import batched_nms
+
+#: The network input size (long side, pixels) when nothing else sets one: YOLOv5's 640, the
+#: ``img_size`` of ``conf/train.yaml``.
+DEFAULT_IMG_SIZE = 640
 
 # Settings of the two uses of NMS (YOLOv5's val.py and detect.py defaults): evaluation keeps
 # every class above the threshold as its own candidate (multi-label), detection the best one.

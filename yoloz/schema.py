@@ -16,6 +16,9 @@ a default, so no value is written twice. Every reader of a default asks this mod
   read ``hyp["key"]``.
 
 Adding a key: a field here and its value in the YAML (``tests/test_schema.py`` checks both).
+
+This module reads the YAML itself (`read_config`) and imports nothing of `yoloz.config`: the
+config module builds on the schema (typed nodes, key checks), never the reverse.
 """
 
 from __future__ import annotations
@@ -27,11 +30,28 @@ import functools
 import typing
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from importlib import resources
 from typing import Any
 
+import yaml
+
 from yoloz.checkpoint import to_plain
-from yoloz.config import read_config
 from yoloz.errors import ConfigError
+
+#: The package holding the config tree ``conf/`` (installed as ``yoloz.conf``; pyproject.toml).
+CONFIG_MODULE = "yoloz.conf"
+
+
+def read_config(name: str) -> dict[str, Any]:
+    """One config file of the tree as a plain dict (safe YAML; e.g. ``"train"``, ``"hyp/x"``).
+
+    The file is read as it is installed, without Hydra: the schema's defaults come from here,
+    and `yoloz.config` (which composes with Hydra) reads option files through it too.
+    """
+    *folders, stem = name.split("/")
+    text = resources.files(CONFIG_MODULE).joinpath(*folders, f"{stem}.yaml").read_text()
+    return yaml.safe_load(text) or {}
+
 
 #: Where the values of each schema node live: (config file under conf/, key in it or None).
 SOURCES: dict[str, tuple[str, str | None]] = {

@@ -25,17 +25,15 @@ from __future__ import annotations
 import difflib
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
 from torch import Tensor
 from torchvision.ops import batched_nms
 
+from yoloz.detections import Detections
 from yoloz.errors import ConfigError
-
-if TYPE_CHECKING:
-    from yoloz.inference import Detections, Predictor
 
 #: Pixels (original image) from an inner tile edge within which a tile's box counts as cut.
 CUT_MARGIN = 2.0
@@ -268,8 +266,23 @@ def cut_by_window(
     return cut
 
 
+class UnslicedPredictor(Protocol):
+    """What sliced inference needs of a `~yoloz.inference.Predictor`: NMS settings, whole passes."""
+
+    iou_thres: float
+    max_det: int
+    agnostic: bool
+
+    def predict_unsliced(self, images: list[np.ndarray], bgr: bool = False) -> list[Detections]:
+        """One `Detections` per image, each image run whole."""
+        ...
+
+
 def predict_sliced(
-    predictor: Predictor, image_bgr: np.ndarray, options: SliceOptions, path: str | None = None
+    predictor: UnslicedPredictor,
+    image_bgr: np.ndarray,
+    options: SliceOptions,
+    path: str | None = None,
 ) -> Detections:
     """Sliced detection of one image: the tiles and (with ``options.full``) the whole image.
 
@@ -291,8 +304,6 @@ def predict_sliced(
     Returns:
         `Detections` in the pixels of ``image_bgr``, by decreasing score.
     """
-    from yoloz.inference import Detections
-
     height, width = image_bgr.shape[:2]
     windows = tile_windows(height, width, options.size, options.overlap)
     if windows == [(0, 0, width, height)]:

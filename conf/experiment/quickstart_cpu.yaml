@@ -1,7 +1,8 @@
 # @package _global_
 # The CPU quickstart (applied by bare `yoloz-train` on a machine without a GPU, with model
-# yoloz_n): about 15 minutes on two cores for the synthetic cones. Short-run choices: 256 px,
-# no gradient accumulation (nominal batch = batch), AdamW, one warm-up epoch, 36 epochs.
+# yoloz_n) on the synthetic cones; its measured duration is stated once, in the line the command
+# prints (QUICKSTART_DURATION in yoloz). Short-run choices: 256 px, no gradient accumulation
+# (nominal batch = batch), AdamW, one warm-up epoch, 36 epochs.
 # Reproduce it anywhere with `yoloz-train model=yoloz_n trainer=cpu experiment=quickstart_cpu`.
 tags: [quickstart, cpu]
 img_size: 256

@@ -6,7 +6,6 @@ defaults:
   - override /model: yoloz_${scale}
 
 tags: [study, study_yoloz]
-img_size: 640
 batch_size: 16
 trainer:
   max_epochs: 300

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from typing import Any
 
 import lightning as L
@@ -15,29 +17,19 @@ from yoloz.autoanchor import check_and_fit_anchors
 from yoloz.callbacks import AutoAnchor
 from yoloz.callbacks.autoanchor import anchor_mode
 from yoloz.checkpoint import read_anchors_yaml
-from yoloz.classes import CONE_CLASSES
-from yoloz.data.datamodule import default_hyp
 from yoloz.errors import ConfigError
 from yoloz.models import model_config
 from yoloz.module import YoloZModule
 
-HYP = default_hyp()  # conf/hyp/scratch_low.yaml (anchor_t 4.0)
-NAMES = list(CONE_CLASSES)
+#: This file's keywords for ``make_tiny_module`` (its defaults: yolov5_n, the cone classes, 64 px,
+#: scratch_low's hyp).
+SMALL = {"batch_size": 4, "nominal_batch_size": 4, "anchor_generations": 30}
 
 
-def tiny_module(**kwargs: Any) -> YoloZModule:
-    args = {
-        "model": model_config("yolov5_n"),
-        "num_classes": 4,
-        "class_names": NAMES,
-        "hyp": HYP,
-        "img_size": 64,
-        "batch_size": 4,
-        "nominal_batch_size": 4,
-        "anchor_generations": 30,
-    }
-    args.update(kwargs)
-    return YoloZModule(**args)
+@pytest.fixture
+def tiny_module(make_tiny_module) -> Callable[..., YoloZModule]:
+    """``make_tiny_module`` with `SMALL`; keywords replace them."""
+    return functools.partial(make_tiny_module, **SMALL)
 
 
 def tiny_datamodule() -> L.LightningDataModule:
@@ -46,6 +38,7 @@ def tiny_datamodule() -> L.LightningDataModule:
     return YoloDataModule(
         "synthetic",
         img_size=64,
+        stride=32,
         batch_size=4,
         num_workers=0,
         synthetic={"num_images": 40},
@@ -122,7 +115,7 @@ def test_anchor_mode_follows_the_request():
         AutoAnchor(autoanchor="sometimes")
 
 
-def test_settings_come_from_the_module_unless_given():
+def test_settings_come_from_the_module_unless_given(tiny_module):
     module = tiny_module(autoanchor="force", anchor_generations=7, seed=3, anchor_init="fittest")
     assert AutoAnchor().settings(module) == {
         "mode": "force",
@@ -136,7 +129,7 @@ def test_settings_come_from_the_module_unless_given():
     assert AutoAnchor().settings(tiny_module())["init"] == "kmeans"
 
 
-def test_fit_anchors_recomputes_for_auto():
+def test_fit_anchors_recomputes_for_auto(tiny_module):
     rng = np.random.default_rng(0)
     wh = np.concatenate([rng.normal(c, 0.1 * c, (200, 2)) for c in (4.0, 12.0, 30.0)])
     module = tiny_module(model={**model_config("yolov5_n"), "anchors": "auto"})
@@ -150,7 +143,7 @@ def test_fit_anchors_recomputes_for_auto():
 # ------------------------------------------------------------------------ through a Trainer
 
 
-def test_fit_start_sets_anchors_logs_the_report_and_writes_the_file(tmp_path):
+def test_fit_start_sets_anchors_logs_the_report_and_writes_the_file(tmp_path, tiny_module):
     module = tiny_module(model={**model_config("yolov5_n"), "anchors": "auto"})
     initial = module.model.head.anchors.detach().cpu().numpy()
     # what the fit must give: the same call on the same boxes and settings
@@ -197,7 +190,7 @@ def test_fit_start_sets_anchors_logs_the_report_and_writes_the_file(tmp_path):
     assert yaml.safe_load((tmp_path / "run" / "anchors.yaml").read_text()) == written
 
 
-def test_a_plain_trainer_gets_the_module_autoanchor_without_a_file(tmp_path):
+def test_a_plain_trainer_gets_the_module_autoanchor_without_a_file(tmp_path, tiny_module):
     module = tiny_module(anchor_generations=20)
     before = module.model.head.anchors.clone()
     trainer = fit(module, tmp_path)
@@ -208,7 +201,7 @@ def test_a_plain_trainer_gets_the_module_autoanchor_without_a_file(tmp_path):
     assert torch.equal(module.model.head.anchors, before) != report["replaced"]
 
 
-def test_without_box_sizes_the_fit_is_skipped(tmp_path):
+def test_without_box_sizes_the_fit_is_skipped(tmp_path, tiny_module):
     module = tiny_module(model={**model_config("yolov5_n"), "anchors": "auto"})
     before = module.model.head.anchors.clone()
     datamodule = tiny_datamodule()

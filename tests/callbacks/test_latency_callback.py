@@ -16,6 +16,8 @@ def check_sane(res: dict) -> None:
     assert res["fps"] == pytest.approx(1000 / res["latency_ms"])
     assert res["batch_size"] == 1 and res["precision"] == "fp32"
     assert res["device"].startswith("CPU")
+    assert res["threads"] == torch.get_num_threads() and res["cpu_model"]
+    assert isinstance(res["under_load"], bool) and "host_other_share" in res
 
 
 def test_latency_in_a_test_run(tmp_path, tiny_module_class, tiny_loader):

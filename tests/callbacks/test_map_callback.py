@@ -5,8 +5,10 @@ import pytest
 import torch
 
 from yoloz.callbacks import SizeBinnedMAPCallback, format_results_table
-from yoloz.metrics import SizeBinnedMAP
-from yoloz.ops import boxes_to_input
+from yoloz.callbacks.run_plots import TestBatchPlot
+from yoloz.metrics import SizeBinnedMAP, keys
+from yoloz.metrics.size_binned_map import COCO_MAX_DETECTIONS
+from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES, boxes_to_input
 
 
 def trainer(callbacks, tmp_path) -> L.Trainer:
@@ -144,3 +146,15 @@ def test_table_marks_missing_bins():
 def test_rejects_unknown_frame():
     with pytest.raises(ValueError, match="frame"):
         SizeBinnedMAPCallback(frame="screen")
+
+
+def test_defaults_are_read_from_their_tables():
+    callback = SizeBinnedMAPCallback()
+    assert callback.area_edges == keys.AREA_EDGES and callback.frame == keys.ORIGINAL_FRAME
+    assert callback.other_frame == keys.INPUT_FRAME and callback.max_detections == 100
+    assert COCO_MAX_DETECTIONS == SizeBinnedMAP(1).max_detections == 100
+    assert (callback.confusion_conf, callback.confusion_iou) == (
+        DETECT_CONF_THRES,
+        DETECT_IOU_THRES,
+    )
+    assert TestBatchPlot("unused").conf == DETECT_CONF_THRES == 0.25

@@ -23,7 +23,8 @@ from yoloz.callbacks import (
     plot_results,
     read_results,
 )
-from yoloz.callbacks.results import format_epoch_line
+from yoloz.callbacks.results import VAL_COLUMNS, format_epoch_line
+from yoloz.metrics import keys
 
 
 class ToyModule(L.LightningModule):
@@ -229,3 +230,14 @@ def test_batch_mosaic_tiles_the_batch_and_draws_its_boxes():
     assert not mosaic[:64, 96:192].any()  # tile 1 has no box
     big = batch_mosaic(torch.zeros(16, 3, 640, 640, dtype=torch.uint8), None, ["a"])
     assert max(big.shape) <= 1280
+
+
+def test_results_csv_columns_are_the_logged_metric_keys():
+    assert [column for column, _ in VAL_COLUMNS] == [
+        "val/box_loss", "val/obj_loss", "val/cls_loss", "precision", "recall", "map50", "map",
+        "map50_small", "map50_medium", "map50_large",
+    ]  # fmt: skip
+    metrics = [(column, logged) for column, logged in VAL_COLUMNS if "loss" not in column]
+    published = {keys.PRECISION, keys.RECALL, keys.MAP50, keys.MAP, *keys.MAP50_BY_SIZE}
+    assert {column for column, _ in metrics} == published
+    assert all(logged == f"val/{column}" for column, logged in metrics)

@@ -11,8 +11,8 @@ from hydra import compose, initialize_config_module
 
 from yoloz.classes import CONE_CLASSES, normalise_class_name
 from yoloz.cli.common import report_errors
-from yoloz.cli.detect import detect
-from yoloz.inference import SourceError, list_sources, yolo_label_lines
+from yoloz.sources import SourceError, list_sources
+from yoloz.tasks.detect import detect, yolo_label_lines
 from yoloz.viz import CONE_COLORS, class_colors, palette_color, to_bgr
 
 CONE_NAMES = list(CONE_CLASSES)

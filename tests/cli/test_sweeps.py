@@ -9,6 +9,7 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
@@ -16,24 +17,15 @@ import torch
 import yaml
 from hydra import compose, initialize_config_module
 
-from yoloz.cli.train import optimized_metric, train_from_overrides
 from yoloz.config import register_resolvers
 from yoloz.errors import ConfigError
+from yoloz.tasks.api import optimized_metric, train_from_overrides
 
-#: Two tiny jobs take well under a minute on two CPU cores.
-TINY = [
+#: This file's additions to ``tiny_overrides``: two tiny jobs take well under a minute on two
+#: CPU cores.
+EXTRA = [
     "experiment=none",
-    "model=yolov5_n",
-    "img_size=64",
-    "batch_size=4",
-    "nominal_batch_size=4",
-    "workers=0",
     "data.synthetic.num_images=40",
-    "+data.progress=false",
-    "module.anchor_generations=20",
-    "module.warmup_min_iters=2",
-    "trainer.enable_progress_bar=false",
-    "trainer.enable_model_summary=false",
     "trainer.max_epochs=1",
     "trainer.limit_train_batches=2",
     "trainer.limit_val_batches=1",
@@ -44,18 +36,24 @@ TINY = [
 KNOBS = ("hyp.lr0", "hyp.momentum", "hyp.weight_decay", "hyp.mosaic")
 
 
+@pytest.fixture
+def tiny(tiny_overrides) -> list[str]:
+    """The tiny job of this file: ``tiny_overrides`` and `EXTRA`."""
+    return [*tiny_overrides, *EXTRA]
+
+
 def plugin(name: str):
     installed = importlib.util.find_spec(f"hydra_plugins.{name}") is not None
     return pytest.mark.skipif(not installed, reason=f"{name} missing: pip install -e '.[sweeps]'")
 
 
-def sweep(tmp_path: Path, *args: str, timeout: int = 240) -> tuple[Path, str]:
+def sweep(tmp_path: Path, tiny: Sequence[str], *args: str, timeout: int = 240) -> tuple[Path, str]:
     """Runs ``yoloz-train --multirun`` in a subprocess; returns the sweep folder and stderr.
 
-    A key of ``args`` replaces its `TINY` override.
+    A key of ``args`` replaces its ``tiny`` override.
     """
     given = {a.partition("=")[0] for a in args}
-    base = [a for a in TINY if a.partition("=")[0] not in given]
+    base = [a for a in tiny if a.partition("=")[0] not in given]
     sweep_dir = tmp_path / "sweep"
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "OMP_NUM_THREADS": "1"}
     env.pop("YOLOZ_TRACEBACK", None)
@@ -87,8 +85,8 @@ def compose_hydra(overrides: list[str]):
 # ------------------------------------------------------------------------------ the metric
 
 
-def test_the_task_returns_the_val_map_of_best_ckpt_or_a_test_metric(tmp_path):
-    result = train_from_overrides(TINY, output_dir=tmp_path)
+def test_the_task_returns_the_val_map_of_best_ckpt_or_a_test_metric(tmp_path, tiny):
+    result = train_from_overrides(tiny, output_dir=tmp_path)
     value = optimized_metric("val/map50", result)
     assert value == pytest.approx(best_score(tmp_path))
     assert optimized_metric("test/map50", result) == result["results"]["metrics"]["map50"]
@@ -116,9 +114,10 @@ def test_optuna_lr_composes_with_the_four_knobs():
 
 
 @plugin("hydra_optuna_sweeper")
-def test_an_optuna_search_optimises_the_returned_metric_past_a_failed_trial(tmp_path):
+def test_an_optuna_search_optimises_the_returned_metric_past_a_failed_trial(tmp_path, tiny):
     sweep_dir, _ = sweep(
         tmp_path,
+        tiny,
         "hparams_search=optuna_lr",
         "img_size=choice(65,64)",  # 65 fails (not a multiple of 32); the sampler's seed is 0
         "hydra.sweeper.n_trials=3",
@@ -141,10 +140,11 @@ def test_an_optuna_search_optimises_the_returned_metric_past_a_failed_trial(tmp_
 
 
 @plugin("hydra_joblib_launcher")
-def test_a_failing_job_is_recorded_and_the_parallel_sweep_goes_on(tmp_path):
+def test_a_failing_job_is_recorded_and_the_parallel_sweep_goes_on(tmp_path, tiny):
     """The joblib launcher, loader workers inside its jobs, and a job that fails beside them."""
     sweep_dir, err = sweep(
         tmp_path,
+        tiny,
         "hydra/launcher=parallel",
         "workers=2",
         "img_size=65,64",
@@ -160,9 +160,9 @@ def test_a_failing_job_is_recorded_and_the_parallel_sweep_goes_on(tmp_path):
     assert entry["error"] in err and "Traceback" not in err
 
 
-def test_a_single_run_still_ends_with_one_line_and_status_2(run_command, monkeypatch):
+def test_a_single_run_still_ends_with_one_line_and_status_2(run_command, monkeypatch, tiny):
     monkeypatch.delenv("YOLOZ_TRACEBACK", raising=False)
-    status, _, err = run_command("yoloz-train", *TINY, "img_size=65")
+    status, _, err = run_command("yoloz-train", *tiny, "img_size=65")
     assert status == 2
     assert err.strip().splitlines()[-1].startswith("error: ")
     assert not list(Path.cwd().rglob("failed.json"))
@@ -173,9 +173,10 @@ def test_a_single_run_still_ends_with_one_line_and_status_2(run_command, monkeyp
 
 @pytest.mark.slow
 @plugin("hydra_submitit_launcher")
-def test_submitit_local_executor_runs_two_jobs(tmp_path):
+def test_submitit_local_executor_runs_two_jobs(tmp_path, tiny):
     sweep_dir, _ = sweep(
         tmp_path,
+        tiny,
         "hydra/launcher=slurm_local",
         "seed=0,1",
         f"hydra.sweep.dir={tmp_path / 'sweep'}",

@@ -9,10 +9,12 @@ import torch
 import yaml
 from hydra import compose, initialize_config_module
 
+from yoloz.callbacks.map_callback import results_rows
 from yoloz.classes import CONE_CLASSES
 from yoloz.config import register_resolvers
 from yoloz.errors import report_errors
-from yoloz.tasks.test import coco_predictions, evaluate, metrics_rows
+from yoloz.outputs import coco_predictions, metrics_rows
+from yoloz.tasks.test import evaluate
 
 CONE_NAMES = list(CONE_CLASSES)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -75,7 +77,7 @@ def test_metrics_rows_from_metric_output():
     }
     metric.update([pred], [gt])
     results = metric.compute()
-    rows = metrics_rows(results, metric.details)
+    rows = metrics_rows(results_rows(results, metric.details))
     assert [r["class"] for r in rows] == ["all", "subset", "yellow", "blue", "red"]
     by_class = {r["class"]: r for r in rows}
     assert by_class["yellow"]["map50"] == 1.0 and by_class["yellow"]["map50_small"] == 1.0
@@ -262,7 +264,9 @@ def test_predictions_match_pycocotools(trained_run, tmp_path, monkeypatch):
         make_cfg(ckpt=trained_run / "best.ckpt", **{"paths.output_dir": out}, **FAST)
     )
     data_yaml = trained_run.parent / "test_cmd_data" / "data.yaml"
-    index = YoloDataModule(data=data_yaml, img_size=64, progress=False).split_index("test")
+    index = YoloDataModule(data=data_yaml, img_size=64, stride=32, progress=False).split_index(
+        "test"
+    )
     images, annotations = [], []
     for image_id, ((h, w), labels) in enumerate(zip(index.shapes, index.labels, strict=True)):
         images.append({"id": image_id, "height": int(h), "width": int(w)})
@@ -300,3 +304,25 @@ def test_predictions_match_pycocotools(trained_run, tmp_path, monkeypatch):
     assert results["num_images"] == len(images)
     # One-pixel shifts cost the tiniest boxes their match; most still count.
     assert metrics["map50"] > 0.5 and 0.1 < metrics["map"] < metrics["map50"]
+
+
+def test_testing_leaves_the_trained_hyperparameters_alone(trained_run):
+    from yoloz.tasks.test import tested_module
+
+    ckpt = trained_run / "best.ckpt"
+    stored = torch.load(ckpt, map_location="cpu", weights_only=True)["hyper_parameters"]
+    cfg = make_cfg(ckpt=ckpt, img_size=96, **FAST)
+    module, _ = tested_module(cfg, {"conf_thres": 0.2, "max_det": 7})
+    assert module.hparams.img_size == stored["img_size"] != 96
+    assert dict(module.hparams.eval_cfg) == dict(stored["eval_cfg"])
+    assert module.eval_img_size == 96
+    assert module.eval_settings["conf_thres"] == 0.2 and module.eval_settings["max_det"] == 7
+    assert module.eval_settings["iou_thres"] == stored["eval_cfg"]["iou_thres"]
+
+
+def test_the_plain_test_refuses_slicing_and_names_the_sliced_one(trained_run):
+    from yoloz.errors import ConfigError
+
+    cfg = make_cfg(ckpt=trained_run / "best.ckpt", **{"slice.enabled": True}, **FAST)
+    with pytest.raises(ConfigError, match="evaluate_sliced"):
+        evaluate(cfg)

@@ -15,26 +15,16 @@ import yaml
 from hydra import compose, initialize_config_module
 
 from yoloz.checkpoint import load_checkpoint_file
-from yoloz.cli.train import compose_config, normalise_overrides, train_from_overrides
-from yoloz.config import register_resolvers
+from yoloz.config import normalise_overrides, register_resolvers
 from yoloz.errors import CheckpointError, ConfigError
-from yoloz.models import build_model_from_config
+from yoloz.models import build_model_from_config, size_divisibility
+from yoloz.tasks.api import compose_config, train_from_overrides
 
 CONF = Path(__file__).resolve().parents[2] / "conf"
 
-#: A few seconds per epoch on two CPU cores.
-TINY = [
-    "model=yolov5_n",
-    "img_size=64",
-    "batch_size=4",
-    "nominal_batch_size=4",
-    "workers=0",
+#: This file's additions to ``tiny_overrides``: a few seconds per epoch on two CPU cores.
+EXTRA = [
     "data.synthetic.num_images=40",
-    "+data.progress=false",
-    "module.anchor_generations=20",
-    "module.warmup_min_iters=2",
-    "trainer.enable_progress_bar=false",
-    "trainer.enable_model_summary=false",
     "trainer.log_every_n_steps=1",
     "latency_images=3",
     "latency_warmup=1",
@@ -50,6 +40,12 @@ def compose_train(overrides: list[str]):
     with initialize_config_module("yoloz.conf", version_base="1.3"):
         cfg = compose(config_name="train", overrides=overrides, return_hydra_config=True)
     return cfg
+
+
+@pytest.fixture
+def tiny(tiny_overrides) -> list[str]:
+    """The tiny run of this file: ``tiny_overrides`` and `EXTRA`."""
+    return [*tiny_overrides, *EXTRA]
 
 
 def instantiate_entries(node) -> list:
@@ -88,7 +84,7 @@ def test_every_logger_option_instantiates(option, tmp_path):
 def test_every_data_option_instantiates(option, tmp_path):
     extra = [f"data.path={tmp_path / 'data.yaml'}"] if option == "yolo" else []
     cfg = compose_train([f"data={option}", *extra])
-    datamodule = hydra.utils.instantiate(cfg.data)
+    datamodule = hydra.utils.instantiate(cfg.data, stride=size_divisibility(cfg.model))
     assert datamodule.img_size == cfg.img_size
 
 
@@ -236,8 +232,8 @@ def test_data_path_override_becomes_the_yolo_option(tmp_path):
 # --------------------------------------------------------------------------------- training
 
 
-def test_fast_dev_run_through_compose(tmp_path):
-    result = train_from_overrides([*TINY, "trainer.fast_dev_run=true"], output_dir=tmp_path)
+def test_fast_dev_run_through_compose(tmp_path, tiny):
+    result = train_from_overrides([*tiny, "trainer.fast_dev_run=true"], output_dir=tmp_path)
     assert result["global_step"] >= 1
     assert "map50" in result["results"]["metrics"]
     saved = json.loads((tmp_path / "results.json").read_text())
@@ -250,9 +246,9 @@ def test_fast_dev_run_through_compose(tmp_path):
         assert (tmp_path / name).is_file(), name
 
 
-def test_run_folder_contents_then_resume(tmp_path):
+def test_run_folder_contents_then_resume(tmp_path, tiny):
     first = train_from_overrides(
-        [*TINY, "trainer.max_epochs=1", "trainer.limit_train_batches=3", "ckpt_every_n_steps=2"],
+        [*tiny, "trainer.max_epochs=1", "trainer.limit_train_batches=3", "ckpt_every_n_steps=2"],
         output_dir=tmp_path,
     )
     for name in ("config.yaml", "anchors.yaml", "best.ckpt", "last.ckpt", "metrics.csv"):
@@ -305,11 +301,11 @@ def test_run_folder_contents_then_resume(tmp_path):
     assert expected | {"map50_small", "lr/pg0", "lr/pg2"} <= set(results_rows[0])
 
 
-def test_resume_rejects_bad_checkpoints(tmp_path):
+def test_resume_rejects_bad_checkpoints(tmp_path, tiny):
     with pytest.raises(CheckpointError, match="not found"):
-        train_from_overrides([*TINY, f"resume={tmp_path / 'nope.ckpt'}"], output_dir=tmp_path)
+        train_from_overrides([*tiny, f"resume={tmp_path / 'nope.ckpt'}"], output_dir=tmp_path)
     with pytest.raises(CheckpointError, match="no last.ckpt"):
-        train_from_overrides([*TINY, "resume=last", f"paths.runs_dir={tmp_path}"], tmp_path)
+        train_from_overrides([*tiny, "resume=last", f"paths.runs_dir={tmp_path}"], tmp_path)
 
 
 def test_batch_must_split_over_processes(tmp_path):
@@ -348,16 +344,16 @@ def run_cli(args: list[str], cwd: Path, **kwargs) -> subprocess.Popen:
         ("trainer.gradient_clip_val=1", "add it with +trainer.gradient_clip_val="),
     ],
 )
-def test_misspelled_top_level_and_trainer_keys_name_close_matches(override, message):
+def test_misspelled_top_level_and_trainer_keys_name_close_matches(override, message, tiny):
     with pytest.raises(ConfigError) as caught:
-        compose_config([*TINY, override], output_dir="unused")
+        compose_config([*tiny, override], output_dir="unused")
     assert message in str(caught.value) and "\n" not in str(caught.value)
 
 
-def test_known_top_level_and_trainer_keys_pass_the_key_check():
+def test_known_top_level_and_trainer_keys_pass_the_key_check(tiny):
     overlay_keys = ["tags=[a]", "trainer.sync_batchnorm=true", "init_from=null"]
     cfg = compose_config(
-        [*TINY, "experiment=study_lr02", "trainer=ddp", "trainer.strategy.start_method=popen"]
+        [*tiny, "experiment=study_lr02", "trainer=ddp", "trainer.strategy.start_method=popen"]
         + overlay_keys
         + ["+trainer.gradient_clip_val=1", "+foo=1"],
         output_dir="unused",
@@ -424,9 +420,11 @@ def same_weights(a: Path, b: Path) -> bool:
     return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
-def test_sigkill_or_sigint_mid_epoch_then_resume_is_bit_identical_to_no_interruption(tmp_path):
+def test_sigkill_or_sigint_mid_epoch_then_resume_is_bit_identical_to_no_interruption(
+    tmp_path, tiny
+):
     common = [
-        *TINY,
+        *tiny,
         "trainer.max_epochs=2",
         "ckpt_every_n_steps=2",
         "test_after_fit=false",
@@ -468,8 +466,8 @@ def test_sigkill_or_sigint_mid_epoch_then_resume_is_bit_identical_to_no_interrup
 
 
 @pytest.mark.slow
-def test_sigint_before_the_first_step_stops_at_once_with_a_resumable_checkpoint(tmp_path):
-    common = [*TINY, "trainer.max_epochs=1", "ckpt_every_n_steps=1000", "test_after_fit=false"]
+def test_sigint_before_the_first_step_stops_at_once_with_a_resumable_checkpoint(tmp_path, tiny):
+    common = [*tiny, "trainer.max_epochs=1", "ckpt_every_n_steps=1000", "test_after_fit=false"]
     run_dir = tmp_path / "run"
     victim = run_cli([*common, "trainer.limit_val_batches=1", f"hydra.run.dir={run_dir}"], tmp_path)
     deadline = time.time() + 300

@@ -16,12 +16,20 @@ from yoloz.models import size_divisibility
 from yoloz.tasks.build import build_datamodule
 
 SMALL = {"num_images": 30, "width": 320, "height": 192, "seed": 0, "progress": False}
+# The data module asks no model: every caller passes the model's input multiple.
+STRIDE = size_divisibility()
 
 
 @pytest.fixture(scope="module")
 def dm():
     module = YoloDataModule(
-        "synthetic", img_size=160, batch_size=4, num_workers=0, synthetic=SMALL, progress=False
+        "synthetic",
+        img_size=160,
+        batch_size=4,
+        num_workers=0,
+        synthetic=SMALL,
+        progress=False,
+        stride=STRIDE,
     )
     module.prepare_data()
     module.setup("fit")
@@ -71,7 +79,13 @@ def test_predict_and_test_batches(dm):
 
 def test_two_workers_give_the_same_format():
     dm = YoloDataModule(
-        "synthetic", img_size=128, batch_size=2, num_workers=2, synthetic=SMALL, progress=False
+        "synthetic",
+        img_size=128,
+        batch_size=2,
+        num_workers=2,
+        synthetic=SMALL,
+        progress=False,
+        stride=STRIDE,
     )
     dm.setup("fit")
     batches = [b for _, b in zip(range(3), dm.train_dataloader(), strict=False)]
@@ -81,10 +95,10 @@ def test_two_workers_give_the_same_format():
 
 
 def test_close_mosaic_schedule():
-    dm = YoloDataModule("synthetic", hyp={"close_mosaic": 3}, synthetic=SMALL)
+    dm = YoloDataModule("synthetic", hyp={"close_mosaic": 3}, synthetic=SMALL, stride=STRIDE)
     assert [dm.mosaic_active(e, 10) for e in (0, 6, 7, 9)] == [True, True, False, False]
     assert dm.mosaic_active(100, None) and dm.mosaic_active(5, -1)
-    assert YoloDataModule("synthetic", synthetic=SMALL).mosaic_active(9, 10)
+    assert YoloDataModule("synthetic", synthetic=SMALL, stride=STRIDE).mosaic_active(9, 10)
 
 
 def test_hyp_file_has_the_scratch_low_values():
@@ -123,18 +137,22 @@ def test_data_configs_instantiate(name, tmp_path):
     text = resources.files("yoloz.conf").joinpath("data", f"{name}.yaml").read_text()
     root = OmegaConf.create({"data": OmegaConf.create(text), "img_size": 640})
     if name == "yolo":
-        root.data.path = str(YoloDataModule("synthetic", synthetic=SMALL).data_yaml)
+        root.data.path = str(YoloDataModule("synthetic", synthetic=SMALL, stride=STRIDE).data_yaml)
     else:
         root.data.synthetic = SMALL
-    module = hydra.utils.instantiate(root.data, _convert_="all")
+    # Like yoloz.tasks.build.build_datamodule: the stride comes from the caller, not the file.
+    module = hydra.utils.instantiate(root.data, stride=STRIDE, _convert_="all")
     assert isinstance(module, YoloDataModule) and module.num_classes == 4
     assert module.hyp["mosaic"] == 1.0 and module.img_size == 640
 
 
-def test_stride_is_the_models_size_divisibility():
-    assert YoloDataModule("synthetic", synthetic=SMALL).stride == size_divisibility() == 32
+def test_stride_is_the_callers_and_required():
+    assert YoloDataModule("synthetic", synthetic=SMALL, stride=STRIDE).stride == STRIDE == 32
+    assert YoloDataModule("synthetic", img_size=48, synthetic=SMALL, stride=16).stride == 16
     with pytest.raises(ValueError, match="multiple of the stride 32"):
-        YoloDataModule("synthetic", img_size=48, synthetic=SMALL)
+        YoloDataModule("synthetic", img_size=48, synthetic=SMALL, stride=STRIDE)
+    with pytest.raises(TypeError, match="stride"):
+        YoloDataModule("synthetic", synthetic=SMALL)  # type: ignore[call-arg]
     cfg = compose("train", ["model=yoloz_n", "data=synthetic_cones", "img_size=96"])
     with open_dict(cfg):
         cfg.data.synthetic = SMALL
@@ -144,7 +162,7 @@ def test_stride_is_the_models_size_divisibility():
 
 def test_missing_data_yaml_is_a_dataset_error(tmp_path):
     with pytest.raises(DatasetError, match="data.yaml not found"):
-        _ = YoloDataModule(str(tmp_path / "nope.yaml")).num_classes
+        _ = YoloDataModule(str(tmp_path / "nope.yaml"), stride=STRIDE).num_classes
 
 
 class _Recorder(L.LightningModule):
@@ -178,6 +196,7 @@ def test_trainer_closes_mosaic_for_the_last_epochs(workers):
         synthetic=SMALL,
         hyp={"close_mosaic": 1},
         progress=False,
+        stride=STRIDE,
     )
     module = _Recorder()
     trainer = L.Trainer(
@@ -307,7 +326,8 @@ def test_ddp_two_processes_use_the_epoch_aware_distributed_sampler(tmp_path):
 
         if __name__ == "__main__":
             dm = YoloDataModule("synthetic", img_size=64, batch_size=2, num_workers=0,
-                                synthetic={SMALL!r}, hyp={{"close_mosaic": 1}}, progress=False)
+                                synthetic={SMALL!r}, hyp={{"close_mosaic": 1}}, progress=False,
+                                stride={STRIDE})
             trainer = L.Trainer(max_epochs=2, limit_train_batches=2, limit_val_batches=0,
                                 accelerator="cpu", devices=2, strategy="ddp", logger=False,
                                 enable_checkpointing=False, enable_progress_bar=False)

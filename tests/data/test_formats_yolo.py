@@ -184,7 +184,9 @@ def test_dataset_folder_is_never_written(tmp_path, good_label, make_dataset, tre
         scan(data, "val")
     from yoloz.data.datamodule import YoloDataModule
 
-    dm = YoloDataModule(str(data), img_size=64, batch_size=2, num_workers=0, progress=False)
+    dm = YoloDataModule(
+        str(data), img_size=64, batch_size=2, num_workers=0, progress=False, stride=32
+    )
     dm.setup("fit")
     next(iter(dm.train_dataloader()))
     next(iter(dm.val_dataloader()))
@@ -267,7 +269,7 @@ def _label(tmp_path: Path, text: str) -> Path:
 def test_detect_save_txt_rows_read_back_as_labels(tmp_path):
     import torch
 
-    from yoloz.inference import yolo_label_lines
+    from yoloz.tasks.detect import yolo_label_lines
 
     det = torch.tensor([[10.0, 20.0, 30.0, 60.0, 0.9, 2.0]])
     label = _label(tmp_path, "\n".join(yolo_label_lines(det, (100, 200), conf=False)) + "\n")

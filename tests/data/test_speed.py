@@ -133,7 +133,7 @@ def test_cache_mode_rejects_other_values(tmp_path, make_dataset):
     with pytest.raises(DatasetError, match="cache_images"):
         YoloDataset(index, 256, augment=True, cache_images="memory")
     with pytest.raises(DatasetError, match="cache_images"):
-        YoloDataModule(str(tmp_path / "data.yaml"), img_size=256, cache_images=3)
+        YoloDataModule(str(tmp_path / "data.yaml"), img_size=256, cache_images=3, stride=32)
 
 
 def test_ram_and_disk_caches_give_the_same_samples(tmp_path, make_dataset, tree_digest):
@@ -231,6 +231,7 @@ def test_data_module_caches_train_images_in_the_cache_dir(tmp_path, make_dataset
         cache_images="disk",
         reduced_decode=True,
         progress=False,
+        stride=32,
     )
     dm.setup("fit")
     assert len(list((cache_dir() / "images" / "256-linear-reduced").glob("*.npy"))) == 4

@@ -18,6 +18,7 @@ from yoloz.data.formats.convert import (
 )
 from yoloz.data.formats.yolo import load_data_config, scan_split
 from yoloz.data.stats import size_bin, write_report
+from yoloz.metrics.keys import SIZE_BINS
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -171,6 +172,11 @@ def test_stats_report_and_plots(tmp_path, good_label, make_dataset):
     for key in ("classes", "correlogram", "sizes"):
         assert files[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert size_bin(np.array([[31.0, 32.0], [32.0, 32.0], [96.0, 96.0]])).tolist() == [0, 1, 2]
+    # The bins are the metric's (yoloz.metrics.keys), stated the same way as before.
+    assert text.startswith("size bins (original pixels): small < 32^2 <= medium < 96^2 <= large")
+    header = next(line for line in text.splitlines() if line.lstrip().startswith("class"))
+    assert header.split()[3:6] == list(SIZE_BINS)
+    assert size_bin(np.array([[10.0, 10.0], [40.0, 40.0]]), edges=(8, 16, 32)).tolist() == [1, 3]
 
 
 def test_tool_errors_are_one_line(tmp_path):

@@ -8,9 +8,8 @@ import torch
 import yaml
 
 from yoloz.errors import ConfigError
-from yoloz.export import export
+from yoloz.export import export, load_runtime
 from yoloz.export.metadata import METADATA_FILE, read_metadata
-from yoloz.runtime import load_runtime
 
 onnxruntime = pytest.importorskip("onnxruntime")
 
@@ -48,7 +47,7 @@ def test_metadata_describes_the_export(dynamic_onnx):
 
 
 def test_dynamic_onnx_equals_pytorch_at_other_shapes(dynamic_onnx):
-    from yoloz.export import _load_source  # noqa: PLC2701 - the reference model of the test
+    from yoloz.export.exporter import _load_source  # noqa: PLC2701 - the reference model of the test
 
     runtime = load_runtime(dynamic_onnx.folder)
     assert runtime.fixed_hw is None and runtime.fixed_batch is None
@@ -65,7 +64,9 @@ def test_dynamic_onnx_equals_pytorch_at_other_shapes(dynamic_onnx):
 
 
 def test_fixed_export_pads_smaller_inputs_and_chunks_batches(tmp_path):
-    result = export(model="yolov5_n", img_size=128, out=tmp_path / "fixed", check=False)
+    result = export(
+        model="yolov5_n", img_size=128, dynamic=False, out=tmp_path / "fixed", check=False
+    )
     runtime = load_runtime(result.folder)
     assert runtime.fixed_hw == (128, 128) and runtime.fixed_batch == 1
     x = torch.rand(2, 3, 96, 128)
@@ -78,7 +79,8 @@ def test_fixed_export_pads_smaller_inputs_and_chunks_batches(tmp_path):
 
 
 def test_fixed_export_checks_the_input_size_it_is_run_at(tmp_path):
-    runtime = load_runtime(export(model="yolov5_n", img_size=128, out=tmp_path, check=False).folder)
+    fixed = export(model="yolov5_n", img_size=128, dynamic=False, out=tmp_path, check=False)
+    runtime = load_runtime(fixed.folder)
     # letterboxed into the fixed shape (Predictor): only the exported side
     assert runtime.input_size(None, letterbox=True) == 128
     assert runtime.input_size(128, letterbox=True) == 128
@@ -156,8 +158,8 @@ def test_openvino_int8_export_uses_nncf_and_is_checked(tmp_path):
 
 def test_nms_in_the_graph_equals_yoloz_nms(trained_run, tmp_path):
     from yoloz import Predictor
-    from yoloz.evaluate import load_for_inference
     from yoloz.export import check_images, nms_disagreement
+    from yoloz.loading import load_for_inference
     from yoloz.ops import non_max_suppression
 
     result = export(
@@ -200,7 +202,7 @@ def test_nms_disagreement_ignores_the_order_of_ties():
 
 
 def test_the_check_fails_loudly_when_the_runtime_differs(tmp_path, monkeypatch):
-    from yoloz import runtime as runtime_module
+    from yoloz.export import runtime as runtime_module
 
     original = runtime_module.OnnxRuntimeModel.forward
     monkeypatch.setattr(
@@ -271,7 +273,7 @@ def test_cli_exports_a_checkpoint_beside_it(trained_run, tmp_path):
     assert f"-> {folder / 'model.onnx'}" in done.stdout and "(passed)" in done.stdout
     meta, model_file = read_metadata(folder)
     assert model_file == folder / "model.onnx"
-    assert meta["img_size"] == 64 and meta["input_shape"] == [1, 3, 64, 64]
+    assert meta["img_size"] == 64 and meta["input_shape"] == [None, 3, None, None]  # dynamic
     assert meta["model"] == "yolov5_n" and meta["source"]["checkpoint"] == str(ckpt)
     import hashlib
 
@@ -293,8 +295,30 @@ def test_cli_bad_input_is_one_line(tmp_path):
     assert json  # the module's imports are used above
 
 
-def test_yoloz_export_is_the_export_function(tmp_path):
+def test_import_yoloz_reaches_the_export_function(tmp_path):
     import yoloz
 
-    result = yoloz.export(model="yolov5_n", img_size=64, out=tmp_path / "e", check=False)
+    result = yoloz.export.export(model="yolov5_n", img_size=64, out=tmp_path / "e", check=False)
     assert result.model_file.is_file() and yoloz.export.export is export
+    assert not callable(yoloz.export)  # the subpackage, not a function in disguise
+
+
+def test_one_table_names_every_format_and_backend():
+    from yoloz.export.formats import ALL_BACKENDS, BACKENDS, FORMATS, MODEL_SUFFIXES
+    from yoloz.export.runtime import RUNTIMES
+
+    assert set(RUNTIMES) == set(BACKENDS) and ("torch", *BACKENDS) == ALL_BACKENDS
+    for name, fmt in FORMATS.items():
+        assert fmt.name == name and name in BACKENDS[fmt.backend].formats
+    assert len({f.model_file for f in FORMATS.values()}) == len(FORMATS)
+    assert {".onnx", ".torchscript", ".xml", ".engine"} == MODEL_SUFFIXES
+    for backend in BACKENDS.values():
+        assert all(f in FORMATS for f in backend.formats)
+
+
+def test_the_default_export_is_dynamic_and_in_graph_nms_fixes_the_shape(tmp_path):
+    plain = export(model="yolov5_n", img_size=64, out=tmp_path / "d", check=False)
+    assert plain.metadata["dynamic"] is True
+    assert plain.metadata["input_shape"] == [None, 3, None, None]
+    graph = export(model="yolov5_n", img_size=64, nms=True, out=tmp_path / "n", check=False)
+    assert graph.metadata["dynamic"] is False and graph.metadata["input_shape"] == [1, 3, 64, 64]

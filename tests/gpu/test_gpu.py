@@ -18,7 +18,7 @@ pytestmark = [
 
 
 def _train(overrides, out):
-    from yoloz.cli.train import train_from_overrides
+    from yoloz.tasks.api import train_from_overrides
 
     return train_from_overrides(overrides, output_dir=out)
 
@@ -106,8 +106,7 @@ def test_fp16_latency_eager_and_cuda_graphs():
 
 def test_tensorrt_export_passes_its_self_check(tmp_path):
     pytest.importorskip("tensorrt")
-    from yoloz.export import export
-    from yoloz.runtime import load_runtime
+    from yoloz.export import export, load_runtime
 
     result = export(
         model="yolov5_n", format="tensorrt", half=True, img_size=640, device="cuda", out=tmp_path
@@ -122,8 +121,7 @@ def test_onnx_export_runs_on_cuda_provider(tmp_path):
     ort = pytest.importorskip("onnxruntime")
     if "CUDAExecutionProvider" not in ort.get_available_providers():
         pytest.skip("onnxruntime without the CUDA provider (pip install onnxruntime-gpu)")
-    from yoloz.export import export
-    from yoloz.runtime import load_runtime
+    from yoloz.export import export, load_runtime
 
     export(model="yolov5_n", img_size=320, out=tmp_path, device="cpu")
     runtime = load_runtime(tmp_path, device="cuda")
@@ -133,7 +131,7 @@ def test_onnx_export_runs_on_cuda_provider(tmp_path):
 def test_deterministic_gpu_runs_repeat(tmp_path):
     """``trainer.deterministic=true`` on a GPU: two short fp32 runs of a seed end with equal
     weights (the README states what the setting costs and what stays nondeterministic)."""
-    from yoloz.cli.train import train_from_overrides
+    from yoloz.tasks.api import train_from_overrides
 
     overrides = [
         "experiment=none",

@@ -1,6 +1,7 @@
 import torch
 
 from yoloz.metrics import DetectionConfusionMatrix
+from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES
 
 
 def test_confusion_counts_matches_misses_and_false_alarms():
@@ -35,3 +36,8 @@ def test_confusion_empty_images():
     )
     m = cm.compute()
     assert m.sum() == 1 and m[3, 2] == 1
+
+
+def test_default_thresholds_are_the_detection_settings():
+    cm = DetectionConfusionMatrix(num_classes=2)
+    assert (cm.conf_thres, cm.iou_thres) == (DETECT_CONF_THRES, DETECT_IOU_THRES) == (0.25, 0.45)

@@ -4,8 +4,10 @@ from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 
 import yoloz
+from yoloz.config import read_option
 from yoloz.errors import ConfigError
 from yoloz.models import build_model, build_model_from_config, component_configs, model_config
+from yoloz.models.builder import SCALE_GROUP, scales
 from yoloz.registry import BACKBONES, HEADS, NECKS, RegistryError
 
 YOLOV5_PARAMS = {
@@ -33,6 +35,47 @@ YOLOZ_TABLE_1 = {  # neck, anchors per level; all DenseNet with the exclusive P2
 
 def n_params(model: torch.nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+# The next scale's multiples ("deep"/"wide"); past X the study extrapolates.
+NEXT_SCALES = {"n": SCALES["s"], "s": SCALES["m"], "m": SCALES["l"], "l": SCALES["x"]}
+NEXT_SCALES["x"] = (1.67, 1.5)
+
+
+def test_the_scale_table_holds_the_studys_multiples_smallest_first():
+    table = scales()
+    assert [scale.name for scale in table] == list(SCALES)
+    for scale in table:
+        assert (scale.depth_multiple, scale.width_multiple) == SCALES[scale.name]
+        assert (scale.next_depth_multiple, scale.next_width_multiple) == NEXT_SCALES[scale.name]
+
+
+@pytest.mark.parametrize("scale", scales(), ids=lambda scale: scale.name)
+def test_presets_and_study_multiples_agree_with_the_scale_table(scale):
+    for family in ("yolov5", "yoloz"):
+        config = model_config(f"{family}_{scale.name}")
+        assert (config["depth_multiple"], config["width_multiple"]) == (
+            scale.depth_multiple,
+            scale.width_multiple,
+        )
+    deep = read_option("model/multiples", f"deep_{scale.name}")
+    wide = read_option("model/multiples", f"wide_{scale.name}")
+    assert (deep["depth_multiple"], deep["width_multiple"]) == (
+        scale.next_depth_multiple,
+        scale.width_multiple,
+    )
+    assert (wide["depth_multiple"], wide["width_multiple"]) == (
+        scale.depth_multiple,
+        scale.next_width_multiple,
+    )
+
+
+def test_a_scale_file_with_other_keys_is_an_error(monkeypatch):
+    import yoloz.models.builder as builder
+
+    monkeypatch.setattr(builder, "read_option", lambda group, name: {"name": name, "depth": 1})
+    with pytest.raises(ConfigError, match=f"{SCALE_GROUP}/n.yaml: needs exactly name, depth"):
+        builder._read_scale("n")
 
 
 def test_presets_are_listed():

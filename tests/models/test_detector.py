@@ -6,6 +6,7 @@ import torch
 
 from yoloz.errors import ConfigError
 from yoloz.models import build_model_from_config, size_divisibility
+from yoloz.models.detector import size_divisibility_of
 from yoloz.registry import BACKBONES, HEADS, NECKS, RegistryError
 
 LEVEL_SETS = [[3, 4, 5], [2, 3, 4, 5], [2, 3, 4]]
@@ -101,6 +102,11 @@ def test_a_model_without_a_p5_head_still_needs_multiples_of_32(n_config):
     assert max(model.strides) == 16 and model.size_divisibility == 32
     with torch.no_grad(), pytest.raises(RuntimeError, match="Sizes of tensors must match"):
         model.head(model.neck(model.backbone(torch.rand(1, 3, 48, 48))))  # a multiple of 16
+
+
+def test_one_formula_gives_the_multiple_of_the_deepest_map():
+    assert size_divisibility_of([2, 3, 4, 5]) == size_divisibility_of([5, 3]) == 32
+    assert size_divisibility_of([3, 4]) == 16  # a network whose deepest map is P4
 
 
 def test_size_divisibility_of_a_config_before_any_model():

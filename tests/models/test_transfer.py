@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from types import SimpleNamespace
 
 import pytest
@@ -10,24 +11,32 @@ import torch
 
 import yoloz
 from yoloz.checkpoint import to_plain
-from yoloz.cli.train import compose_config
 from yoloz.errors import CheckpointError
 from yoloz.models import init_from
+from yoloz.module import YoloZModule
+from yoloz.tasks.api import compose_config
 from yoloz.tasks.build import build_module
-
-TINY = ["experiment=none", "model=yolov5_n", "img_size=64", "batch_size=4", "nominal_batch_size=4"]
-
-
-def tiny_module(num_classes: int, *overrides: str):
-    cfg = compose_config([*TINY, *overrides], "/tmp/unused")
-    names = [f"c{i}" for i in range(num_classes)]
-    return build_module(cfg, SimpleNamespace(num_classes=num_classes, class_names=names))
 
 
 @pytest.fixture(scope="module")
-def source_ckpt(tmp_path_factory):
+def built_module(tiny_overrides) -> Callable[..., YoloZModule]:
+    """``built_module(num_classes, *overrides)``: `build_module` over the composed tiny config.
+
+    The plain recipe (``experiment=none``) under ``tiny_overrides``; no data is read.
+    """
+
+    def build(num_classes: int, *overrides: str) -> YoloZModule:
+        cfg = compose_config([*tiny_overrides, "experiment=none", *overrides], "/tmp/unused")
+        names = [f"c{i}" for i in range(num_classes)]
+        return build_module(cfg, SimpleNamespace(num_classes=num_classes, class_names=names))
+
+    return build
+
+
+@pytest.fixture(scope="module")
+def source_ckpt(tmp_path_factory, built_module):
     """A yoloz checkpoint (3 classes) whose EMA weights differ from its raw weights."""
-    module = tiny_module(3)
+    module = built_module(3)
     with torch.no_grad():
         for param in module.ema.module.parameters():
             param.add_(0.5)
@@ -71,9 +80,9 @@ def test_anchors_kept_when_the_layouts_differ(source_ckpt):
     assert "anchors: the new model's" in report.line()
 
 
-def test_build_module_init_from_sets_model_and_ema(source_ckpt):
+def test_build_module_init_from_sets_model_and_ema(source_ckpt, built_module):
     path, source = source_ckpt
-    module = tiny_module(3, f"init_from={path}")
+    module = built_module(3, f"init_from={path}")
     expected = source.ema.module.state_dict()
     for part in (module.model, module.ema.module):
         state = part.state_dict()

@@ -1,4 +1,5 @@
 import csv
+import json
 import math
 import os
 import subprocess
@@ -216,3 +217,19 @@ def test_failed_sweep_jobs_are_listed_once(tmp_path, write_run, model_cfg):
         len(report.runs) == 1
         and "Failed jobs" not in build_report([sweep / "0"], tmp_path / "o2").markdown
     )
+
+
+def test_latencies_measured_under_load_are_flagged(tmp_path, write_run, model_cfg, capsys):
+    write_run(tmp_path / "quiet", model_cfg("s"), 0.90, 0.80, 100.0)
+    loaded = write_run(tmp_path / "busy", model_cfg("s", neck="fpn"), 0.95, 0.85, 900.0)
+    results = json.loads(loaded.read_text())
+    results["latency"].update(under_load=True, host_other_share=0.6, threads=2)
+    loaded.write_text(json.dumps(results))
+    report = build_report([tmp_path], tmp_path / "out")
+    assert [run.latency_under_load for run in sorted(report.runs, key=lambda r: r.name)] == [
+        True,
+        False,
+    ]
+    note = "Latency measured under load (other processes used the cores) in 1 of 2 runs"
+    assert note in (tmp_path / "out" / "ablation.md").read_text() and "busy" in report.markdown
+    assert note in capsys.readouterr().err

@@ -5,8 +5,12 @@ from pathlib import Path
 
 import pytest
 
+from yoloz.metrics import keys
 from yoloz.report import collect_runs
+from yoloz.report.collect import METRIC_KEYS, VALUE_KEYS
 from yoloz.report.table import (
+    HEADLINE_COLUMNS,
+    NUMERIC_COLUMNS,
     RESULTS_COLUMNS,
     aggregate,
     as_mapping,
@@ -159,3 +163,27 @@ def test_headline_is_left_out_without_both_models(noisy):
     rows = aggregate(noisy)
     assert headline_markdown(rows) == ""
     assert "## Headline" not in report_markdown(rows)
+
+
+def test_the_report_columns_are_the_metrics_published_keys():
+    published = {keys.MAP50, keys.MAP, keys.MAP50_SUBSET, keys.MAP50_SMALL_SUBSET}
+    published |= {*keys.MAP50_BY_SIZE, *keys.MAP50_BY_SIZE_INPUT}
+    assert set(METRIC_KEYS) == published
+    assert set(NUMERIC_COLUMNS) <= set(VALUE_KEYS)
+    assert [c for c in NUMERIC_COLUMNS if c in METRIC_KEYS] == [
+        keys.MAP50,
+        *keys.MAP50_BY_SIZE,
+        keys.MAP50_SMALL_INPUT,
+        keys.MAP50_SUBSET,
+        keys.MAP,
+    ]
+    headline = [key for key, _, _ in HEADLINE_COLUMNS if key in METRIC_KEYS]
+    assert headline == [
+        keys.MAP50,
+        *keys.MAP50_BY_SIZE,
+        *keys.MAP50_BY_SIZE_INPUT,
+        keys.MAP50_SUBSET,
+        keys.MAP,
+    ]
+    labels = [label for key, label, _ in HEADLINE_COLUMNS if key in keys.MAP50_BY_SIZE]
+    assert labels == list(keys.SIZE_BINS)

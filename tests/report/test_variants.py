@@ -160,3 +160,17 @@ def test_recipe_membership_follows_the_yoloz_presets(variant, scale, expected):
     from yoloz.report.variants import recipe_membership
 
     assert recipe_membership(variant, scale) == expected
+
+
+def test_the_scales_are_the_scale_table_in_order():
+    from yoloz.models.builder import scales
+
+    assert list(variants.SCALES) == ["n", "s", "m", "l", "x"]
+    for scale in scales():
+        assert variants.SCALES[scale.name] == (scale.depth_multiple, scale.width_multiple)
+        assert variants.NEXT_MULTIPLES[scale.name] == (
+            scale.next_depth_multiple,
+            scale.next_width_multiple,
+        )
+    assert variants.NEXT_MULTIPLES["s"] == variants.SCALES["m"]  # "deep"/"wide": the next scale's
+    assert [variants.scale_order(s) for s in ("n", "x", "?")] == [0, 4, 5]

@@ -74,7 +74,7 @@ def test_compose_marks_misses(compare_detections):
 
 
 def test_read_ground_truth_the_yolo_way(compare_detections, tmp_path):
-    from yoloz.inference import SourceError
+    from yoloz.sources import SourceError
 
     image = tmp_path / "set" / "images" / "a.jpg"
     image.parent.mkdir(parents=True)

@@ -3,7 +3,7 @@ import json
 import yaml
 from omegaconf import OmegaConf
 
-from yoloz.cli.train import compose_config
+from yoloz.tasks.api import compose_config
 
 
 def test_plan_runs_the_headline_seeds_then_every_variant_once(cpu_study):

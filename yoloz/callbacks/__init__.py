@@ -20,6 +20,7 @@ from yoloz.callbacks.progress import EpochProgressBar
 from yoloz.callbacks.results import ResultsCallback, plot_results, read_results
 from yoloz.callbacks.run_plots import LabelsPlot, TestBatchPlot, TrainBatchPlot, batch_mosaic
 from yoloz.callbacks.summary import DetectorSummary
+from yoloz.callbacks.test_outputs import TestOutputsCallback
 
 __all__ = [
     "AutoAnchor",
@@ -30,6 +31,7 @@ __all__ = [
     "InterruptCheckpoint",
     "LabelsPlot",
     "LatencyCallback",
+    "TestOutputsCallback",
     "ResultsCallback",
     "RunCheckpoint",
     "SizeBinnedMAPCallback",

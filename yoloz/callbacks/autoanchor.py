@@ -25,7 +25,7 @@ import lightning as L
 import numpy as np
 import torch
 
-from yoloz.autoanchor import check_autoanchor
+from yoloz.autoanchor import check_and_fit_anchors, check_autoanchor
 from yoloz.checkpoint import ANCHORS_FILE, to_plain, write_anchors_yaml
 
 log = logging.getLogger(__name__)
@@ -131,8 +131,6 @@ class AutoAnchor(L.Callback):
             ``(anchors, report)``: the new ``[L, A, 2]`` float32 anchors, or None to keep the
             current ones, and the plain report of `yoloz.autoanchor.check_and_fit_anchors`.
         """
-        from yoloz.autoanchor import check_and_fit_anchors
-
         settings = self.settings(pl_module)
         current = pl_module.model.head.anchors.detach().cpu().numpy()
         anchors, report = check_and_fit_anchors(

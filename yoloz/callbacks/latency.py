@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import copy
-import platform
+import itertools
+import logging
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import lightning as L
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from yoloz.host import HostLoad, cpu_model
+from yoloz.models.summary import count_gflops
 from yoloz.ops import (
     EVAL_CONF_THRES,
     EVAL_IOU_THRES,
@@ -20,7 +23,31 @@ from yoloz.ops import (
     EVAL_MULTI_LABEL,
     non_max_suppression,
 )
-from yoloz.runtime import RuntimeModel
+
+
+@runtime_checkable
+class RuntimeModel(Protocol):
+    """What the callback needs of an exported model (`yoloz.export.runtime.RuntimeModel`).
+
+    It is timed as it is (fused, in its own precision); its parameter and FLOP counts come
+    from the export's metadata.
+    """
+
+    backend: str
+    precision: str
+    metadata: dict[str, Any]
+    device: torch.device
+
+    def __call__(self, images: Tensor) -> Tensor:
+        """Decoded ``[B, N, 5 + nc]`` predictions of float ``[B, 3, H, W]`` images."""
+        ...
+
+    def device_label(self) -> str:
+        """The device it runs on, in words."""
+        ...
+
+
+log = logging.getLogger(__name__)
 
 WHEN = ("start", "end")
 PHASES = ("preprocess", "inference", "nms", "total")
@@ -137,8 +164,9 @@ class LatencyCallback(L.Callback):
     def model_to_time(self, pl_module: L.LightningModule) -> nn.Module | RuntimeModel:
         """The model the module evaluates (``eval_model``), or ``model`` with ``use_ema=False``.
 
-        An exported model (`yoloz.runtime.RuntimeModel`, as a `yoloz.runtime.RuntimeModule`
-        evaluates) is timed as it is: already fused, in its own precision.
+        An exported model (`yoloz.export.runtime.RuntimeModel`, as a
+        `yoloz.export.runtime.RuntimeModule` evaluates) is timed as it is: already fused, in its
+        own precision.
 
         Raises:
             TypeError: the module does not offer that model as an ``nn.Module``.
@@ -165,7 +193,7 @@ class LatencyCallback(L.Callback):
 
         Args:
             model: the detector (left untouched; a fused copy is timed), or an exported
-                `yoloz.runtime.RuntimeModel` (timed as it is, in its own precision).
+                `yoloz.export.runtime.RuntimeModel` (timed as it is, in its own precision).
             images: uint8 images, letterboxed to the test size.
             device: where to run.
 
@@ -199,16 +227,24 @@ class LatencyCallback(L.Callback):
         sync: Callable[[], None] = (lambda: torch.cuda.synchronize(device)) if on_gpu else _no_op
         dtype = torch.float16 if half and backend == "torch" else torch.float32
         samples = {phase: [] for phase in PHASES}
-        stream = _chain_first(first, images)
-        with torch.no_grad():
-            for i in range(self.warmup + self.num_images):
-                image = next(stream)
+        # Decoded before the clock starts, so loader workers do not share the cores with it.
+        pool = list(itertools.islice(_chain_first(first, images), self.warmup + self.num_images))
+        with torch.no_grad(), HostLoad() as load:
+            for i, image in enumerate(pool):
                 times = self._time_one(timed, image, device, dtype, sync)
                 if i >= self.warmup:
                     for phase, value in zip(PHASES, times, strict=True):
                         samples[phase].append(value)
         results = self._summarise(samples, params, gflops, size, device, half, batchnorm_layers)
         results.update(precision=precision, backend=backend)
+        results.update(load.describe(torch.get_num_threads()))
+        if load.under_load:
+            log.warning(
+                "latency measured under load: other processes used %.0f%% of the %s cores "
+                "while it was timed; the figure is not comparable",
+                100 * float(load.other_share or 0.0),
+                results["cpu_count"],
+            )
         if isinstance(model, RuntimeModel):
             results.update(device=model.device_label(), memory_format="runtime", fused=True)
         return results
@@ -300,20 +336,8 @@ def _no_op() -> None:
 
 
 def _gflops(model: nn.Module, size: tuple[int, int]) -> float:
-    """GFLOPs of one forward pass at ``size`` through the model summary's counter."""
-    try:
-        from yoloz.models.summary import count_gflops
-    except ImportError:
-        count_gflops = None
-    if count_gflops is not None:
-        return float(count_gflops(model, size))
-    from torch.utils.flop_counter import FlopCounterMode
-
-    param = next(model.parameters())
-    counter = FlopCounterMode(display=False)
-    with counter, torch.no_grad():
-        model(torch.zeros(1, 3, *size, device=param.device, dtype=param.dtype))
-    return counter.get_total_flops() / 1e9
+    """GFLOPs of one forward pass at ``size`` (the model summary's counter)."""
+    return float(count_gflops(model, size))
 
 
 def _images_of(loader: Any) -> Iterator[Tensor]:
@@ -339,8 +363,7 @@ def device_name(device: torch.device) -> str:
     """A readable device description (GPU model, or CPU model and thread count)."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    cpu = platform.processor() or platform.machine() or "CPU"
-    return f"CPU {cpu} ({torch.get_num_threads()} threads)"
+    return f"CPU {cpu_model()} ({torch.get_num_threads()} threads)"
 
 
 def format_latency(results: dict[str, Any]) -> str:
@@ -361,4 +384,7 @@ def format_latency(results: dict[str, Any]) -> str:
         f"  FPS {results['fps']:.1f}, {results['params']:,} parameters, "
         f"{results['gflops']:.3g} GFLOPs"
     )
+    if results.get("under_load"):
+        share = 100 * float(results.get("host_other_share") or 0.0)
+        lines.append(f"  UNDER LOAD: other processes used {share:.0f}% of the cores meanwhile")
     return "\n".join(lines)

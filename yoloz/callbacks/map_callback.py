@@ -12,10 +12,22 @@ from torch import Tensor
 
 from yoloz.checkpoint import to_plain
 from yoloz.metrics import DetectionConfusionMatrix, SizeBinnedMAP
-from yoloz.metrics.size_binned_map import DEFAULT_AREA_EDGES
-from yoloz.ops import boxes_to_input
-
-FRAMES = ("original", "input")
+from yoloz.metrics.keys import (
+    AP50_PER_CLASS,
+    AP_PER_CLASS,
+    AREA_EDGES,
+    FRAMES,
+    INPUT_FRAME,
+    MAP,
+    MAP50,
+    ORIGINAL_FRAME,
+    PRECISION,
+    RECALL,
+    SUBSET_SUFFIX,
+    result_key,
+)
+from yoloz.metrics.size_binned_map import COCO_MAX_DETECTIONS
+from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES, boxes_to_input
 
 
 class SizeBinnedMAPCallback(L.Callback):
@@ -54,13 +66,14 @@ class SizeBinnedMAPCallback(L.Callback):
     Args:
         class_subset: class names or indices averaged again into the ``*_subset`` keys.
         max_detections: last entry of COCO's maxDets.
-        area_edges: size-bin edges in squared pixels.
+        area_edges: size-bin edges in squared pixels (default `yoloz.metrics.keys.AREA_EDGES`).
         bin_names: names of the bins (default small/medium/large).
-        frame: "original" (default, COCO convention) or "input" pixels for the size bins.
+        frame: "original" (default, COCO convention) or "input" pixels for the size bins
+            (`yoloz.metrics.keys.FRAMES`).
         both_frames: also bin the test results in the other frame (keys ``*_<frame>``).
         plot_dir: folder for the test plots; None writes none.
-        confusion_conf: score threshold of the confusion matrix.
-        confusion_iou: IoU threshold of the confusion matrix.
+        confusion_conf: score threshold of the confusion matrix (default detection's).
+        confusion_iou: IoU threshold of the confusion matrix (default detection's NMS IoU).
         print_table: print the results table after testing.
         log_per_class: also log AP@0.5 of each class.
     """
@@ -68,14 +81,14 @@ class SizeBinnedMAPCallback(L.Callback):
     def __init__(
         self,
         class_subset: Sequence[str | int] | None = None,
-        max_detections: int = 100,
-        area_edges: Sequence[float] = DEFAULT_AREA_EDGES,
+        max_detections: int = COCO_MAX_DETECTIONS,
+        area_edges: Sequence[float] = AREA_EDGES,
         bin_names: Sequence[str] | None = None,
-        frame: str = "original",
+        frame: str = ORIGINAL_FRAME,
         both_frames: bool = True,
         plot_dir: str | Path | None = None,
-        confusion_conf: float = 0.25,
-        confusion_iou: float = 0.45,
+        confusion_conf: float = DETECT_CONF_THRES,
+        confusion_iou: float = DETECT_IOU_THRES,
         print_table: bool = True,
         log_per_class: bool = True,
     ) -> None:
@@ -141,10 +154,10 @@ class SizeBinnedMAPCallback(L.Callback):
 
     def _update(self, stage: str, outputs: Any, batch: Any) -> None:
         preds, target = _check_outputs(outputs, stage)
-        framed = {"original": (preds, target)}
-        if self.frame == "input" or self._other_frame_key(stage):
+        framed = {ORIGINAL_FRAME: (preds, target)}
+        if self.frame == INPUT_FRAME or self._other_frame_key(stage):
             metas = batch["meta"]
-            framed["input"] = (
+            framed[INPUT_FRAME] = (
                 [_to_input_frame(p, m) for p, m in zip(preds, metas, strict=True)],
                 [_to_input_frame(t, m) for t, m in zip(target, metas, strict=True)],
             )
@@ -164,13 +177,13 @@ class SizeBinnedMAPCallback(L.Callback):
             bins = set(metric.bin_names)
             for key, value in self._metrics[other].compute().items():
                 if bins & set(key.split("_")):
-                    results[f"{key}_{self.other_frame}"] = value.detach().cpu()
+                    results[result_key(key, frame=self.other_frame)] = value.detach().cpu()
         self.results[stage] = results
         self.details[stage] = metric.details
         scalars = {f"{stage}/{k}": float(v) for k, v in results.items() if v.numel() == 1}
         scalars = {k: v for k, v in scalars.items() if not k.startswith(f"{stage}/ap")}
         if self.log_per_class:
-            ap50 = results["ap50_per_class"].reshape(-1).tolist()
+            ap50 = results[AP50_PER_CLASS].reshape(-1).tolist()
             for name, value in zip(metric.class_names, ap50, strict=True):
                 scalars[f"{stage}/ap50_{name}"] = float(value)
         # Values are already gathered across processes by the metric.
@@ -239,9 +252,9 @@ class SizeBinnedMAPCallback(L.Callback):
         out: dict[str, Any] = to_plain(results)
         details = self.details.get(stage, {})
         names = details.get("class_names", [])
-        if "ap50_per_class" in results and names:
-            ap50 = results["ap50_per_class"].reshape(-1).tolist()
-            ap = results["ap_per_class"].reshape(-1).tolist()
+        if AP50_PER_CLASS in results and names:
+            ap50 = results[AP50_PER_CLASS].reshape(-1).tolist()
+            ap = results[AP_PER_CLASS].reshape(-1).tolist()
             out["per_class"] = {
                 n: {"ap50": a50, "ap": a, "num_gt": int(g)}
                 for n, a50, a, g in zip(names, ap50, ap, details["num_gt_per_class"], strict=True)
@@ -305,25 +318,27 @@ def results_rows(results: Mapping[str, Any], details: Mapping[str, Any]) -> list
     names = list(details["class_names"])
     counts = [int(c) for c in torch.as_tensor(details["num_gt_per_class"]).tolist()]
 
+    columns = (PRECISION, RECALL, MAP50, *[result_key(MAP50, b) for b in bins], MAP)
+
     def summary(label: str, suffix: str, labels: int) -> dict[str, Any]:
         row: dict[str, Any] = {"class": label, "labels": labels}
-        for key in ("precision", "recall", "map50", *[f"map50_{b}" for b in bins], "map"):
+        for key in columns:
             row[key] = float(results[f"{key}{suffix}"])
         return row
 
     rows = [summary("all", "", sum(counts))]
     subset = list(details.get("subset_indices", []))
     if subset:
-        rows.append(summary("subset", "_subset", sum(counts[i] for i in subset)))
-    ap50 = torch.as_tensor(results["ap50_per_class"]).reshape(-1).tolist()
-    ap = torch.as_tensor(results["ap_per_class"]).reshape(-1).tolist()
+        rows.append(summary("subset", SUBSET_SUFFIX, sum(counts[i] for i in subset)))
+    ap50 = torch.as_tensor(results[AP50_PER_CLASS]).reshape(-1).tolist()
+    ap = torch.as_tensor(results[AP_PER_CLASS]).reshape(-1).tolist()
     per_bin = torch.as_tensor(details["ap50_per_class_bin"]).tolist()
     for k, name in enumerate(names):
-        row = {"class": name, "labels": counts[k], "precision": None, "recall": None}
-        row["map50"] = ap50[k]
+        row = {"class": name, "labels": counts[k], PRECISION: None, RECALL: None}
+        row[MAP50] = ap50[k]
         for b, bin_name in enumerate(bins):
-            row[f"map50_{bin_name}"] = per_bin[k][b]
-        row["map"] = ap[k]
+            row[result_key(MAP50, bin_name)] = per_bin[k][b]
+        row[MAP] = ap[k]
         rows.append(row)
     return rows
 

@@ -18,6 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from torch import Tensor
 
+from yoloz.metrics.keys import AP50_PER_CLASS, MAP50, result_key
 from yoloz.viz import class_colors, to_hex
 
 PR_CURVES_PNG = "pr_curves.png"
@@ -130,21 +131,17 @@ def plot_map_by_size(
     """
     bins = ["all", *details["bin_names"]]
     names = list(details["class_names"])
-    per_class_all = results["ap50_per_class"].reshape(-1).tolist()
+    per_class_all = results[AP50_PER_CLASS].reshape(-1).tolist()
     per_bin = np.asarray(details["ap50_per_class_bin"], dtype=float)
-    series: list[tuple[str, list[float], str]] = [
-        (
-            "all classes",
-            [float(results["map50"])] + [float(results[f"map50_{b}"]) for b in bins[1:]],
-            "black",
-        )
-    ]
+
+    def by_size(subset: bool) -> list[float]:
+        sizes = [None, *bins[1:]]
+        return [float(results[result_key(MAP50, size, subset=subset)]) for size in sizes]
+
+    series: list[tuple[str, list[float], str]] = [("all classes", by_size(False), "black")]
     if details.get("subset_indices"):
         subset = ", ".join(names[i] for i in details["subset_indices"])
-        values = [float(results["map50_subset"])] + [
-            float(results[f"map50_{b}_subset"]) for b in bins[1:]
-        ]
-        series.append((f"subset ({subset})", values, "0.5"))
+        series.append((f"subset ({subset})", by_size(True), "0.5"))
     for k, (name, colour) in enumerate(zip(names, _colours(names), strict=True)):
         series.append((name, [per_class_all[k], *per_bin[k].tolist()], colour))
 

@@ -19,23 +19,28 @@ from typing import Any
 import lightning as L
 from lightning.pytorch.trainer.states import TrainerFn
 
+from yoloz.metrics.keys import (
+    MAP,
+    MAP50,
+    MAP50_BY_SIZE,
+    MAP50_LARGE,
+    MAP50_MEDIUM,
+    MAP50_SMALL,
+    PRECISION,
+    RECALL,
+)
+
 RESULTS_CSV = "results.csv"
 RESULTS_PNG = "results.png"
 
 TRAIN_LOSSES = ("box", "obj", "cls")
+#: The size-binned mAP's figures of a row (`yoloz.metrics.keys`), in column order.
+VAL_METRICS = (PRECISION, RECALL, MAP50, MAP, *MAP50_BY_SIZE)
 
 #: (column, logged metric) of the val part of a row, after the train losses.
 VAL_COLUMNS = (
-    ("val/box_loss", "val/box_loss"),
-    ("val/obj_loss", "val/obj_loss"),
-    ("val/cls_loss", "val/cls_loss"),
-    ("precision", "val/precision"),
-    ("recall", "val/recall"),
-    ("map50", "val/map50"),
-    ("map", "val/map"),
-    ("map50_small", "val/map50_small"),
-    ("map50_medium", "val/map50_medium"),
-    ("map50_large", "val/map50_large"),
+    *((f"val/{name}_loss", f"val/{name}_loss") for name in TRAIN_LOSSES),
+    *((key, f"val/{key}") for key in VAL_METRICS),
 )
 
 
@@ -98,10 +103,9 @@ def format_epoch_line(row: Mapping[str, Any], max_epochs: int | None) -> str:
         return "-" if math.isnan(value) else f"{value:.4f}"
 
     return (
-        f"Epoch {int(row['epoch']) + 1}{total}: val mAP@0.5 {fmt('map50')}, "
-        f"mAP@0.5:0.95 {fmt('map')}, small/medium/large {fmt('map50_small')}/"
-        f"{fmt('map50_medium')}/{fmt('map50_large')}, P {fmt('precision')}, "
-        f"R {fmt('recall')}"
+        f"Epoch {int(row['epoch']) + 1}{total}: val mAP@0.5 {fmt(MAP50)}, "
+        f"mAP@0.5:0.95 {fmt(MAP)}, small/medium/large {fmt(MAP50_SMALL)}/"
+        f"{fmt(MAP50_MEDIUM)}/{fmt(MAP50_LARGE)}, P {fmt(PRECISION)}, R {fmt(RECALL)}"
     )
 
 

@@ -16,6 +16,8 @@ from typing import Any
 import lightning as L
 import numpy as np
 
+from yoloz.ops import DETECT_CONF_THRES, boxes_to_input
+
 log = logging.getLogger(__name__)
 
 LABELS_PNG = "labels.png"
@@ -159,8 +161,6 @@ def prediction_rows(preds: Any, meta: Any, width: int, height: int, conf: float)
     """
     import torch
 
-    from yoloz.ops import boxes_to_input
-
     rows = []
     for i, (pred, info) in enumerate(zip(preds, meta, strict=True)):
         scores = torch.as_tensor(pred["scores"]).detach().cpu().float().reshape(-1)
@@ -188,13 +188,18 @@ class TestBatchPlot(L.Callback):
         dirpath: The output folder.
         num_batches: How many of the first test batches to draw.
         max_images: Images per mosaic.
-        conf: Predictions drawn are those scoring above this.
+        conf: Predictions drawn are those scoring above this (default: detection's threshold,
+            `yoloz.ops.DETECT_CONF_THRES`).
     """
 
     __test__ = False  # not a pytest class
 
     def __init__(
-        self, dirpath: str | Path, num_batches: int = 3, max_images: int = 16, conf: float = 0.25
+        self,
+        dirpath: str | Path,
+        num_batches: int = 3,
+        max_images: int = 16,
+        conf: float = DETECT_CONF_THRES,
     ) -> None:
         self.dirpath = Path(dirpath)
         self.num_batches = num_batches

@@ -14,6 +14,9 @@ import lightning as L
 from lightning.pytorch.callbacks import ModelSummary
 from lightning.pytorch.utilities.rank_zero import rank_zero_info
 
+from yoloz.models.summary import count_gflops
+from yoloz.ops import DEFAULT_IMG_SIZE
+
 log = logging.getLogger(__name__)
 
 
@@ -23,13 +26,11 @@ def summary_title(pl_module: L.LightningModule) -> tuple[str, float]:
     Reads ``hparams.model.name`` and ``hparams.img_size`` (`yoloz.module.YoloZModule`) and
     counts the GFLOPs of ``pl_module.model`` (the module itself when it has none).
     """
-    from yoloz.models.summary import count_gflops
-
     hparams = getattr(pl_module, "hparams", {})
     model_cfg = hparams.get("model") or {}
     name = model_cfg.get("name") if hasattr(model_cfg, "get") else None
     name = name or type(pl_module).__name__
-    img_size = int(hparams.get("img_size") or 640)
+    img_size = int(hparams.get("img_size") or DEFAULT_IMG_SIZE)
     model = getattr(pl_module, "model", pl_module)
     try:
         gflops = float(count_gflops(model, img_size))

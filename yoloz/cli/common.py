@@ -1,6 +1,9 @@
-"""What the commands share: command-line conveniences, the quickstart choice, quiet warnings.
+"""What the commands share: quiet warnings, one-line errors, failed sweep jobs, loader workers.
 
-Commands import the package and this module only; the work itself lives in `yoloz.tasks`.
+Commands import the package and this module only; the work itself lives in `yoloz.tasks`. The
+command-line conveniences (``data=<file>.yaml``, ``slice=true``) are
+`yoloz.config.normalise_overrides`, imported here for the commands; the quickstart choice of
+``yoloz-train`` is `yoloz.tasks.api.quickstart_overrides`, which the Python API applies too.
 """
 
 from __future__ import annotations
@@ -14,10 +17,11 @@ import multiprocessing
 import os
 import sys
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from yoloz.config import hydra_job, is_multirun, normalise_overrides
 from yoloz.errors import TRACEBACK_ENV, USER_ERRORS, report_errors
 
 __all__ = [
@@ -25,113 +29,12 @@ __all__ = [
     "fit_loader_workers_to_launcher",
     "is_multirun",
     "normalise_overrides",
-    "quickstart_overrides",
     "quiet_expected_warnings",
     "record_failed_job",
     "report_errors",
 ]
 
 log = logging.getLogger(__name__)
-
-DATA_FILE_SUFFIXES = (".yaml", ".yml")
-
-DATA_FILE_OPTION = "yolo"
-
-DATA_FILE_KEY = "path"
-
-#: The sliced-inference node of ``yoloz-detect`` and ``yoloz-test`` (``slice=true``).
-SLICE_KEY = "slice"
-
-
-def normalise_overrides(overrides: Sequence[str]) -> list[str]:
-    """Rewrites command-line conveniences into plain Hydra overrides.
-
-    ``data=<path>.yaml`` (or any existing file) becomes ``data=yolo data.path=<absolute path>``;
-    ``slice=true`` / ``slice=false`` become ``slice.enabled=...`` (the switch of the sliced
-    inference node, which keeps its other keys settable: ``slice=true slice.size=320``);
-    everything else passes through unchanged.
-
-    Args:
-        overrides: Command-line arguments after the program name.
-
-    Returns:
-        The overrides Hydra receives.
-    """
-    out: list[str] = []
-    for arg in overrides:
-        key, sep, value = arg.partition("=")
-        if sep and key in ("data", "+data") and _looks_like_file(value):
-            path = Path(value).expanduser()
-            out.append(f"data={DATA_FILE_OPTION}")
-            out.append(f"data.{DATA_FILE_KEY}={_quote(str(path.resolve()))}")
-        elif sep and key == SLICE_KEY and value.strip().lower() in ("true", "false"):
-            out.append(f"{SLICE_KEY}.enabled={value.strip().lower()}")
-        else:
-            out.append(arg)
-    return out
-
-
-def _looks_like_file(value: str) -> bool:
-    return value.lower().endswith(DATA_FILE_SUFFIXES) or (
-        ("/" in value or os.sep in value) and Path(value).expanduser().is_file()
-    )
-
-
-def _quote(value: str) -> str:
-    """Quotes a value for Hydra's override grammar when it holds special characters."""
-    if any(c in value for c in " ,=[]{}()'\"\\:$"):
-        escaped = value.replace("\\", "\\\\").replace("'", "\\'")
-        return f"'{escaped}'"
-    return value
-
-
-#: Override keys that make a run something other than the quickstart.
-NOT_QUICKSTART = ("experiment", "hparams_search", "resume")
-
-
-def _keys(overrides: Sequence[str]) -> set[str]:
-    return {arg.partition("=")[0].lstrip("+~") for arg in overrides}
-
-
-#: The quickstart's expected duration per machine, as the README measured it (CPU: 8 min 52 s on
-#: an idle 2-core machine; the GPU quickstart has not been timed yet).
-QUICKSTART_DURATION = {"cpu": "about 9 minutes on a 2-core CPU", "gpu": "not yet measured"}
-
-
-def quickstart_overrides(overrides: Sequence[str], on_gpu: bool) -> tuple[list[str], str | None]:
-    """The machine-sized quickstart choice for a ``yoloz-train`` command line.
-
-    Without ``experiment=``, ``hparams_search=`` or ``resume=``, the run is the quickstart: the
-    overlay ``experiment=quickstart_gpu`` (``yoloz_s`` at 640, YOLOv5's recipe) on a CUDA
-    machine, ``experiment=quickstart_cpu`` (``yoloz_n`` at 256, AdamW, 36 epochs) elsewhere,
-    and that model unless ``model=`` is given. The choice is made here, by the command, rather
-    than by a resolver in the defaults list, so the config file composes the same everywhere
-    and the command can say what it chose.
-
-    Args:
-        overrides: The command line's overrides.
-        on_gpu: Whether a CUDA device is present.
-
-    Returns:
-        The overrides to add (before the user's) and a line telling the choice and the
-        quickstart's expected duration (None when the command line already chose).
-    """
-    keys = _keys(overrides)
-    if keys & set(NOT_QUICKSTART):
-        return [], None
-    machine, model = ("gpu", "yoloz_s") if on_gpu else ("cpu", "yoloz_n")
-    extra = [f"experiment=quickstart_{machine}"]
-    if "model" not in keys:
-        extra.append(f"model={model}")
-    where = "a CUDA device" if on_gpu else "no CUDA device"
-    duration = QUICKSTART_DURATION[machine]
-    if "model" in keys:
-        duration += f" (measured with {model})"
-    return extra, (
-        f"yoloz-train: {where}, so the quickstart: {' '.join(extra)}, expected duration "
-        f"{duration} (give experiment=... or model=... to choose; experiment=none is the "
-        "plain recipe)"
-    )
 
 
 def quiet_expected_warnings() -> None:
@@ -153,14 +56,6 @@ def quiet_expected_warnings() -> None:
 
 #: The file, in the sweep folder and in the failed job's folder, that lists the failed jobs.
 FAILED_FILE = "failed.json"
-
-
-def is_multirun() -> bool:
-    """Whether the running Hydra job is one job of a sweep (``--multirun``)."""
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.types import RunMode
-
-    return HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN
 
 
 def error_line(exc: BaseException) -> tuple[str, int]:
@@ -204,9 +99,7 @@ def record_failed_job(fn: Callable[..., Any], default: Any = None) -> Callable[.
 
 
 def _write_failure(line: str, status: int) -> None:
-    from hydra.core.hydra_config import HydraConfig
-
-    hydra_cfg = HydraConfig.get()
+    hydra_cfg = hydra_job()
     job_dir = Path(hydra_cfg.runtime.output_dir)
     entry = {
         "job": int(hydra_cfg.job.num),

@@ -20,7 +20,8 @@ class subset) and the batch-1 latency, and writes into ``runs/test/<date>_<time>
 
 Without ``data=...`` the dataset is the one the checkpoint was trained on, read from the
 ``config.yaml`` that ``yoloz-train`` writes next to its checkpoints. The task itself is
-`yoloz.tasks.test.evaluate`.
+`yoloz.tasks.test.evaluate`, or `yoloz.tasks.sliced_test.evaluate_sliced` with ``slice=true``:
+this command chooses.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ from omegaconf import DictConfig
 
 from yoloz.cli.common import normalise_overrides, quiet_expected_warnings, report_errors
 from yoloz.config import run_hydra
+from yoloz.slicing import slice_options
+from yoloz.tasks.sliced_test import evaluate_sliced
 from yoloz.tasks.test import evaluate
 
 CONFIG_NAME = "test"
@@ -38,7 +41,8 @@ CONFIG_NAME = "test"
 
 @report_errors
 def _test_task(cfg: DictConfig) -> None:
-    evaluate(cfg)
+    sliced = slice_options(cfg.get("slice")) is not None
+    (evaluate_sliced if sliced else evaluate)(cfg)
 
 
 def main() -> None:

@@ -21,7 +21,7 @@ from yoloz.data.dataset import ImageFolderDataset, YoloDataset, collate
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import DataConfig, SplitIndex, load_data_config, scan_split
 from yoloz.data.synthetic import ensure_synthetic_dataset
-from yoloz.models.builder import size_divisibility
+from yoloz.ops import DEFAULT_IMG_SIZE
 from yoloz.schema import complete_hyp, hyp_defaults
 
 log = logging.getLogger(__name__)
@@ -180,9 +180,10 @@ class YoloDataModule(L.LightningDataModule):
             full decode).
         pin_memory: Pin batches when a CUDA device is present.
         persistent_workers: Keep workers alive between epochs (when ``num_workers > 0``).
-        stride: The model's input multiple (`Detector.size_divisibility`; the commands pass
-            `yoloz.models.size_divisibility` of the run's model config); None: that of the
-            default model config. Letterboxed shapes are multiples of it.
+        stride: The model's input multiple, required (keyword only): the data module asks no
+            model. Pass `Detector.size_divisibility` of the model, or, before it is built,
+            `yoloz.models.size_divisibility` of its config (what `yoloz.tasks.build` passes).
+            Letterboxed shapes are multiples of it.
         seed: Base seed of the augmentation randomness.
         predict_source: Folder, image, .txt list or glob-free path of images for prediction;
             default the test split (or val when there is no test split).
@@ -196,7 +197,7 @@ class YoloDataModule(L.LightningDataModule):
     def __init__(
         self,
         data: str | os.PathLike = SYNTHETIC,
-        img_size: int = 640,
+        img_size: int = DEFAULT_IMG_SIZE,
         batch_size: int = 16,
         num_workers: int = 2,
         hyp: Mapping[str, Any] | None = None,
@@ -205,7 +206,8 @@ class YoloDataModule(L.LightningDataModule):
         cache_images: bool | str | None = False,
         pin_memory: bool = True,
         persistent_workers: bool = True,
-        stride: int | None = None,
+        *,
+        stride: int,
         seed: int = 0,
         predict_source: str | os.PathLike | None = None,
         synthetic: Mapping[str, Any] | None = None,
@@ -217,7 +219,7 @@ class YoloDataModule(L.LightningDataModule):
         super().__init__()
         if path is not None:
             data = path
-        stride = size_divisibility() if stride is None else int(stride)
+        stride = int(stride)
         if img_size % stride:
             raise ValueError(f"img_size {img_size} must be a multiple of the stride {stride}")
         self.data = str(data)

@@ -35,6 +35,7 @@ from yoloz.data.augment import (
 from yoloz.data.cache import DiskImageCache, build_ram_cache, cache_mode
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import IMAGE_SUFFIXES, SplitIndex, list_images
+from yoloz.ops import DEFAULT_IMG_SIZE
 from yoloz.schema import complete_hyp
 
 _COUNTER_SLOTS = 65
@@ -179,7 +180,7 @@ class YoloDataset(Dataset):
     def __init__(
         self,
         index: SplitIndex,
-        img_size: int = 640,
+        img_size: int = DEFAULT_IMG_SIZE,
         augment: bool = False,
         hyp: Mapping[str, Any] | None = None,
         stride: int = 32,
@@ -499,7 +500,7 @@ class ImageFolderDataset(Dataset):
     def __init__(
         self,
         source: str | os.PathLike | Sequence[str | os.PathLike],
-        img_size: int = 640,
+        img_size: int = DEFAULT_IMG_SIZE,
         stride: int = 32,
     ) -> None:
         sources = (

@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from yoloz.data.formats.yolo import SplitIndex
-
-SIZE_BINS = ("small", "medium", "large")
+from yoloz.metrics.keys import SIZE_BINS, SIZE_EDGES, size_bins_text
 
 
 @dataclass
@@ -51,37 +50,37 @@ def split_stats(index: SplitIndex) -> SplitStats:
     )
 
 
-def size_bin(wh_px: np.ndarray, edges: Sequence[float] = (32, 96)) -> np.ndarray:
+def size_bin(wh_px: np.ndarray, edges: Sequence[float] = SIZE_EDGES) -> np.ndarray:
     """Size bin of each box: 0 small (area < edges[0]**2), 1 medium, 2 large (>= edges[1]**2).
 
     Args:
         wh_px: float [N, 2] width, height in pixels.
-        edges: Bin edges as side lengths (COCO: 32, 96).
+        edges: Bin edges as side lengths (COCO's, `yoloz.metrics.keys.SIZE_EDGES`).
 
     Returns:
         int64 [N].
     """
     area = wh_px[:, 0] * wh_px[:, 1]
-    return np.digitize(area, [edges[0] ** 2, edges[1] ** 2]).astype(np.int64)
+    return np.digitize(area, [edge**2 for edge in edges]).astype(np.int64)
 
 
 def size_table(
-    stats: Sequence[SplitStats], names: Sequence[str], edges: Sequence[float] = (32, 96)
+    stats: Sequence[SplitStats], names: Sequence[str], edges: Sequence[float] = SIZE_EDGES
 ) -> np.ndarray:
-    """int64 [S, C, 3] box counts per split, class and size bin."""
-    table = np.zeros((len(stats), len(names), 3), np.int64)
+    """int64 [S, C, B] box counts per split, class and size bin (B = ``len(edges) + 1``)."""
+    table = np.zeros((len(stats), len(names), len(edges) + 1), np.int64)
     for s, st in enumerate(stats):
         np.add.at(table[s], (st.classes, size_bin(st.wh_px, edges)), 1)
     return table
 
 
 def format_report(
-    stats: Sequence[SplitStats], names: Sequence[str], edges: Sequence[float] = (32, 96)
+    stats: Sequence[SplitStats], names: Sequence[str], edges: Sequence[float] = SIZE_EDGES
 ) -> str:
     """Plain-text tables: images and boxes per split, then counts per class and size bin."""
     table = size_table(stats, names, edges)
     width = max(12, *(len(n) for n in names))
-    lines = [f"size bins (original pixels): small < {edges[0]}^2 <= medium < {edges[1]}^2 <= large"]
+    lines = [f"size bins (original pixels): {size_bins_text(edges, SIZE_BINS, square='^2')}"]
     for s, st in enumerate(stats):
         total = len(st.classes)
         per_image = total / max(st.images, 1)
@@ -162,7 +161,7 @@ def plot_size_bins(
     stats: Sequence[SplitStats],
     names: Sequence[str],
     path: Path,
-    edges: Sequence[float] = (32, 96),
+    edges: Sequence[float] = SIZE_EDGES,
 ) -> Path:
     """Stacked bars of small/medium/large counts per class, one panel per split."""
     import matplotlib.pyplot as plt
@@ -189,7 +188,7 @@ def write_report(
     indexes: Mapping[str, SplitIndex],
     names: Sequence[str],
     out_dir: Path,
-    edges: Sequence[float] = (32, 96),
+    edges: Sequence[float] = SIZE_EDGES,
 ) -> dict[str, Path]:
     """Writes ``stats.txt`` and the three PNGs into ``out_dir``; returns their paths."""
     import matplotlib
@@ -209,7 +208,7 @@ def write_report(
 
 
 def plot_labels(
-    stats: SplitStats, names: Sequence[str], path: Path, edges: Sequence[float] = (32, 96)
+    stats: SplitStats, names: Sequence[str], path: Path, edges: Sequence[float] = SIZE_EDGES
 ) -> Path:
     """YOLOv5's ``labels`` figure for one split: class counts, box sizes, x/y and w/h.
 
@@ -246,7 +245,7 @@ def plot_labels(
     for edge in edges:
         ax.axvline(edge, color="tab:red", linestyle="--", linewidth=1)
     ax.set_xlabel("sqrt(box area), original px")
-    ax.set_title("box sizes (small | medium | large)")
+    ax.set_title(f"box sizes ({' | '.join(SIZE_BINS)})")
     for ax, (i, j), (xl, yl) in (
         (axes[1, 0], (0, 1), ("x", "y")),
         (axes[1, 1], (2, 3), ("width", "height")),

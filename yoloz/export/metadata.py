@@ -36,32 +36,12 @@ from typing import Any
 
 import yaml
 
+from yoloz.checkpoint import to_plain
 from yoloz.errors import ConfigError
+from yoloz.export.formats import ALL_BACKENDS, BACKENDS, FORMATS
 
 #: The metadata file of an export folder.
 METADATA_FILE = "metadata.yaml"
-#: Export formats, their model file name in the export folder, and the runtimes that run them.
-FORMATS = ("onnx", "torchscript", "openvino", "tensorrt")
-MODEL_FILES = {
-    "onnx": "model.onnx",
-    "torchscript": "model.torchscript",
-    "openvino": "model.xml",
-    "tensorrt": "model.engine",
-}
-#: Backend -> formats it can run.
-BACKEND_FORMATS = {
-    "onnxruntime": ("onnx",),
-    "openvino": ("openvino", "onnx"),
-    "torchscript": ("torchscript",),
-    "tensorrt": ("tensorrt",),
-}
-#: Format -> the backend chosen when none is named.
-DEFAULT_BACKEND = {
-    "onnx": "onnxruntime",
-    "torchscript": "torchscript",
-    "openvino": "openvino",
-    "tensorrt": "tensorrt",
-}
 #: Keys every metadata file has.
 REQUIRED_KEYS = (
     "format",
@@ -87,8 +67,6 @@ def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 
 def write_metadata(folder: str | os.PathLike, metadata: Mapping[str, Any]) -> Path:
     """Writes ``metadata.yaml`` into an export folder and returns its path."""
-    from yoloz.checkpoint import to_plain
-
     path = Path(folder) / METADATA_FILE
     path.write_text(yaml.safe_dump(to_plain(dict(metadata), default=str), sort_keys=False))
     return path
@@ -169,14 +147,13 @@ def choose_backend(metadata: Mapping[str, Any], backend: str | None, where: Path
     """
     fmt = str(metadata["format"])
     if backend in (None, "", "auto"):
-        return DEFAULT_BACKEND[fmt]
-    if backend not in BACKEND_FORMATS:
-        raise ConfigError(
-            f"unknown backend {backend!r}; one of torch, {', '.join(BACKEND_FORMATS)}"
-        )
-    if fmt not in BACKEND_FORMATS[backend]:
+        return FORMATS[fmt].backend
+    if backend not in BACKENDS:
+        raise ConfigError(f"unknown backend {backend!r}; one of {', '.join(ALL_BACKENDS)}")
+    runs = BACKENDS[backend].formats
+    if fmt not in runs:
         raise ConfigError(
             f"{where} is a {fmt} model; backend={backend} runs "
-            f"{' or '.join(BACKEND_FORMATS[backend])} (use backend={DEFAULT_BACKEND[fmt]})"
+            f"{' or '.join(runs)} (use backend={FORMATS[fmt].backend})"
         )
     return backend

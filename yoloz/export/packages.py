@@ -6,9 +6,7 @@ import importlib
 from typing import Any
 
 from yoloz.errors import ConfigError
-
-#: The pip extra that installs each backend's runtime package.
-EXTRAS = {"onnxruntime": "onnx", "openvino": "openvino", "tensorrt": "tensorrt"}
+from yoloz.export.formats import BACKENDS
 
 
 def require_package(module: str, backend: str) -> Any:
@@ -20,10 +18,11 @@ def require_package(module: str, backend: str) -> Any:
     try:
         return importlib.import_module(module)
     except ImportError:
-        extra = EXTRAS.get(backend, backend)
+        extra = BACKENDS[backend].extra if backend in BACKENDS else backend
         hint = (
-            "install TensorRT from NVIDIA's wheels (pip install tensorrt) on a CUDA machine"
-            if backend == "tensorrt"
-            else f'pip install "yoloz[{extra}]"'
+            f'pip install "yoloz[{extra}]"'
+            if extra
+            else f"install {module} from its vendor's wheels (pip install {module}) on a CUDA "
+            "machine"
         )
         raise ConfigError(f"backend {backend} needs the {module} package: {hint}") from None

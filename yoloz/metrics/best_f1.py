@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from yoloz.metrics.keys import BEST_F1_KEYS
+
 __all__ = [
     "confidence_curves",
     "precision_recall_at_best_f1",
@@ -150,13 +152,13 @@ def precision_recall_at_best_f1(
         labels: ``[n]`` class of each detection.
         gt_per_class: ``[num_classes]`` ground truth boxes per class.
         classes: Class indices averaged over.
-        suffix: Appended to every key (``"_subset"``).
+        suffix: Appended to every key (`yoloz.metrics.keys.SUBSET_SUFFIX`).
 
     Returns:
         ``{"precision", "recall", "f1", "conf_best_f1"}`` (with ``suffix``) as floats.
     """
     classes = classes[gt_per_class[classes] > 0]
-    keys = ("precision", "recall", "f1", "conf_best_f1")
+    keys = BEST_F1_KEYS
     if classes.size == 0:
         return {f"{k}{suffix}": -1.0 for k in keys}
     in_set = np.isin(labels, classes)

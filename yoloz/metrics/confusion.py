@@ -10,6 +10,8 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchvision.ops import box_iou
 
+from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES
+
 
 class DetectionConfusionMatrix(Metric):
     """Counts of predicted class versus true class, with a background row and column.
@@ -22,8 +24,10 @@ class DetectionConfusionMatrix(Metric):
 
     Args:
         num_classes: number of classes.
-        conf_thres: lowest detection score counted (detection default 0.25).
-        iou_thres: IoU a pair must exceed to match (0.45).
+        conf_thres: lowest detection score counted (default: detection's,
+            `yoloz.ops.DETECT_CONF_THRES`).
+        iou_thres: IoU a pair must exceed to match (default: detection's NMS IoU,
+            `yoloz.ops.DETECT_IOU_THRES`).
         **kwargs: passed to ``torchmetrics.Metric``.
     """
 
@@ -31,7 +35,11 @@ class DetectionConfusionMatrix(Metric):
     full_state_update = False
 
     def __init__(
-        self, num_classes: int, conf_thres: float = 0.25, iou_thres: float = 0.45, **kwargs: Any
+        self,
+        num_classes: int,
+        conf_thres: float = DETECT_CONF_THRES,
+        iou_thres: float = DETECT_IOU_THRES,
+        **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
         self.num_classes = int(num_classes)

@@ -18,11 +18,26 @@ from yoloz.metrics.best_f1 import (
     top_per_image_and_class,
     true_positives_at_50,
 )
+from yoloz.metrics.keys import (
+    AP50_PER_CLASS,
+    AP_PER_CLASS,
+    AREA_EDGES,
+    MAP,
+    MAP50,
+    MAP75,
+    MAR,
+    SIZE_BINS,
+    SUBSET_SUFFIX,
+    result_key,
+)
 
 # COCO's "all" area range; its upper end also closes the last size bin.
 AREA_MAX = 1e5**2
-DEFAULT_AREA_EDGES = (32**2, 96**2)
-DEFAULT_BIN_NAMES = ("small", "medium", "large")
+#: The default bins: COCO's edges and names (`yoloz.metrics.keys`).
+DEFAULT_AREA_EDGES = AREA_EDGES
+DEFAULT_BIN_NAMES = SIZE_BINS
+#: COCO's last ``maxDets``: detections per image and class that the evaluation counts.
+COCO_MAX_DETECTIONS = 100
 
 # Every state is a list of flat 1-D tensors; boxes are stored as n*4 values.
 _STATE_DTYPES = {
@@ -49,12 +64,13 @@ class SizeBinnedMAP(Metric):
     and the area of a box (ground truth and detection alike) is its ``w * h``. A size bin or a
     class without ground truth yields -1, as in COCO.
 
-    Size bins: COCO's convention ``small < 32**2 <= medium < 96**2 <= large`` with the bounds
-    included on both sides of an edge (a box of area exactly 32**2 counts in both bins, as
-    COCO does). Areas are measured in the pixels of the boxes passed to :meth:`update`: the
-    original image by default (what :class:`yoloz.callbacks.SizeBinnedMAPCallback` passes), or
-    the network input when the caller maps boxes there (the callback's ``frame="input"``);
-    IoU is the same in both frames, only the binning changes.
+    Size bins: by default COCO's convention ``small < 32**2 <= medium < 96**2 <= large``
+    (`yoloz.metrics.keys.AREA_EDGES` and ``SIZE_BINS``) with the bounds included on both sides
+    of an edge (a box of area exactly 32**2 counts in both bins, as COCO does). Areas are
+    measured in the pixels of the boxes passed to :meth:`update`: the original image by default
+    (what :class:`yoloz.callbacks.SizeBinnedMAPCallback` passes), or the network input when the
+    caller maps boxes there (the callback's ``frame="input"``); IoU is the same in both frames,
+    only the binning changes.
 
     Precision, recall and F1 are taken at the single confidence threshold that maximises the
     F1 averaged over classes with ground truth, from COCO's matches at IoU 0.5 (area "all",
@@ -71,7 +87,7 @@ class SizeBinnedMAP(Metric):
         class_names: one name per class (default "0", "1", ...).
         class_subset: names or indices of classes averaged again into the ``*_subset`` keys
             (the study averages yellow and blue cones).
-        max_detections: last entry of COCO's maxDets (100 in COCO).
+        max_detections: last entry of COCO's maxDets (`COCO_MAX_DETECTIONS`).
         area_edges: increasing bin edges in squared pixels.
         bin_names: one name per bin (``len(area_edges) + 1``); defaults to small/medium/large
             for two edges.
@@ -97,7 +113,7 @@ class SizeBinnedMAP(Metric):
         num_classes: int,
         class_names: Sequence[str] | None = None,
         class_subset: Sequence[str | int] | None = None,
-        max_detections: int = 100,
+        max_detections: int = COCO_MAX_DETECTIONS,
         area_edges: Sequence[float] = DEFAULT_AREA_EDGES,
         bin_names: Sequence[str] | None = None,
         **kwargs: Any,
@@ -195,10 +211,11 @@ class SizeBinnedMAP(Metric):
         """Evaluates everything seen so far.
 
         Returns:
-            A flat dict of float tensors: ``map`` (IoU .50:.95), ``map50``, ``map75``,
-            ``map_<bin>`` and ``map50_<bin>`` per size bin, ``mar_<k>`` for each maxDets value,
-            ``mar_<bin>``, ``precision``, ``recall``, ``f1`` and ``conf_best_f1`` at the best-F1
-            confidence, and ``ap50_per_class`` / ``ap_per_class`` tensors ``[num_classes]``.
+            A flat dict of float tensors, named as `yoloz.metrics.keys` builds them: ``map``
+            (IoU .50:.95), ``map50``, ``map75``, ``map_<bin>`` and ``map50_<bin>`` per size bin,
+            ``mar_<k>`` for each maxDets value, ``mar_<bin>``, ``precision``, ``recall``, ``f1``
+            and ``conf_best_f1`` at the best-F1 confidence, and ``ap50_per_class`` /
+            ``ap_per_class`` tensors ``[num_classes]``.
             With a class subset the same keys again with the suffix ``_subset``
             (per-class tensors then have one entry per subset class; torchmetrics squeezes a
             one-entry tensor to 0-d, so read them with ``.reshape(-1)``). Also fills
@@ -224,20 +241,13 @@ class SizeBinnedMAP(Metric):
         gt_per_class = np.bincount(gt_labels, minlength=self.num_classes)
 
         all_classes = np.arange(self.num_classes)
+        matched = (det_scores[kept], tp[kept], det_labels[kept], gt_per_class)
         out = self._summaries(precision, recall, all_classes, "")
-        out.update(
-            precision_recall_at_best_f1(
-                det_scores[kept], tp[kept], det_labels[kept], gt_per_class, all_classes
-            )
-        )
+        out.update(precision_recall_at_best_f1(*matched, all_classes))
         if self.subset_indices:
             subset = np.asarray(self.subset_indices)
-            out.update(self._summaries(precision, recall, subset, "_subset"))
-            out.update(
-                precision_recall_at_best_f1(
-                    det_scores[kept], tp[kept], det_labels[kept], gt_per_class, subset, "_subset"
-                )
-            )
+            out.update(self._summaries(precision, recall, subset, SUBSET_SUFFIX))
+            out.update(precision_recall_at_best_f1(*matched, subset, SUBSET_SUFFIX))
         self.details = self._details(precision, scores, gt_per_class, num_images)
         grid = np.linspace(0.0, 1.0, 101)
         curves = confidence_curves(
@@ -345,27 +355,27 @@ class SizeBinnedMAP(Metric):
     def _summaries(
         self, precision: np.ndarray, recall: np.ndarray, classes: np.ndarray, suffix: str
     ) -> dict[str, Any]:
-        """COCO's summary numbers over a set of classes, from the accumulated arrays."""
+        """COCO's summary numbers over a set of classes, keys ending in ``suffix``."""
         m = self.max_dets.index(self.max_detections)
         t50, t75 = 0, 5  # iouThrs = .50, .55, ..., .95
         p = precision[:, :, classes]
         r = recall[:, classes]
         out: dict[str, Any] = {
-            "map": _mean_valid(p[:, :, :, 0, m]),
-            "map50": _mean_valid(p[t50, :, :, 0, m]),
-            "map75": _mean_valid(p[t75, :, :, 0, m]),
+            MAP: _mean_valid(p[:, :, :, 0, m]),
+            MAP50: _mean_valid(p[t50, :, :, 0, m]),
+            MAP75: _mean_valid(p[t75, :, :, 0, m]),
         }
         for b, name in enumerate(self.bin_names, start=1):
-            out[f"map_{name}"] = _mean_valid(p[:, :, :, b, m])
-            out[f"map50_{name}"] = _mean_valid(p[t50, :, :, b, m])
+            out[result_key(MAP, name)] = _mean_valid(p[:, :, :, b, m])
+            out[result_key(MAP50, name)] = _mean_valid(p[t50, :, :, b, m])
         for j, max_det in enumerate(self.max_dets):
-            out[f"mar_{max_det}"] = _mean_valid(r[:, :, 0, j])
+            out[result_key(MAR, str(max_det))] = _mean_valid(r[:, :, 0, j])
         for b, name in enumerate(self.bin_names, start=1):
-            out[f"mar_{name}"] = _mean_valid(r[:, :, b, m])
-        out["ap50_per_class"] = torch.tensor(
+            out[result_key(MAR, name)] = _mean_valid(r[:, :, b, m])
+        out[AP50_PER_CLASS] = torch.tensor(
             [_mean_valid(p[t50, :, i, 0, m]) for i in range(len(classes))], dtype=torch.float32
         )
-        out["ap_per_class"] = torch.tensor(
+        out[AP_PER_CLASS] = torch.tensor(
             [_mean_valid(p[:, :, i, 0, m]) for i in range(len(classes))], dtype=torch.float32
         )
         return {f"{k}{suffix}": v for k, v in out.items()}

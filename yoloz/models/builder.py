@@ -19,17 +19,19 @@ Any other key of a component node is passed to its constructor as an option.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import difflib
+import functools
 import inspect
 from collections.abc import Mapping
 from typing import Any
 
 from yoloz.checkpoint import to_plain
-from yoloz.config import compose, config_options
+from yoloz.config import compose, config_options, read_option
 from yoloz.errors import ConfigError
 from yoloz.models.anchors import check_anchors_per_level, resolve_anchors
-from yoloz.models.detector import Detector
-from yoloz.models.levels import check_levels, input_levels, stride_of
+from yoloz.models.detector import Detector, size_divisibility_of
+from yoloz.models.levels import check_levels, input_levels
 from yoloz.registry import BACKBONES, HEADS, NECKS, Registry
 
 MODEL_GROUP = "model"
@@ -134,9 +136,10 @@ def plain_mapping(cfg: Mapping[str, Any]) -> dict[str, Any]:
 def size_divisibility(cfg: Mapping[str, Any] | None = None) -> int:
     """The input multiple of the detector a model config builds, before it is built.
 
-    `Detector.size_divisibility` of ``build_model_from_config(cfg, ...)``: the stride of the
-    deepest backbone map the builder asks for (``input_levels(levels)``, always up to P5), so
-    32 for ``[2, 3, 4]`` as for ``[3, 4, 5]``. Data modules built before the model use it.
+    `Detector.size_divisibility` of ``build_model_from_config(cfg, ...)``: the same formula
+    (`yoloz.models.detector.size_divisibility_of`) over the maps the builder asks the backbone
+    for (``input_levels(levels)``, always up to P5), so 32 for ``[2, 3, 4]`` as for
+    ``[3, 4, 5]``. Commands that build a data module before the model pass it as its stride.
 
     Args:
         cfg: A model config (see the module docstring); only ``levels`` matters. None: the
@@ -147,7 +150,7 @@ def size_divisibility(cfg: Mapping[str, Any] | None = None) -> int:
     """
     plain = plain_mapping(cfg if cfg is not None else {})
     levels = check_levels(plain.get("levels", CONFIG_DEFAULTS["levels"]))
-    return stride_of(max(input_levels(levels)))
+    return size_divisibility_of([*input_levels(levels), *levels])
 
 
 def check_img_size(img_size: int, multiple: int) -> int:
@@ -189,6 +192,58 @@ def build_component(part: str, node: Mapping[str, Any], **provided: Any) -> Any:
             f"{', '.join(allowed) if allowed else '(none)'}"
         )
     return constructor(**provided, **options)
+
+
+#: The config group of the model scales: ``conf/scale/<name>.yaml``, one per scale.
+SCALE_GROUP = "scale"
+
+
+@dataclasses.dataclass(frozen=True)
+class Scale:
+    """One model scale of ``conf/scale/``: YOLOv5's depth and width multiples, and the next's.
+
+    Attributes:
+        name: The scale letter (``n``, ``s``, ``m``, ``l``, ``x``), the file's name.
+        depth_multiple: Depth multiple of the scale's presets (``yolov5_<name>``).
+        width_multiple: Width multiple of the scale's presets.
+        next_depth_multiple: The next scale's depth multiple (the study's "deep" variant; past
+            the largest scale the study extrapolates).
+        next_width_multiple: The next scale's width multiple (the "wide" variant).
+    """
+
+    name: str
+    depth_multiple: float
+    width_multiple: float
+    next_depth_multiple: float
+    next_width_multiple: float
+
+
+@functools.cache
+def scales() -> tuple[Scale, ...]:
+    """The scales of ``conf/scale/``, smallest first (by width multiple, then depth).
+
+    The table of the n/s/m/l/x multiples: the ``scale=`` group of the study overlays; the
+    report names a run's scale from it. The presets (``conf/model/*_<scale>.yaml``) and the
+    study's ``conf/model/multiples/`` state the same numbers, and the tests hold them to it.
+
+    Raises:
+        ConfigError: If a scale file's keys or name do not match `Scale`.
+    """
+    table = [_read_scale(name) for name in config_options(SCALE_GROUP)]
+    return tuple(sorted(table, key=lambda scale: (scale.width_multiple, scale.depth_multiple)))
+
+
+def _read_scale(name: str) -> Scale:
+    """One ``conf/scale/<name>.yaml`` as a `Scale`."""
+    values = read_option(SCALE_GROUP, name)
+    fields = [field.name for field in dataclasses.fields(Scale)]
+    if sorted(values) != sorted(fields) or values["name"] != name:
+        raise ConfigError(
+            f"{SCALE_GROUP}/{name}.yaml: needs exactly {', '.join(fields)} with name {name!r}, "
+            f"got {values}"
+        )
+    multiples = {key: float(values[key]) for key in fields if key != "name"}
+    return Scale(name=name, **multiples)
 
 
 def list_models() -> list[str]:

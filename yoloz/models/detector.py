@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Iterable
 from typing import Any
 
 import torch
@@ -10,6 +11,23 @@ from torch import nn
 
 from yoloz.models.blocks import Conv
 from yoloz.models.levels import stride_of
+
+
+def size_divisibility_of(map_levels: Iterable[int]) -> int:
+    """The multiple input height and width must be for a network computing maps at these levels.
+
+    The stride of the deepest map: an input of another size gives maps whose upsampled and
+    downsampled sizes differ by one, and a neck's concatenations fail. The one formula behind
+    `Detector.size_divisibility` (over the maps a built detector computes) and
+    `yoloz.models.size_divisibility` (over the maps a model config will build).
+
+    Args:
+        map_levels: Levels of every feature map the network computes (backbone and detection).
+
+    Returns:
+        ``2**max(map_levels)``, e.g. 32 when the deepest map is P5.
+    """
+    return stride_of(max(map_levels))
 
 
 class Detector(nn.Module):
@@ -93,14 +111,12 @@ class Detector(nn.Module):
 
         Not the largest detection stride: the backbone always computes its maps up to the
         deepest one it declares (P5, stride 32, with SPPF on it), and the neck's top-down path
-        starts there, even when no head sits on it (``levels=[2, 3, 4]``). An input of another
-        size gives maps whose upsampled and downsampled sizes differ by one, and the neck's
-        concatenations fail. Data modules letterbox to this multiple and commands check their
+        starts there, even when no head sits on it (``levels=[2, 3, 4]``): see
+        `size_divisibility_of`. Data modules letterbox to this multiple and commands check their
         ``img_size`` against it; before a model exists, `yoloz.models.size_divisibility` gives
         the same number from the model config.
         """
-        deepest = max(max(self.backbone.out_channels), *self.levels)
-        return stride_of(deepest)
+        return size_divisibility_of([*self.backbone.out_channels, *self.levels])
 
     @property
     def anchors(self) -> torch.Tensor:

@@ -16,6 +16,8 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
+from yoloz.ops import DEFAULT_IMG_SIZE
+
 
 def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
     """Returns the number of parameters (buffers such as anchors excluded)."""
@@ -23,7 +25,7 @@ def count_parameters(model: nn.Module, trainable_only: bool = False) -> int:
 
 
 @torch.no_grad()
-def count_gflops(model: nn.Module, img_size: int | tuple[int, int] = 640) -> float:
+def count_gflops(model: nn.Module, img_size: int | tuple[int, int] = DEFAULT_IMG_SIZE) -> float:
     """Returns the GFLOPs of one eval-mode forward pass on a ``[1, 3, H, W]`` input.
 
     Args:
@@ -45,7 +47,9 @@ def count_gflops(model: nn.Module, img_size: int | tuple[int, int] = 640) -> flo
     return counter.get_total_flops() / 1e9
 
 
-def model_summary(model: nn.Module, img_size: int | tuple[int, int] = 640) -> dict[str, Any]:
+def model_summary(
+    model: nn.Module, img_size: int | tuple[int, int] = DEFAULT_IMG_SIZE
+) -> dict[str, Any]:
     """Summarises a model.
 
     Args:

@@ -20,6 +20,7 @@ from yoloz.errors import CheckpointError
 from yoloz.models.builder import build_model
 from yoloz.models.detector import Detector
 from yoloz.models.levels import check_levels
+from yoloz.models.yolov5_import import read_yolov5, yolov5_to_yoloz
 
 log = logging.getLogger(__name__)
 
@@ -74,8 +75,6 @@ def source_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], list[int]
     except CheckpointError as exc:
         if "refused to load" not in str(exc):
             raise
-        from yoloz.models.yolov5_import import read_yolov5, yolov5_to_yoloz
-
         source = read_yolov5(path)  # raises its own error for a pickle that is no YOLOv5 file
         model = build_model(source.preset, source.num_classes)
         state = yolov5_to_yoloz(source.state, model, path)

@@ -17,6 +17,15 @@ from pathlib import Path
 from typing import Any
 
 from yoloz.errors import YolozError
+from yoloz.metrics.keys import (
+    MAP,
+    MAP50,
+    MAP50_BY_SIZE,
+    MAP50_BY_SIZE_INPUT,
+    MAP50_SMALL,
+    MAP50_SMALL_SUBSET,
+    MAP50_SUBSET,
+)
 from yoloz.provenance import training_fingerprint
 
 RESULTS_FILE = "results.json"
@@ -25,29 +34,29 @@ RESULTS_FILE = "results.json"
 #: in the failed job's folder.
 FAILED_FILE = "failed.json"
 
-# Figures taken from results.json ``metrics`` (all classes unless the name says ``subset``).
-# ``map50_<size>_input`` bin objects by their size in network-input pixels (newer files only).
+# Figures taken from results.json ``metrics`` (all classes unless the name says ``subset``),
+# named by `yoloz.metrics.keys`. ``map50_<size>_input`` bin objects by their size in
+# network-input pixels (newer files only).
 METRIC_KEYS = (
-    "map50",
-    "map50_small",
-    "map50_medium",
-    "map50_large",
-    "map50_small_input",
-    "map50_medium_input",
-    "map50_large_input",
-    "map50_subset",
-    "map50_small_subset",
-    "map",
+    MAP50,
+    *MAP50_BY_SIZE,
+    *MAP50_BY_SIZE_INPUT,
+    MAP50_SUBSET,
+    MAP50_SMALL_SUBSET,
+    MAP,
 )
-REQUIRED_METRICS = ("map50", "map50_small")
+REQUIRED_METRICS = (MAP50, MAP50_SMALL)
+#: Median batch-1 latency (ms) of the forward pass alone, and of decode, forward and NMS.
+LATENCY_INFERENCE = "latency_inference_ms"
+LATENCY_TOTAL = "latency_total_ms"
 # Every numeric figure of a run, in the order of the per-run CSV.
 VALUE_KEYS = (
     "img_size",
     "epochs",
     "seed",
     *METRIC_KEYS,
-    "latency_inference_ms",
-    "latency_total_ms",
+    LATENCY_INFERENCE,
+    LATENCY_TOTAL,
     "params",
     "gflops",
 )
@@ -81,6 +90,8 @@ class Run:
             the file's ``provenance``, else computed from its config ("" without one).
         commit: The code's git commit (``+dirty`` when the checkout had changes), else the
             yoloz version, "" when unknown.
+        latency_under_load: The latency was measured while other processes used the cores
+            (``under_load`` of the latency record, `yoloz.host.HostLoad`).
     """
 
     path: Path
@@ -93,12 +104,13 @@ class Run:
     scale: str = ""
     fingerprint: str = ""
     commit: str = ""
+    latency_under_load: bool = False
 
     @property
     def has_subset(self) -> bool:
         """Whether the run has the class-subset mAP@0.5 and small-object mAP@0.5."""
         return not (
-            math.isnan(self.values["map50_subset"]) or math.isnan(self.values["map50_small_subset"])
+            math.isnan(self.values[MAP50_SUBSET]) or math.isnan(self.values[MAP50_SMALL_SUBSET])
         )
 
 
@@ -251,13 +263,15 @@ def read_run(path: Path, root: Path | None = None) -> Run:
     values = {key: _number(metrics.get(key)) for key in METRIC_KEYS}
     img_size = results.get("img_size", config.get("img_size"))
     values.update(
-        img_size=_number(img_size),
-        epochs=_number(_lookup(config, "trainer", "max_epochs")),
-        seed=_number(config.get("seed")),
-        latency_inference_ms=_inference_latency(path, results),
-        latency_total_ms=_total_latency(results),
-        params=_number(results.get("params")),
-        gflops=_number(results.get("gflops")),
+        {
+            "img_size": _number(img_size),
+            "epochs": _number(_lookup(config, "trainer", "max_epochs")),
+            "seed": _number(config.get("seed")),
+            LATENCY_INFERENCE: _inference_latency(path, results),
+            LATENCY_TOTAL: _total_latency(results),
+            "params": _number(results.get("params")),
+            "gflops": _number(results.get("gflops")),
+        }
     )
     lr0 = _number(_lookup(config, "hyp", "lr0"))
     origin = results.get("provenance") if isinstance(results.get("provenance"), dict) else {}
@@ -270,7 +284,19 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         values={key: values[key] for key in VALUE_KEYS},
         fingerprint=origin.get("fingerprint") or training_fingerprint(config) or "",
         commit=code_label(origin.get("code")),
+        latency_under_load=_under_load(path, results),
     )
+
+
+def _under_load(path: Path, results: Mapping[str, Any]) -> bool:
+    """Whether the latency the report uses (``latency.json`` if any) was measured under load."""
+    retimed = path.parent / LATENCY_FILE
+    if retimed.is_file():
+        try:
+            return bool(json.loads(retimed.read_text()).get("under_load", False))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+            return False
+    return bool(_lookup(results, "latency", "under_load") is True)
 
 
 def code_label(code: Any) -> str:

@@ -24,6 +24,8 @@ from matplotlib import colormaps
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from yoloz.metrics.keys import MAP50, MAP50_SMALL
+from yoloz.report.collect import LATENCY_INFERENCE
 from yoloz.report.table import NOISE_FACTOR, Row, as_mapping, baselines, ordered_scales, ratio
 from yoloz.report.variants import BASELINE, RECIPE_FAMILY, scale_order
 
@@ -89,9 +91,9 @@ def plot_bars(rows: Sequence[Row], path: Path) -> Path:
     table = as_mapping(rows)
     base = baselines(rows)
     panels = (
-        ("map50", "mAP@0.5"),
-        ("map50_small", "small-object mAP@0.5"),
-        ("latency_inference_ms", "inference latency (ms, batch 1)"),
+        (MAP50, "mAP@0.5"),
+        (MAP50_SMALL, "small-object mAP@0.5"),
+        (LATENCY_INFERENCE, "inference latency (ms, batch 1)"),
     )
     fig, axes = _figure((max(7.0, 0.45 * len(variants) * len(scales) + 2.5), 10), 3, 1)
     width = 0.8 / len(scales)
@@ -111,7 +113,7 @@ def plot_bars(rows: Sequence[Row], path: Path) -> Path:
         ax.set_title(f"{title}; band: baseline ± {NOISE_FACTOR:g} seed σ")
         ax.grid(axis="y", alpha=0.3)
         ax.set_xticks(range(len(variants)), variants, rotation=40, ha="right", fontsize=8)
-        if key != "latency_inference_ms":
+        if key != LATENCY_INFERENCE:
             values = [r.mean[key] for r in rows]
             tops = [r.mean[key] + _err(r.std[key]) for r in rows]
             finite, finite_tops = _finite(values), _finite(tops)
@@ -175,17 +177,17 @@ def _family_points(
     members = [
         r
         for r in members
-        if not (math.isnan(r.mean["latency_inference_ms"]) or math.isnan(r.mean["map50"]))
+        if not (math.isnan(r.mean[LATENCY_INFERENCE]) or math.isnan(r.mean[MAP50]))
     ]
     if not members:
         return
-    xs = [r.mean["latency_inference_ms"] for r in members]
-    ys = [r.mean["map50"] for r in members]
+    xs = [r.mean[LATENCY_INFERENCE] for r in members]
+    ys = [r.mean[MAP50] for r in members]
     ax.errorbar(
         xs,
         ys,
-        xerr=[_err(r.std["latency_inference_ms"]) for r in members],
-        yerr=[_err(r.std["map50"]) for r in members],
+        xerr=[_err(r.std[LATENCY_INFERENCE]) for r in members],
+        yerr=[_err(r.std[MAP50]) for r in members],
         ls="-" if joined and len(members) > 1 else "none",
         lw=1.5,
         capsize=3,
@@ -220,7 +222,7 @@ def plot_tradeoff(rows: Sequence[Row], path: Path, metric_note: str, key: str) -
         members = sorted(
             (r for r in rows if r.variant == variant), key=lambda r: (scale_order(r.scale), r.scale)
         )
-        xs = [r.mean["latency_inference_ms"] for r in members]
+        xs = [r.mean[LATENCY_INFERENCE] for r in members]
         ys = [r.mean[key] for r in members]
         ax.plot(xs, ys, marker="o", label=variant, color=_colour(i, len(names)))
         for r, x, y in zip(members, xs, ys, strict=True):

@@ -163,6 +163,10 @@ def build_report(
     markdown = report_markdown(rows)
     if failed:
         markdown = markdown.rstrip("\n") + "\n\n" + failed_jobs_markdown(failed)
+    loaded = under_load_note(runs)
+    if loaded:
+        print(f"warning: {loaded}", file=sys.stderr)
+        markdown = markdown.rstrip("\n") + "\n\n" + loaded + "\n"
     out.mkdir(parents=True, exist_ok=True)
     texts = {
         RESULTS_CSV: results_csv(runs),
@@ -171,6 +175,7 @@ def build_report(
         ABLATION_MD: (
             f"Ablation: {len(runs)} runs, metrics over {note}; latency is batch-1 inference; "
             f"ratios are to {BASELINE} at the same scale.\n\n{ablation_markdown(rows, use_subset)}"
+            + (f"\n{loaded}\n" if loaded else "")
         ),
         ABLATION_CSV: ablation_csv(rows, use_subset),
     }
@@ -189,4 +194,15 @@ def build_report(
         files=files,
         markdown=markdown,
         failed=failed,
+    )
+
+
+def under_load_note(runs: Sequence[Run]) -> str:
+    """A line naming the runs whose latency was measured under load ("" when none was)."""
+    loaded = sorted(run.name for run in runs if run.latency_under_load)
+    if not loaded:
+        return ""
+    return (
+        f"Latency measured under load (other processes used the cores) in {len(loaded)} of "
+        f"{len(runs)} runs, not comparable: {', '.join(loaded)}."
     )

@@ -24,37 +24,51 @@ import statistics
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
-from yoloz.report.collect import Run
+from yoloz.metrics.keys import (
+    INPUT_FRAME,
+    MAP,
+    MAP50,
+    MAP50_BY_SIZE,
+    MAP50_SMALL,
+    MAP50_SMALL_INPUT,
+    MAP50_SMALL_SUBSET,
+    MAP50_SUBSET,
+    SIZE_BINS,
+    result_key,
+    size_bins_text,
+)
+from yoloz.report.collect import LATENCY_INFERENCE, LATENCY_TOTAL, Run
 from yoloz.report.variants import BASELINE, RECIPE_FAMILY, recipe_membership, scale_order
 
-# The per-run CSV: figures, then the extra total latency, then the run folder.
+# The per-run CSV: figures (metrics named by `yoloz.metrics.keys`), then the extra total
+# latency, then the run folder.
 NUMERIC_COLUMNS = (
     "img_size",
     "epochs",
     "seed",
-    "map50",
-    "map50_small",
-    "map50_medium",
-    "map50_large",
-    "map50_small_input",
-    "map50_subset",
-    "map",
-    "latency_inference_ms",
+    MAP50,
+    *MAP50_BY_SIZE,
+    MAP50_SMALL_INPUT,
+    MAP50_SUBSET,
+    MAP,
+    LATENCY_INFERENCE,
     "params",
     "gflops",
-    "latency_total_ms",
+    LATENCY_TOTAL,
 )
 RESULTS_COLUMNS = ("variant", "scale", *NUMERIC_COLUMNS, "fingerprint", "commit", "run")
 # Metrics whose difference to the baseline is judged against the baseline's seed noise.
-COMPARED = ("map50", "map50_small")
+COMPARED = (MAP50, MAP50_SMALL)
 NOISE_FACTOR = 2.0
 LABELS = {
-    "map50": "mAP@0.5",
-    "map50_small": "small mAP@0.5",
-    "map50_small_input": "small mAP@0.5 (input px)",
-    "map50_subset": "subset mAP@0.5",
-    "latency_inference_ms": "inference ms",
+    MAP50: "mAP@0.5",
+    MAP50_SMALL: "small mAP@0.5",
+    MAP50_SMALL_INPUT: "small mAP@0.5 (input px)",
+    MAP50_SUBSET: "subset mAP@0.5",
+    LATENCY_INFERENCE: "inference ms",
 }
+# The figures of a scale's table, after the run count: metrics, then the latency.
+SCALE_TABLE_METRICS = (MAP50, MAP50_SMALL, MAP50_SMALL_INPUT, MAP50_SUBSET)
 
 
 @dataclass
@@ -254,16 +268,15 @@ def scale_table(rows: Sequence[Row], compared: Sequence[str] = COMPARED) -> str:
     """The report table of one scale's rows (see the module docstring)."""
     base = baselines(rows).get(rows[0].scale) if rows else None
     header = ["variant", "n"]
-    header += [LABELS[k] for k in ("map50", "map50_small", "map50_small_input", "map50_subset")]
-    header += [LABELS["latency_inference_ms"], "params M", "GFLOPs"]
+    header += [LABELS[k] for k in SCALE_TABLE_METRICS]
+    header += [LABELS[LATENCY_INFERENCE], "params M", "GFLOPs"]
     for key in compared:
         header += [f"Δ {LABELS[key]} (base σ)", f"{LABELS[key]} vs noise"]
     body = []
     for row in rows:
         cells = [row.variant, str(row.n)]
-        cells += [_fmt_mean(row, k, 4) for k in ("map50", "map50_small")]
-        cells += [_fmt_mean(row, k, 4) for k in ("map50_small_input", "map50_subset")]
-        cells += [_fmt_mean(row, "latency_inference_ms", 1), _fmt_params(row), _fmt_gflops(row)]
+        cells += [_fmt_mean(row, k, 4) for k in SCALE_TABLE_METRICS]
+        cells += [_fmt_mean(row, LATENCY_INFERENCE, 1), _fmt_params(row), _fmt_gflops(row)]
         for key in compared:
             diff = difference(row, base, key)
             cells += [
@@ -276,16 +289,12 @@ def scale_table(rows: Sequence[Row], compared: Sequence[str] = COMPARED) -> str:
 
 # The headline's figures: (key, label, digits), both size frames, then the cost.
 HEADLINE_COLUMNS = (
-    ("map50", "mAP@0.5", 3),
-    ("map50_small", "small", 3),
-    ("map50_medium", "medium", 3),
-    ("map50_large", "large", 3),
-    ("map50_small_input", "small (input px)", 3),
-    ("map50_medium_input", "medium (input px)", 3),
-    ("map50_large_input", "large (input px)", 3),
-    ("map50_subset", "subset mAP@0.5", 3),
-    ("map", "mAP@.5:.95", 3),
-    ("latency_inference_ms", "inference ms", 2),
+    (MAP50, "mAP@0.5", 3),
+    *((result_key(MAP50, size), size, 3) for size in SIZE_BINS),
+    *((result_key(MAP50, size, frame=INPUT_FRAME), f"{size} (input px)", 3) for size in SIZE_BINS),
+    (MAP50_SUBSET, "subset mAP@0.5", 3),
+    (MAP, "mAP@.5:.95", 3),
+    (LATENCY_INFERENCE, "inference ms", 2),
 )
 
 
@@ -293,7 +302,7 @@ def _headline_difference(row: Row, base: Row, key: str, digits: int) -> str:
     diff = difference(row, base, key)
     if math.isnan(diff):
         return "-"
-    if key == "latency_inference_ms":
+    if key == LATENCY_INFERENCE:
         return f"{diff:+.{digits}f} (× {ratio(row, base, key):.3f})"
     return f"{diff:+.{digits}f}"
 
@@ -325,9 +334,9 @@ def headline_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
     if not body:
         return ""
     return (
-        f"## Headline: {recipe} against {BASELINE}\n\nmAP@0.5 per size bin (small < 32² <= medium "
-        "< 96² <= large) in original-image pixels, then in network-input pixels; mean ± seed "
-        "std over the runs.\n\n" + _markdown(header, body)
+        f"## Headline: {recipe} against {BASELINE}\n\nmAP@0.5 per size bin ({size_bins_text()}) "
+        "in original-image pixels, then in network-input pixels; mean ± seed std over the "
+        "runs.\n\n" + _markdown(header, body)
     )
 
 
@@ -359,8 +368,8 @@ def report_markdown(rows: Sequence[Row], compared: Sequence[str] = COMPARED) -> 
 def ablation_keys(use_subset: bool) -> tuple[str, str, str]:
     """The figures of the ablation table: mAP@0.5, small mAP@0.5 (subset or all), latency."""
     if use_subset:
-        return ("map50_subset", "map50_small_subset", "latency_inference_ms")
-    return ("map50", "map50_small", "latency_inference_ms")
+        return (MAP50_SUBSET, MAP50_SMALL_SUBSET, LATENCY_INFERENCE)
+    return (MAP50, MAP50_SMALL, LATENCY_INFERENCE)
 
 
 def ablation_markdown(rows: Sequence[Row], use_subset: bool) -> str:
@@ -398,19 +407,19 @@ def ablation_csv(rows: Sequence[Row], use_subset: bool) -> str:
     ``map50`` and ``map50_small`` are the class-subset figures when ``use_subset``.
     """
     keys = ablation_keys(use_subset)
-    names = ("map50", "map50_small", "latency_inference_ms")
+    names = ablation_keys(use_subset=False)
     base = baselines(rows)
     header = ["scale", "variant", "runs"]
     for name in names:
         header += [name, f"{name}_std", f"{name}_ratio"]
-    header += ["latency_total_ms", "latency_total_ms_std", "params", "gflops", "in_recipe"]
+    header += [LATENCY_TOTAL, f"{LATENCY_TOTAL}_std", "params", "gflops", "in_recipe"]
     header += ["folders"]
     records = []
     for row in rows:
         record: list = [row.scale, row.variant, row.n]
         for key in keys:
             record += [row.mean[key], row.std[key], ratio(row, base.get(row.scale), key)]
-        record += [row.mean["latency_total_ms"], row.std["latency_total_ms"]]
+        record += [row.mean[LATENCY_TOTAL], row.std[LATENCY_TOTAL]]
         record += [row.mean["params"], row.mean["gflops"]]
         record += [recipe_membership(row.variant, row.scale), ";".join(r.name for r in row.runs)]
         records.append(record)

@@ -31,23 +31,17 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from yoloz.errors import YolozError
+from yoloz.models.builder import scales
 from yoloz.report.collect import Run
 
-# Depth and width multiples of the standard scales (DESIGN.md), in scale order.
+# (depth, width) multiples of the standard scales, in scale order, from conf/scale/
+# (`yoloz.models.builder.scales`).
 SCALES: dict[str, tuple[float, float]] = {
-    "n": (0.33, 0.25),
-    "s": (0.33, 0.50),
-    "m": (0.67, 0.75),
-    "l": (1.00, 1.00),
-    "x": (1.33, 1.25),
+    scale.name: (scale.depth_multiple, scale.width_multiple) for scale in scales()
 }
 # "deep"/"wide" use the next scale's multiple; past x the study extends the series.
 NEXT_MULTIPLES: dict[str, tuple[float, float]] = {
-    "n": SCALES["s"],
-    "s": SCALES["m"],
-    "m": SCALES["l"],
-    "l": SCALES["x"],
-    "x": (1.67, 1.50),
+    scale.name: (scale.next_depth_multiple, scale.next_width_multiple) for scale in scales()
 }
 BASELINE = "yolov5"
 BASELINE_LEVELS = (3, 4, 5)

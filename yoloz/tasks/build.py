@@ -88,6 +88,9 @@ def build_datamodule(
 ) -> L.LightningDataModule:
     """Instantiates ``cfg.data`` with the run's image size, per-device batch, workers and hyp.
 
+    The data module takes the stride from its caller (it never asks a model): here the model's
+    input multiple.
+
     Args:
         cfg: A config with ``data``, ``img_size``, ``workers``, ``hyp`` and, unless ``stride``
             is given, ``model``.

@@ -8,7 +8,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from yoloz.checkpoint import to_plain
-from yoloz.export import ExportResult, export
+from yoloz.export import FORMATS, ExportResult, export
 
 
 def export_from_config(cfg: DictConfig) -> ExportResult:
@@ -28,7 +28,7 @@ def export_from_config(cfg: DictConfig) -> ExportResult:
         format=str(cfg.format),
         img_size=img_size,
         batch=int(cfg.batch),
-        dynamic=bool(cfg.dynamic),
+        dynamic=None if cfg.dynamic is None else bool(cfg.dynamic),
         half=bool(cfg.half),
         simplify=bool(cfg.simplify),
         nms=bool(cfg.nms),
@@ -67,10 +67,10 @@ def summary_lines(result: ExportResult) -> str:
     if meta.get("nms"):
         lines.append(
             "the graph ends in NMS: [batch, max_det, 6] detections for a runtime of your own "
-            f"(in Python: yoloz.runtime.load_runtime('{result.folder}', allow_nms=True))"
+            f"(in Python: yoloz.export.load_runtime('{result.folder}', allow_nms=True))"
         )
         return "\n".join(lines)
-    runtime = {"onnx": "onnxruntime"}.get(meta["format"], meta["format"])
+    runtime = FORMATS[meta["format"]].backend
     lines.append(
         f"run it: yoloz-test backend={runtime} model_file={Path(result.folder)} | "
         f"yoloz-detect ckpt={Path(result.folder)} source=..."

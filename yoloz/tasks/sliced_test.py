@@ -1,15 +1,15 @@
 """The sliced test: a checkpoint on a test split with sliced inference on the original images.
 
-``yoloz-test ... slice=true slice.size=640`` runs `evaluate_sliced` (``yoloz.tasks.test.evaluate``
-hands over when the ``slice`` node is enabled). The plain test feeds the metric letterboxed
-batches; slicing needs each image at its full resolution, so `SlicedEvalModule` takes the test
-batches only for their metadata (path, ground truth, letterbox) and detects in the image file
-through a sliced `yoloz.inference.Predictor` with the evaluation NMS settings (``conf_thres``
-0.001, ``iou_thres`` 0.6, ``max_det`` 300, multi-label). Everything after the detections is the
-plain test's: the same `~yoloz.callbacks.SizeBinnedMAPCallback` (so ``results.json`` has the
-same keys: ``map50``, ``map50_small``, ... and the ``*_input`` bins in the pixels of the whole
-image's letterbox), ``predictions.json``, ``metrics.csv`` and the plots. The latency is that of
-the sliced predictor, an original image in memory to merged detections
+``yoloz-test ... slice=true slice.size=640`` runs `evaluate_sliced` (the command chooses it over
+`yoloz.tasks.test.evaluate` when the ``slice`` node is enabled). The plain test feeds the metric
+letterboxed batches; slicing needs each image at its full resolution, so `SlicedEvalModule`
+takes the test batches only for their metadata (path, ground truth, letterbox) and detects in
+the image file through a sliced `yoloz.inference.Predictor` with the evaluation NMS settings
+(``conf_thres`` 0.001, ``iou_thres`` 0.6, ``max_det`` 300, multi-label). Everything after the
+detections is the plain test's: the same `~yoloz.callbacks.SizeBinnedMAPCallback` (so
+``results.json`` has the same keys: ``map50``, ``map50_small``, ... and the ``*_input`` bins in
+the pixels of the whole image's letterbox), ``predictions.json``, ``metrics.csv`` and the plots.
+The latency is that of the sliced predictor, an original image in memory to merged detections
 (`SlicedLatencyCallback`).
 """
 
@@ -28,8 +28,12 @@ from omegaconf import DictConfig
 from yoloz.callbacks import LatencyCallback
 from yoloz.callbacks.latency import device_name
 from yoloz.errors import ConfigError
+from yoloz.export.runtime import is_runtime
+from yoloz.inference import Predictor
 from yoloz.ops import targets_from_meta
 from yoloz.slicing import SliceOptions, describe, slice_options, tile_windows
+from yoloz.sources import read_image_bgr
+from yoloz.tasks.test import finish_test, prepare_test
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +71,9 @@ class SlicedEvalModule(L.LightningModule):
     ) -> None:
         super().__init__()
         self.save_hyperparameters(dict(module.hparams), logger=False)
-        #: The detector (an ``nn.Module``, or an export's `yoloz.runtime.RuntimeModel`).
+        #: Long side of the whole image's letterbox (the tested module's test size).
+        self.eval_img_size = int(module.eval_img_size)
+        #: The detector (an ``nn.Module``, or an export's `yoloz.export.runtime.RuntimeModel`).
         self.detector: Any = module.eval_model
         self.options = options
         self.nms = {
@@ -87,16 +93,14 @@ class SlicedEvalModule(L.LightningModule):
     def predictor(self, model: Any = None) -> Any:
         """A sliced `~yoloz.inference.Predictor` of ``model`` (default: the tested detector).
 
-        An exported model (`yoloz.runtime.RuntimeModel`) runs on its own device.
+        An exported model (`yoloz.export.runtime.RuntimeModel`) runs on its own device.
         """
-        from yoloz.inference import Predictor
-
         model = self.detector if model is None else model
         return Predictor(
             model,
             class_names=list(self.hparams.class_names),
-            img_size=None if getattr(model, "fixed_hw", None) else int(self.hparams.img_size),
-            device=getattr(model, "device", None) if _is_runtime(model) else self.device,
+            img_size=None if getattr(model, "fixed_hw", None) else self.eval_img_size,
+            device=getattr(model, "device", None) if is_runtime(model) else self.device,
             batch_size=self.batch_size,
             slice=self.options,
             **self.nms,
@@ -165,10 +169,8 @@ class SlicedLatencyCallback(LatencyCallback):
         Returns:
             The flat results dict (ms figures, fps, passes per image, device, precision, ...).
         """
-        from yoloz.inference import read_image_bgr
-
         model = self.model_to_time(pl_module)
-        if _is_runtime(model):  # an export: timed as it is, in its own precision
+        if is_runtime(model):  # an export: timed as it is, in its own precision
             timed, device, precision = model, model.device, model.precision
         else:
             device = torch.device(device)
@@ -201,24 +203,17 @@ class SlicedLatencyCallback(LatencyCallback):
             "latency_ms_mean": float(values.mean()),
             "fps": 1000.0 / median if median > 0 else float("inf"),
             "passes_per_image": float(np.mean(passes)),
-            "img_size": [int(pl_module.hparams.img_size)] * 2,
+            "img_size": [int(pl_module.eval_img_size)] * 2,
             "batch_size": 1,
             "num_images": self.num_images,
             "warmup": self.warmup,
             "fused": bool(self.fuse),
-            "device": timed.device_label() if _is_runtime(timed) else device_name(device),
+            "device": timed.device_label() if is_runtime(timed) else device_name(device),
             "precision": precision,
-            "backend": getattr(timed, "backend", "torch") if _is_runtime(timed) else "torch",
+            "backend": getattr(timed, "backend", "torch") if is_runtime(timed) else "torch",
             "protocol": "sliced: decoded original image to merged detections",
             "slice": self.options.to_dict(),
         }
-
-
-def _is_runtime(model: Any) -> bool:
-    """`yoloz.runtime.is_runtime`, imported when first asked (the runtimes load lazily)."""
-    from yoloz.runtime import is_runtime
-
-    return is_runtime(model)
 
 
 def _passes(shape: tuple[int, int], options: SliceOptions) -> int:
@@ -266,8 +261,6 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
             differ from the model's.
         DatasetError: If the dataset cannot be used.
     """
-    from yoloz.tasks.test import finish_test, prepare_test
-
     options = slice_options(cfg.get("slice"))
     if options is None:
         raise ConfigError("evaluate_sliced needs slice.enabled=true")

@@ -6,7 +6,6 @@ what ``yoloz-test`` runs: both write the same ``results.json``.
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
 import os
@@ -16,34 +15,31 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
-import torch
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from yoloz.callbacks.map_callback import results_rows
+from yoloz.callbacks import (
+    LatencyCallback,
+    SizeBinnedMAPCallback,
+    TestBatchPlot,
+    TestOutputsCallback,
+)
 from yoloz.checkpoint import to_plain
-from yoloz.classes import CONE_CLASSES
+from yoloz.classes import CONE_CLASSES, default_class_subset, resolve_class_subset
 from yoloz.config import required
 from yoloz.errors import ConfigError
-from yoloz.models import check_img_size
+from yoloz.export.runtime import RuntimeModule, is_runtime, load_runtime
+from yoloz.loading import load_module
+from yoloz.models import check_img_size, model_summary
+from yoloz.outputs import METRICS_FILE, PREDICTIONS_FILE, RESULTS_FILE, to_plain_json
 from yoloz.provenance import provenance
+from yoloz.slicing import slice_options
 from yoloz.tasks.build import build_datamodule, trainer_kwargs
 
 log = logging.getLogger(__name__)
 
 
-def to_plain_json(value: Any) -> Any:
-    """A value as JSON-ready plain data (`yoloz.checkpoint.to_plain`; other objects as text)."""
-    return to_plain(value, default=str)
-
-
-PREDICTIONS_FILE = "predictions.json"
-
-METRICS_FILE = "metrics.csv"
-
 RUN_CONFIG = "config.yaml"
-
-RESULTS_FILE = "results.json"
 
 
 def default_test_callbacks(module: Any, out_dir: str | os.PathLike | None = None) -> list[Any]:
@@ -53,9 +49,6 @@ def default_test_callbacks(module: Any, out_dir: str | os.PathLike | None = None
     ``val_batch*_labels.jpg`` / ``val_batch*_pred.jpg``. The study's class subset (yellow and
     blue) is reported when the dataset has both classes.
     """
-    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback, TestBatchPlot
-    from yoloz.evaluate import default_class_subset
-
     subset = default_class_subset(list(module.hparams.class_names))
     callbacks = [SizeBinnedMAPCallback(class_subset=subset, plot_dir=out_dir), LatencyCallback()]
     if out_dir is not None:
@@ -100,14 +93,6 @@ def run_test(
         ``config``, ``provenance`` (`yoloz.provenance.provenance`: code version and commit,
         library versions, the training fingerprint and seed).
     """
-    import json
-    from pathlib import Path
-
-    import lightning as L
-
-    from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback
-    from yoloz.models.summary import model_summary
-
     out = Path(out_dir)
     given = list(callbacks or [])
     chosen = [
@@ -133,18 +118,16 @@ def run_test(
         if key.startswith("test/") and key.endswith("loss"):
             metrics[key.removeprefix("test/")] = to_plain_json(value)
     latency = to_plain_json(dict(latency_cb.results)) if latency_cb is not None else {}
-    from yoloz.runtime import is_runtime
-
     if is_runtime(module.eval_model):
         metadata = module.eval_model.metadata
         summary = {"params": metadata["params"], "gflops": metadata["gflops"]}
     else:
-        summary = model_summary(module.eval_model, img_size=int(module.hparams.img_size))
+        summary = model_summary(module.eval_model, img_size=int(module.eval_img_size))
     results = {
         "model": module.hparams.model.get("name"),
         "params": int(summary["params"]),
         "gflops": float(summary["gflops"]),
-        "img_size": int(module.hparams.img_size),
+        "img_size": int(module.eval_img_size),
         "device": str(trainer.strategy.root_device),
         "precision": str(trainer.precision),
         "class_names": list(module.hparams.class_names),
@@ -166,143 +149,6 @@ def run_test(
         out.mkdir(parents=True, exist_ok=True)
         (out / RESULTS_FILE).write_text(json.dumps(results, indent=2))
     return results
-
-
-class TestOutputsCallback(L.Callback):
-    """Collects the test predictions with their image ids and writes the test files.
-
-    ``predictions.json`` comes from the predictions collected here; ``metrics.csv`` from the
-    results of the run's size-binned mAP callback (one metric computation serves the printed
-    table, the logged metrics, the plots and the CSV).
-
-    Args:
-        out_dir: Folder receiving ``predictions.json`` and ``metrics.csv``.
-        map_callback: The `yoloz.callbacks.SizeBinnedMAPCallback` of the same test run.
-    """
-
-    def __init__(self, out_dir: str | Path, map_callback: Any) -> None:
-        super().__init__()
-        self.out_dir = Path(out_dir)
-        self.map_callback = map_callback
-        self.records: list[dict[str, Any]] = []
-
-    def on_test_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        """Forgets predictions of an earlier test run."""
-        self.records = []
-
-    def on_test_batch_end(
-        self,
-        trainer: L.Trainer,
-        pl_module: L.LightningModule,
-        outputs: Any,
-        batch: Any,
-        batch_idx: int,
-        dataloader_idx: int = 0,
-    ) -> None:
-        """Keeps each image's detections (original pixels) with its id."""
-        for pred, meta in zip(outputs["preds"], batch["meta"], strict=True):
-            self.records.append(
-                {
-                    "image_id": int(meta["image_id"]),
-                    "file_name": str(meta.get("path", "")),
-                    "boxes": pred["boxes"].detach().cpu().double(),
-                    "scores": pred["scores"].detach().cpu().double(),
-                    "labels": pred["labels"].detach().cpu().long(),
-                }
-            )
-
-    def on_test_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
-        """Gathers the predictions of every process and writes the files on rank zero."""
-        records = self.records
-        if trainer.world_size > 1 and torch.distributed.is_initialized():
-            gathered: list[Any] = [None] * trainer.world_size
-            torch.distributed.all_gather_object(gathered, records)
-            records = [r for part in gathered for r in part]
-        if not trainer.is_global_zero:
-            return
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        write_coco_predictions(records, self.out_dir / PREDICTIONS_FILE)
-        callback = self.map_callback
-        if callback is not None and "test" in callback.results:
-            write_metrics_csv(
-                callback.results["test"], callback.details["test"], self.out_dir / METRICS_FILE
-            )
-
-
-def coco_predictions(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
-    """Detections in COCO results format, ordered by image id then decreasing score.
-
-    The file stays a COCO results list (what ``COCO.loadRes`` reads); each record also carries
-    ``"file_name"``, the image's path, when the record knows it: pycocotools ignores the extra
-    key, and a reader without the data set's index can still tell which image a box is on.
-
-    Args:
-        records: Per image ``{"image_id", "boxes" [n, 4] xyxy, "scores" [n], "labels" [n]}``
-            and optionally ``"file_name"`` (the image's path).
-
-    Returns:
-        ``[{"image_id", "category_id", "bbox": [x, y, w, h], "score"[, "file_name"]}, ...]``;
-        duplicate image ids (DDP padding repeats images) are kept once.
-    """
-    out: list[dict[str, Any]] = []
-    seen: set[int] = set()
-    for record in sorted(records, key=lambda r: r["image_id"]):
-        image_id = int(record["image_id"])
-        if image_id in seen:
-            continue
-        seen.add(image_id)
-        boxes = torch.as_tensor(record["boxes"]).reshape(-1, 4).tolist()
-        scores = torch.as_tensor(record["scores"]).reshape(-1).tolist()
-        labels = torch.as_tensor(record["labels"]).reshape(-1).tolist()
-        file_name = record.get("file_name")
-        for (x1, y1, x2, y2), score, label in sorted(
-            zip(boxes, scores, labels, strict=True), key=lambda t: -t[1]
-        ):
-            row = {
-                "image_id": image_id,
-                "category_id": int(label),
-                "bbox": [round(x1, 3), round(y1, 3), round(x2 - x1, 3), round(y2 - y1, 3)],
-                "score": round(float(score), 5),
-            }
-            if file_name:
-                row["file_name"] = str(file_name)
-            out.append(row)
-    return out
-
-
-def write_coco_predictions(records: Sequence[Mapping[str, Any]], path: Path) -> Path:
-    """Writes `coco_predictions` of ``records`` to ``path`` (JSON list)."""
-    path.write_text(json.dumps(coco_predictions(records)))
-    return path
-
-
-def metrics_rows(results: Mapping[str, Any], details: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The rows of the printed test table (`yoloz.callbacks.map_callback.results_rows`) as CSV.
-
-    Columns: ``class``, ``labels`` (ground-truth boxes), ``precision`` and ``recall`` (at the
-    best-F1 confidence; summary rows only), ``map50``, ``map50_<bin>`` per size bin and
-    ``map`` (IoU .50:.95). Values are rounded to 6 decimals; COCO's -1 (no ground truth) and
-    values not computed are written as empty cells.
-    """
-
-    def cell(value: Any) -> Any:
-        if value is None or isinstance(value, str):
-            return "" if value is None else value
-        return "" if value < 0 else round(value, 6)
-
-    return [
-        {key: cell(value) for key, value in row.items()} for row in results_rows(results, details)
-    ]
-
-
-def write_metrics_csv(results: Mapping[str, Any], details: Mapping[str, Any], path: Path) -> Path:
-    """Writes `metrics_rows` as CSV."""
-    rows = metrics_rows(results, details)
-    with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    return path
 
 
 def run_config_of(ckpt: Path) -> dict[str, Any] | None:
@@ -355,7 +201,7 @@ def build_test_datamodule(
 
 
 def evaluate(cfg: DictConfig) -> dict[str, Any]:
-    """Runs ``yoloz-test`` with a composed ``conf/test.yaml`` config.
+    """Runs ``yoloz-test`` with a composed ``conf/test.yaml`` config (without slicing).
 
     Returns:
         The results written to ``results.json``.
@@ -365,13 +211,10 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         ConfigError: For a bad setting or a dataset whose classes differ from the model's.
         DatasetError: If the dataset cannot be used.
     """
-    from yoloz.callbacks import LatencyCallback
-    from yoloz.slicing import slice_options
-
-    if slice_options(cfg.get("slice")) is not None:  # slice=true: yoloz.tasks.sliced_test
-        from yoloz.tasks.sliced_test import evaluate_sliced
-
-        return evaluate_sliced(cfg)
+    if slice_options(cfg.get("slice")) is not None:
+        raise ConfigError(
+            "slice.enabled=true is the sliced test: run yoloz.tasks.sliced_test.evaluate_sliced"
+        )
     setup = prepare_test(cfg)
     log.info("testing %s on %s", setup.ckpt, setup.origin)
     latency_callback = LatencyCallback(
@@ -388,7 +231,7 @@ class TestSetup:
     """What ``yoloz-test`` has resolved before testing: the model, the data, the mAP callback.
 
     Attributes:
-        module: The tested module (`YoloZModule`, or `yoloz.runtime.RuntimeModule`).
+        module: The tested module (`YoloZModule`, or `yoloz.export.runtime.RuntimeModule`).
         ckpt: The checkpoint whose run the test belongs to.
         eval_cfg: The evaluation NMS settings.
         img_size: The test image size.
@@ -420,9 +263,6 @@ def prepare_test(cfg: DictConfig) -> TestSetup:
         ConfigError: For a bad setting or a dataset whose classes differ from the model's.
         DatasetError: If the dataset cannot be used.
     """
-    from yoloz.callbacks import SizeBinnedMAPCallback
-    from yoloz.evaluate import resolve_class_subset
-
     for key in ("conf_thres", "iou_thres", "confusion_conf", "confusion_iou"):
         if not 0.0 <= float(cfg[key]) <= 1.0:
             raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
@@ -434,7 +274,7 @@ def prepare_test(cfg: DictConfig) -> TestSetup:
     }
     module, ckpt = tested_module(cfg, eval_cfg)
     class_names = list(module.hparams.class_names)
-    img_size = int(module.hparams.img_size)
+    img_size = int(module.eval_img_size)
     multiple = int(module.eval_model.size_divisibility)
     subset = resolve_class_subset(to_plain(cfg.class_subset), class_names)
     node, origin = data_node(cfg, ckpt, class_names)
@@ -479,8 +319,6 @@ def finish_test(
     Returns:
         The results written to ``results.json``.
     """
-    from yoloz.callbacks import TestBatchPlot
-
     out_dir = setup.out_dir
     outputs = TestOutputsCallback(out_dir, setup.map_callback)
     batch_plot = TestBatchPlot(out_dir, num_batches=3 if cfg.plots else 0)
@@ -511,15 +349,13 @@ def tested_module(cfg: DictConfig, eval_cfg: Mapping[str, Any]) -> tuple[Any, Pa
     """The module ``yoloz-test`` tests, and the checkpoint whose run it belongs to.
 
     ``backend=torch`` (default): the checkpoint's `YoloZModule`. Another backend (or a
-    ``model_file``): a `yoloz.runtime.RuntimeModule` of the export; its run (the dataset, the
+    ``model_file``): a `yoloz.export.runtime.RuntimeModule` of the export; its run (the dataset, the
     ``config.yaml``) is that of the checkpoint it was exported from, else the export folder's.
 
     Raises:
         ConfigError: For a missing ``ckpt``/``model_file``, a bad image size or backend.
         CheckpointError: If the checkpoint is not a yoloz checkpoint.
     """
-    from yoloz.evaluate import load_module
-
     backend = str(cfg.get("backend") or "torch")
     model_file = cfg.get("model_file")
     if model_file is not None:
@@ -533,17 +369,14 @@ def tested_module(cfg: DictConfig, eval_cfg: Mapping[str, Any]) -> tuple[Any, Pa
     img_size = check_img_size(
         cfg.img_size or module.hparams.img_size, module.eval_model.size_divisibility
     )
-    module.hparams.eval_cfg.update(eval_cfg)
-    module.hparams.img_size = img_size
+    module.set_evaluation(eval_cfg, img_size)
     return module, ckpt
 
 
 def _runtime_module(
     cfg: DictConfig, model_file: str, backend: str, eval_cfg: Mapping[str, Any]
 ) -> tuple[Any, Path]:
-    """A `yoloz.runtime.RuntimeModule` of an export, on the trainer's device."""
-    from yoloz.runtime import RuntimeModule, load_runtime
-
+    """A `yoloz.export.runtime.RuntimeModule` of an export, on the trainer's device."""
     if backend == "torch":
         raise ConfigError(
             "model_file= is an export: name its runtime, backend=onnxruntime|openvino|"

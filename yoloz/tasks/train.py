@@ -1,6 +1,6 @@
 """The training task: compose-independent training from a config, resume, run folder files.
 
-`train` is what ``yoloz-train`` runs for each job (and `yoloz.cli.train.train_from_overrides` in
+`train` is what ``yoloz-train`` runs for each job (and `yoloz.tasks.api.train_from_overrides` in
 Python): it builds the trainer, data module and module (`yoloz.tasks.build`), fits, and tests the
 best checkpoint (`yoloz.tasks.test.run_test`), so a run folder ends with ``results.json``.
 """
@@ -27,6 +27,7 @@ from yoloz.callbacks.interrupt import InterruptCheckpoint
 from yoloz.callbacks.progress import EpochProgressBar
 from yoloz.callbacks.summary import DetectorSummary
 from yoloz.checkpoint import load_checkpoint_file, to_plain
+from yoloz.config import hydra_job
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.module import YoloZModule
 from yoloz.tasks.build import (
@@ -140,11 +141,10 @@ def remove_stray_run_folder(run_dir: Path) -> None:
 
     Only a folder that holds nothing but Hydra's own files (``.hydra/``, ``*.log``) is removed.
     """
-    from hydra.core.hydra_config import HydraConfig
-
-    if not HydraConfig.initialized():
+    job = hydra_job()
+    if job is None:
         return
-    stray = Path(str(HydraConfig.get().runtime.output_dir)).resolve()
+    stray = Path(str(job.runtime.output_dir)).resolve()
     if stray == run_dir.resolve() or not stray.is_dir():
         return
     if all(p.name == ".hydra" or p.suffix == ".log" for p in stray.iterdir()):

@@ -6,7 +6,7 @@
 `yoloz.Predictor`, ``yoloz-test``, ``yoloz-detect`` and the latency callback take it where
 they take the PyTorch model::
 
-    from yoloz.runtime import load_runtime
+    from yoloz.export.runtime import load_runtime
 
     model = load_runtime("runs/export/best_onnx", backend="onnxruntime")
     decoded = model(images)          # [B, N, 5 + nc] on the images' device
@@ -34,10 +34,10 @@ from torch import Tensor
 from yoloz.errors import ConfigError
 from yoloz.export.metadata import choose_backend, read_metadata
 from yoloz.export.packages import require_package
+from yoloz.loading import resolve_device
 from yoloz.models import check_img_size
+from yoloz.ops import evaluation_outputs
 
-#: Backends ``backend=`` accepts; ``torch`` is the eager model of a checkpoint.
-BACKENDS = ("torch", "onnxruntime", "openvino", "torchscript", "tensorrt")
 #: Letterbox fill of the data pipeline, as a fraction of 255.
 PAD_VALUE = 114 / 255.0
 
@@ -347,11 +347,9 @@ class TensorRtModel(RuntimeModel):
         return out
 
 
+#: The runtime class of each backend of `yoloz.export.formats.BACKENDS`.
 RUNTIMES: dict[str, type[RuntimeModel]] = {
-    "onnxruntime": OnnxRuntimeModel,
-    "openvino": OpenVinoModel,
-    "torchscript": TorchScriptModel,
-    "tensorrt": TensorRtModel,
+    cls.backend: cls for cls in (OnnxRuntimeModel, OpenVinoModel, TorchScriptModel, TensorRtModel)
 }
 
 
@@ -378,8 +376,6 @@ def load_runtime(
         ConfigError: For a missing or inconsistent export, a backend that does not run its
             format, an unusable device, or a runtime package that is not installed.
     """
-    from yoloz.evaluate import resolve_device
-
     metadata, path = read_metadata(model_file)
     chosen = choose_backend(metadata, backend, path)
     target = resolve_device(device)
@@ -420,6 +416,8 @@ class RuntimeModule(L.LightningModule):
                 "model_file": str(runtime.path),
             }
         )
+        #: Long side of the test input.
+        self.eval_img_size = int(img_size)
 
     @property
     def eval_model(self) -> RuntimeModel:
@@ -441,7 +439,5 @@ class RuntimeModule(L.LightningModule):
         Returns:
             ``{"preds": [{"boxes", "scores", "labels"}], "target": [{"boxes", "labels"}]}``.
         """
-        from yoloz.ops import evaluation_outputs
-
         decoded = self.runtime(batch["images"].float() / 255.0)
         return evaluation_outputs(decoded, batch["meta"], self.hparams.eval_cfg)

@@ -3,15 +3,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from yoloz.classes import normalise_class_name
 from yoloz.errors import CheckpointError, ConfigError
-from yoloz.evaluate import (
-    default_class_subset,
-    load_for_inference,
-    load_module,
-    resolve_class_subset,
-    resolve_device,
-)
+from yoloz.loading import load_for_inference, load_module, resolve_device
 
 
 def save_module_checkpoint(path: Path, seed: int = 0) -> "torch.nn.Module":
@@ -83,19 +76,3 @@ def test_load_for_inference_uses_fused_ema(tmp_path):
         got = model(x)
     assert torch.allclose(got, expected, rtol=1e-4, atol=1e-4)
     assert not torch.allclose(got, raw, rtol=1e-4, atol=1e-4)
-
-
-def test_class_subsets():
-    assert normalise_class_name("Yellow-Cone") == "yellow"
-    assert normalise_class_name("large orange") == "large_orange"
-    assert default_class_subset(["yellow", "blue", "orange", "large_orange"]) == ["yellow", "blue"]
-    fsoco = ["blue_cone", "yellow_cone", "orange_cone", "large_orange_cone"]
-    assert default_class_subset(fsoco) == ["yellow_cone", "blue_cone"]
-    assert default_class_subset(["car", "person"]) is None
-    assert resolve_class_subset("auto", fsoco) == ["yellow_cone", "blue_cone"]
-    assert resolve_class_subset(None, fsoco) is None
-    assert resolve_class_subset("none", fsoco) is None
-    assert resolve_class_subset(["orange_cone"], fsoco) == ["orange_cone"]
-    assert resolve_class_subset("blue_cone", fsoco) == ["blue_cone"]
-    with pytest.raises(ConfigError, match=r"\['white'\] are not classes"):
-        resolve_class_subset(["white"], fsoco)

@@ -1,4 +1,4 @@
-"""Loading checkpoints for inference and running a model on a dataset split.
+"""Loading checkpoints for inference, and the device names every command accepts.
 
 `load_for_inference` turns a training checkpoint into a fused evaluation model (the EMA
 weights when the checkpoint has them), always through ``torch.load(weights_only=True)``
@@ -8,18 +8,13 @@ weights when the checkpoint has them), always through ``torch.load(weights_only=
 from __future__ import annotations
 
 import copy
-from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import torch
 from torch import nn
 
-from yoloz.classes import STUDY_SUBSET, normalise_class_name
 from yoloz.errors import ConfigError
-
-if TYPE_CHECKING:
-    from yoloz.module import YoloZModule
+from yoloz.module import YoloZModule
 
 
 def resolve_device(name: str | torch.device | None) -> torch.device:
@@ -58,8 +53,6 @@ def load_module(ckpt: str | Path) -> YoloZModule:
     Raises:
         CheckpointError: If the file is missing, unsafe, or not a yoloz checkpoint.
     """
-    from yoloz.module import YoloZModule
-
     return YoloZModule.load_from_checkpoint(Path(ckpt).expanduser(), map_location="cpu")
 
 
@@ -79,43 +72,3 @@ def load_for_inference(
     if fuse:
         model = model.fuse()
     return module, model.to(resolve_device(device))
-
-
-def default_class_subset(class_names: Sequence[str]) -> list[str] | None:
-    """The study's class subset for a dataset: its yellow and blue classes, if it has both.
-
-    The subset is `yoloz.classes.STUDY_SUBSET`; names match after
-    `~yoloz.classes.normalise_class_name` (FSOCO's ``yellow_cone`` counts as yellow).
-
-    Returns:
-        The dataset's own spelling of the two names, or None when either is missing.
-    """
-    by_key = {normalise_class_name(n): str(n) for n in class_names}
-    if all(key in by_key for key in STUDY_SUBSET):
-        return [by_key[key] for key in STUDY_SUBSET]
-    return None
-
-
-def resolve_class_subset(
-    request: str | Sequence[str] | None, class_names: Sequence[str]
-) -> list[str] | None:
-    """Turns a ``class_subset`` config value into class names.
-
-    Args:
-        request: ``"auto"`` (see `default_class_subset`), None (no subset) or class names.
-        class_names: The dataset's classes.
-
-    Raises:
-        ConfigError: If a requested name is not a class of the dataset.
-    """
-    if request is None or (isinstance(request, str) and request.lower() in ("", "none", "null")):
-        return None
-    if isinstance(request, str) and request.lower() == "auto":
-        return default_class_subset(class_names)
-    names = [request] if isinstance(request, str) else [str(n) for n in request]
-    unknown = [n for n in names if n not in class_names]
-    if unknown:
-        raise ConfigError(
-            f"class_subset names {unknown} are not classes of the dataset ({list(class_names)})"
-        )
-    return names or None

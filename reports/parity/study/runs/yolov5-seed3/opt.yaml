@@ -1,0 +1,78 @@
+weights: ''
+cfg: /work/main/ref/lib/python3.11/site-packages/yolov5/models/yolov5n.yaml
+data: /work/main/runs/parity/data/yolov5_data.yaml
+hyp:
+  lr0: 0.002
+  lrf: 0.01
+  momentum: 0.937
+  weight_decay: 0.0005
+  warmup_epochs: 1.0
+  warmup_momentum: 0.8
+  warmup_bias_lr: 0.1
+  box: 0.05
+  cls: 0.5
+  cls_pw: 1.0
+  obj: 1.0
+  obj_pw: 1.0
+  iou_t: 0.2
+  anchor_t: 4.0
+  fl_gamma: 0.0
+  hsv_h: 0.015
+  hsv_s: 0.7
+  hsv_v: 0.4
+  degrees: 0.0
+  translate: 0.1
+  scale: 0.5
+  shear: 0.0
+  perspective: 0.0
+  flipud: 0.0
+  fliplr: 0.5
+  mosaic: 1.0
+  mixup: 0.0
+  copy_paste: 0.0
+epochs: 20
+batch_size: 16
+imgsz: 256
+rect: false
+resume: false
+nosave: false
+noval: false
+noautoanchor: false
+noplots: true
+evolve: null
+bucket: ''
+cache: null
+image_weights: false
+device: cpu
+multi_scale: false
+single_cls: false
+optimizer: AdamW
+sync_bn: false
+workers: 2
+project: /work/main/runs/parity/study
+name: yolov5-seed3
+exist_ok: true
+quad: false
+cos_lr: false
+label_smoothing: 0.0
+patience: 100
+freeze:
+- 0
+save_period: -1
+seed: 3
+local_rank: -1
+entity: null
+bbox_interval: -1
+artifact_alias: latest
+neptune_token: null
+neptune_project: null
+neptune_resume_id: null
+s3_upload_dir: null
+upload_dataset: false
+hf_model_id: null
+hf_token: null
+hf_private: false
+hf_dataset_id: null
+roboflow_token: null
+roboflow_upload: false
+save_dir: /work/main/runs/parity/study/yolov5-seed3

@@ -322,3 +322,9 @@ def test_the_default_export_is_dynamic_and_in_graph_nms_fixes_the_shape(tmp_path
     assert plain.metadata["input_shape"] == [None, 3, None, None]
     graph = export(model="yolov5_n", img_size=64, nms=True, out=tmp_path / "n", check=False)
     assert graph.metadata["dynamic"] is False and graph.metadata["input_shape"] == [1, 3, 64, 64]
+
+
+def test_int8_without_calib_fails_before_the_checkpoint_is_read(tmp_path):
+    missing = tmp_path / "nowhere.ckpt"  # would be a checkpoint error if it were read first
+    with pytest.raises(ConfigError, match="int8=true needs calib="):
+        export(ckpt=missing, int8=True, out=tmp_path / "q")

@@ -169,6 +169,8 @@ def export(
     """
     dynamic = (not nms) if dynamic is None else bool(dynamic)
     fmt = _check_format(format, int8, half, nms, device, dynamic, batch)
+    if int8 and calib is None:  # before the model is loaded: the error comes at once
+        raise ConfigError("int8=true needs calib=data.yaml (or an image folder, or synthetic)")
     source = _load_source(ckpt, model, num_classes)
     shape = _input_shape(img_size or source.img_size, source.model, batch)
     folder = _export_folder(out, source, fmt, int8, overwrite)

@@ -81,7 +81,7 @@ def _train_task(cfg: DictConfig) -> float | None:
     job = hydra_job()
     overrides = list(job.overrides.task) if job is not None else []
     fit_loader_workers_to_launcher()
-    if job is not None and is_multirun():
+    if is_multirun():
         return record_failed_job(_train_and_measure)(cfg, overrides)
     return report_errors(_train_and_measure)(cfg, overrides)
 

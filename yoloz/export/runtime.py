@@ -416,8 +416,11 @@ class RuntimeModule(L.LightningModule):
                 "model_file": str(runtime.path),
             }
         )
-        #: Long side of the test input.
-        self.eval_img_size = int(img_size)
+
+    @property
+    def eval_img_size(self) -> int:
+        """Long side of the test input."""
+        return int(self.hparams.img_size)
 
     @property
     def eval_model(self) -> RuntimeModel:

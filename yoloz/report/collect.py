@@ -209,16 +209,23 @@ def _total_latency(results: Mapping[str, Any]) -> float:
 LATENCY_FILE = "latency.json"
 
 
-def _inference_latency(path: Path, results: Mapping[str, Any]) -> float:
-    """Median batch-1 inference ms: ``latency.json`` beside the results if any, else the run's."""
+def _latency_record(path: Path, results: Mapping[str, Any]) -> Mapping[str, Any]:
+    """The latency the report uses: ``latency.json`` beside the results if any, else the run's.
+
+    Raises:
+        ReportError: If ``latency.json`` is unreadable or not a mapping.
+    """
     retimed = path.parent / LATENCY_FILE
     if retimed.is_file():
         try:
-            value = json.loads(retimed.read_text()).get("inference_ms")
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError) as exc:
+            record = json.loads(retimed.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ReportError(f"{retimed}: not a readable latency file ({exc})") from None
-        return _number(value)
-    return _number(_lookup(results, "latency", "inference_ms"))
+        if not isinstance(record, Mapping):
+            raise ReportError(f"{retimed}: not a readable latency file (not a mapping)")
+        return record
+    latency = results.get("latency")
+    return latency if isinstance(latency, Mapping) else {}
 
 
 def load_results(path: Path) -> dict[str, Any]:
@@ -262,12 +269,13 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         raise ReportError(f"{path}: metric {missing[0]!r} missing")
     values = {key: _number(metrics.get(key)) for key in METRIC_KEYS}
     img_size = results.get("img_size", config.get("img_size"))
+    latency = _latency_record(path, results)
     values.update(
         {
             "img_size": _number(img_size),
             "epochs": _number(_lookup(config, "trainer", "max_epochs")),
             "seed": _number(config.get("seed")),
-            LATENCY_INFERENCE: _inference_latency(path, results),
+            LATENCY_INFERENCE: _number(latency.get("inference_ms")),
             LATENCY_TOTAL: _total_latency(results),
             "params": _number(results.get("params")),
             "gflops": _number(results.get("gflops")),
@@ -284,19 +292,8 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         values={key: values[key] for key in VALUE_KEYS},
         fingerprint=origin.get("fingerprint") or training_fingerprint(config) or "",
         commit=code_label(origin.get("code")),
-        latency_under_load=_under_load(path, results),
+        latency_under_load=latency.get("under_load") is True,
     )
-
-
-def _under_load(path: Path, results: Mapping[str, Any]) -> bool:
-    """Whether the latency the report uses (``latency.json`` if any) was measured under load."""
-    retimed = path.parent / LATENCY_FILE
-    if retimed.is_file():
-        try:
-            return bool(json.loads(retimed.read_text()).get("under_load", False))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-            return False
-    return bool(_lookup(results, "latency", "under_load") is True)
 
 
 def code_label(code: Any) -> str:

@@ -43,15 +43,17 @@ KEPT_FILES = ("results.json", "config.yaml", "anchors.yaml", "metrics.csv", "res
 
 # The CPU quickstart recipe (conf/experiment/quickstart_cpu.yaml) on a larger synthetic set,
 # the same for every job. The lr variants keep the study's ratios (x2, x0.5) to this lr0.
+# ``cache_images=ram`` gives the same samples as decoding each time (it is not part of the
+# training fingerprint) and leaves the two cores to the training step.
 LR0 = 0.002
+IMG_SIZE = 256
 PROTOCOL = (
-    "img_size=256",
     "batch_size=16",
     "nominal_batch_size=16",
     "workers=2",
+    "data.cache_images=ram",
     "trainer.max_epochs=20",
     "++hyp.optimizer=AdamW",
-    f"hyp.lr0={LR0}",
     "hyp.warmup_epochs=1.0",
     "module.warmup_min_iters=10",
     "data.synthetic.num_images=800",
@@ -70,6 +72,7 @@ VARIANTS = (
     "bifpn",
     "xs_inclusive",
     "xs_exclusive",
+    "xs_exclusive_keep",
     "anchors3",
     "anchors5",
     "deep",
@@ -78,8 +81,10 @@ VARIANTS = (
     "lr005",
 )
 HEADLINE = ("yolov5", "yoloz")
-HEADLINE_SEEDS = (0, 1, 2)
-#: The headline pair again at S (same protocol), after the N study.
+SEEDS = (0, 1, 2)
+#: Input sizes of the headline pair's dose-response curve, and the seeds at each.
+CURVE = {256: SEEDS, 416: SEEDS, 640: (0,)}
+#: The headline pair again at S (same protocol, 256 px).
 SECOND_SCALE = "s"
 
 
@@ -90,32 +95,61 @@ class Job:
     variant: str
     seed: int
     scale: str = SCALE
+    img_size: int = IMG_SIZE
 
     @property
     def name(self) -> str:
-        """The run folder's name, e.g. ``study_yolov5-seed0`` (``study_yolov5_s-seed0`` at S)."""
+        """The run folder's name, e.g. ``study_yolov5-seed0`` (``_s`` at S, ``-416`` at 416)."""
         suffix = "" if self.scale == SCALE else f"_{self.scale}"
-        return f"study_{self.variant}{suffix}-seed{self.seed}"
+        size = "" if self.img_size == IMG_SIZE else f"-{self.img_size}"
+        return f"study_{self.variant}{suffix}{size}-seed{self.seed}"
 
     def overrides(self) -> list[str]:
         """The ``yoloz-train`` overrides of this job."""
-        factor = LR_FACTORS.get(self.variant)
-        extra = [f"hyp.lr0={LR0 * factor:g}"] if factor is not None else []
+        lr0 = LR0 * LR_FACTORS.get(self.variant, 1.0)
         return [
             f"experiment=study_{self.variant}",
             f"scale={self.scale}",
+            f"img_size={self.img_size}",
             *PROTOCOL,
-            *extra,
+            f"hyp.lr0={lr0:g}",
             f"seed={self.seed}",
         ]
 
 
 def plan() -> list[Job]:
-    """The jobs in the order they run: the headline's seeds, the ablation, the pair at S."""
-    jobs = [Job(v, s) for s in HEADLINE_SEEDS for v in HEADLINE]
-    jobs += [Job(v, 0) for v in VARIANTS if v not in HEADLINE]
-    jobs += [Job(v, s, SECOND_SCALE) for s in HEADLINE_SEEDS for v in HEADLINE]
-    return jobs
+    """The jobs in the order they run.
+
+    First the choice of lr0 (the baseline at lr0 and at 2 x lr0, seed 0, compared on the
+    validation split), then the headline pair's input-size curve (all seeds at 256, then 416,
+    then 640), every ablation variant with three seeds at 256, the pair at S. A variant whose
+    composed training equals a headline or S-pair job (``deep`` and ``wide`` at N) is not
+    planned: see `duplicates`.
+    """
+    jobs = [Job("yolov5", 0), Job("lr02", 0)]
+    for size, seeds in CURVE.items():
+        jobs += [Job(v, s, img_size=size) for s in seeds for v in HEADLINE]
+    jobs += [Job(v, s) for s in SEEDS for v in VARIANTS if v not in HEADLINE]
+    jobs += [Job(v, s, SECOND_SCALE) for s in SEEDS for v in HEADLINE]
+    skipped = set(duplicates(jobs))
+    unique: list[Job] = []
+    for job in jobs:
+        if job not in unique and job.variant not in skipped:
+            unique.append(job)
+    return unique
+
+
+#: Variants that compose the same training as a pair job at N, by construction of the scales
+#: (checked by tests/tools/test_cpu_study.py on the fingerprints): ``deep`` at N is N's width
+#: with S's depth, and N and S share depth 0.33, so it is the baseline; ``wide`` at N is N's
+#: depth with S's width, which is YOLOv5 S.
+SAME_AS_AT_N = {"deep": "yolov5", "wide": "yolov5_s"}
+
+
+def duplicates(jobs: Sequence[Job]) -> dict[str, str]:
+    """The variants of ``jobs`` left out of the plan, each with the pair job it equals."""
+    variants = {job.variant for job in jobs if job.scale == SCALE}
+    return {v: same for v, same in SAME_AS_AT_N.items() if v in variants}
 
 
 def is_done(job: Job) -> bool:

@@ -26,7 +26,18 @@ from typing import Any
 FINGERPRINT_KEYS = ("model", "hyp", "data", "module", "trainer")
 FINGERPRINT_SCALARS = ("img_size", "batch_size", "nominal_batch_size", "init_from")
 IGNORED = {
-    "data": {"num_workers", "pin_memory", "persistent_workers", "progress", "scan_cache", "seed"},
+    # The model's ``name`` is a label: the architecture is in the other model keys.
+    "model": {"name"},
+    # ``cache_images`` gives the same samples (tests/data/test_speed.py), only sooner.
+    "data": {
+        "num_workers",
+        "pin_memory",
+        "persistent_workers",
+        "progress",
+        "scan_cache",
+        "seed",
+        "cache_images",
+    },
     "module": {"channels_last", "compile", "optimizer_impl"},
     "trainer": {
         "_target_",
@@ -55,10 +66,11 @@ def _plain(value: Any) -> Any:
 def fingerprint_values(config: Mapping[str, Any]) -> dict[str, Any]:
     """The plain values of a composed training config that change training.
 
-    The model, hyp, data (without loader speed settings), module and trainer (without display
-    and logging settings) nodes, and the image size, batch sizes and initial weights. Left out:
-    the seed (recorded beside the fingerprint), tags, paths, loggers, callbacks, the test after
-    fit and its latency settings, worker counts, and the training step's speed settings.
+    The model (without its name), hyp, data (without loader speed settings and the image
+    cache), module and trainer (without display and logging settings) nodes, and the image
+    size, batch sizes and initial weights. Left out: the seed (recorded beside the
+    fingerprint), tags, paths, loggers, callbacks, the test after fit and its latency
+    settings, worker counts, and the training step's speed settings.
 
     Args:
         config: A resolved ``train`` config as plain containers.

@@ -4,12 +4,22 @@
     python tools/bench_dataloader.py --cache none ram disk   # the same for each image cache
     python tools/bench_dataloader.py --reference             # ratio to YOLOv5, 640x384 images
     python tools/bench_dataloader.py --reference --width 1920 --height 1080 --reduced-decode
+    python tools/bench_dataloader.py --feed --images 800 --img-size 256 --cache none ram \
+        --workers 1 2                                        # steps fed by each loader, in turn
 
 Throughput (default): full training batches of `YoloDataModule` (mosaic, perspective, HSV, flips,
 collate) after one warm-up batch, for each worker count and image cache. With ``--model`` (default
 yolov5_n, ``--model none`` to skip) it then runs ``--steps`` training steps (forward, loss,
 backward, SGD) fed by the 2-worker loader and prints the share of the step time spent waiting
 for the next batch.
+
+``--feed`` times the whole training step (waiting for the batch, forward, loss, backward, SGD)
+fed by each (cache, workers) loader in turn, A B A B in one process, so that the loader's CPU
+time, which on a machine with as many cores as threads plus workers competes with the step's
+threads, shows in the step time. Each turn first takes ``prefetch`` untimed steps (the batches
+the loader's workers queued while the other loaders ran) and then times ``--steps`` steps in the
+steady state; the result is each loader's median step time and its ratio to the first loader's,
+the median of the per-round ratios.
 
 ``--reference`` (needs the ``yolov5`` package; see the README's Models -> CPU latency for the
 venv) times ``YoloDataset`` against YOLOv5's ``LoadImagesAndLabels`` in one process, one thread,
@@ -31,7 +41,7 @@ import os
 import statistics
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -115,6 +125,80 @@ def step_wait_share(dm: YoloDataModule, preset: str, steps: int) -> tuple[float,
             wait += got - start
             compute += done - got
     return wait, compute, wait / max(wait + compute, 1e-12)
+
+
+def endless_batches(dm: YoloDataModule) -> Iterator[dict[str, Any]]:
+    """The data module's training batches, epoch after epoch (its workers persist)."""
+    while True:
+        yield from dm.train_dataloader()
+
+
+def make_step(preset: str, dm: YoloDataModule) -> Callable[[dict[str, Any]], None]:
+    """One training step of ``preset`` (forward, YOLOv5 loss, backward, SGD) on a batch."""
+    from yoloz.module import YoloZModule  # noqa: PLC0415
+
+    names = dm.class_names
+    module = YoloZModule(model_config(preset), len(names), names, dict(dm.hyp), dm.img_size)
+    module.train()
+    loss_fn = module.build_loss()
+    optimizer = torch.optim.SGD(module.model.parameters(), lr=0.001, momentum=0.9)
+
+    def step(batch: dict[str, Any]) -> None:
+        loss, _ = loss_fn(module.model(batch["images"].float() / 255.0), batch["targets"])
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+
+    return step
+
+
+def fed_step_times(args: argparse.Namespace, data: Path) -> None:
+    """Prints the step time fed by each (cache, workers) loader, alternating, and the ratios."""
+    torch.set_num_threads(args.threads)
+    preset = "yolov5_n" if args.model.lower() == "none" else args.model
+    stride = size_divisibility(model_config(preset))
+    feeds: dict[str, Iterator[dict[str, Any]]] = {}
+    prefetch: dict[str, int] = {}
+    step: Callable[[dict[str, Any]], None] | None = None
+    for cache in args.cache:
+        for workers in args.workers:
+            dm = YoloDataModule(
+                str(data),
+                img_size=args.img_size,
+                stride=stride,
+                batch_size=args.batch_size,
+                num_workers=workers,
+                cache_images=None if cache == "none" else cache,
+                progress=False,
+            )
+            dm.setup("fit")
+            step = step or make_step(preset, dm)
+            name = f"cache {cache}, {workers} workers"
+            feeds[name] = endless_batches(dm)
+            prefetch[name] = 1 + 2 * workers  # the queue a DataLoader worker pool keeps full
+    assert step is not None
+    times: dict[str, list[float]] = {name: [] for name in feeds}
+    for _ in range(args.rounds):
+        for name, feed in feeds.items():
+            for _ in range(prefetch[name]):
+                step(next(feed))
+            start = time.perf_counter()
+            for _ in range(args.steps):
+                step(next(feed))
+            times[name].append((time.perf_counter() - start) / args.steps)
+    first = next(iter(times.values()))
+    print(
+        f"fed step: {preset} at {args.img_size}, batch {args.batch_size}, {args.threads} torch "
+        f"threads, {args.rounds} rounds of {args.steps} timed steps per loader"
+    )
+    for name, values in times.items():
+        ratios = [value / base for value, base in zip(values, first, strict=True)]
+        print(
+            f"  {name:24s} {statistics.median(values):.3f} s per step, "
+            f"x {statistics.median(ratios):.3f} of the first (quartiles "
+            f"{np.percentile(ratios, 25):.3f}-{np.percentile(ratios, 75):.3f})"
+        )
+    print(f"        {machine_line()}")
 
 
 def throughput(args: argparse.Namespace, data: Path) -> None:
@@ -359,6 +443,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=2, help="torch threads (model step)")
     parser.add_argument("--model", default="yolov5_n", help="training step to feed; none: skip")
     parser.add_argument("--steps", type=int, default=4, help="timed training steps")
+    parser.add_argument(
+        "--feed", action="store_true", help="steps fed by each loader in turn, A B A B"
+    )
     parser.add_argument("--reference", action="store_true", help="paired ratio to YOLOv5")
     parser.add_argument("--rounds", type=int, default=10, help="--reference: alternating rounds")
     parser.add_argument("--per-round", type=int, default=20, help="--reference: images per round")
@@ -375,6 +462,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     if args.reference:
         reference(args, data)
+    elif args.feed:
+        fed_step_times(args, data)
     else:
         throughput(args, data)
     return 0

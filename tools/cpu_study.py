@@ -73,6 +73,7 @@ VARIANTS = (
     "xs_inclusive",
     "xs_exclusive",
     "xs_exclusive_keep",
+    "yoloz_keep",
     "anchors3",
     "anchors5",
     "deep",

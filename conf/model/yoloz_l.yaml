@@ -1,6 +1,6 @@
 # @package model
 # YOLO-Z L (the study's Table 1): DenseNet + FPN, 5 anchors per level,
-# extra-small exclusive maps (P2-P4; the top-down path starts from P5, no head on P5).
+# extra-small exclusive maps (P2-P4; P5 dropped: the backbone and the neck stop at P4).
 # Anchors "auto": a deterministic initial set now, fitted to the data at the start of training.
 defaults:
   - backbone: densenet
@@ -12,5 +12,7 @@ name: yoloz_l
 depth_multiple: 1.00
 width_multiple: 1.00
 levels: [2, 3, 4]
+# The paper's exclusive layout: no map above P4 is computed (backbone and neck stop at P4).
+unused_levels: drop
 anchors_per_level: 5
 anchors: auto

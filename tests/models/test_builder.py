@@ -7,7 +7,7 @@ import yoloz
 from yoloz.config import read_option
 from yoloz.errors import ConfigError
 from yoloz.models import build_model, build_model_from_config, component_configs, model_config
-from yoloz.models.builder import SCALE_GROUP, scales
+from yoloz.models.builder import SCALE_GROUP, scales, size_divisibility
 from yoloz.registry import BACKBONES, HEADS, NECKS, RegistryError
 
 YOLOV5_PARAMS = {
@@ -109,6 +109,9 @@ def test_every_preset_composes_and_builds_through_hydra(preset):
         assert model.config["backbone"]["name"] == "densenet"
         assert model.config["neck"]["name"] == neck
         assert model.levels == [2, 3, 4]
+        assert model.config["unused_levels"] == "drop"  # the paper's layout: no P5 at all
+        assert list(model.backbone.out_channels) == [2, 3, 4]
+        assert model.size_divisibility == 16
         assert model.config["anchors"] == "auto"
         assert model.head.anchors.shape == (3, anchors, 2)
 
@@ -143,6 +146,28 @@ def test_overrides_swap_components_and_layout():
     assert model.head.anchors.shape == (4, 5, 2)
     wider = build_model("yolov5_n", num_classes=4, depth_multiple=0.67, width_multiple=0.5)
     assert wider.backbone.out_channels[5] == 512
+
+
+@pytest.mark.parametrize("backbone", BACKBONES.names())
+def test_unused_levels_drop_computes_no_map_above_the_detection_levels(backbone):
+    kept = build_model("yolov5_n", num_classes=4, backbone=backbone, levels=[2, 3, 4])
+    dropped = build_model(
+        "yolov5_n", num_classes=4, backbone=backbone, levels=[2, 3, 4], unused_levels="drop"
+    )
+    assert list(kept.backbone.out_channels) == [2, 3, 4, 5] and kept.size_divisibility == 32
+    assert list(dropped.backbone.out_channels) == [2, 3, 4] and dropped.size_divisibility == 16
+    assert size_divisibility(dropped.config) == 16 and size_divisibility(kept.config) == 32
+    assert n_params(dropped) < n_params(kept)
+    with torch.no_grad():
+        outputs = dropped.train()(torch.rand(1, 3, 48, 80))  # raw maps [B, A, H, W, 5 + nc]
+    assert [tuple(o.shape[2:4]) for o in outputs] == [(12, 20), (6, 10), (3, 5)]
+    same = build_model("yolov5_n", num_classes=4, backbone=backbone, unused_levels="drop")
+    assert n_params(same) == n_params(build_model("yolov5_n", num_classes=4, backbone=backbone))
+
+
+def test_unused_levels_other_values_name_the_choices():
+    with pytest.raises(ConfigError, match="unused_levels must be one of keep, drop"):
+        build_model("yolov5_n", num_classes=4, levels=[2, 3, 4], unused_levels="skip")
 
 
 def test_override_options_without_a_name_merge_into_the_preset():

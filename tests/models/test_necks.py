@@ -30,6 +30,8 @@ def test_neck_outputs_levels_and_uses_every_parameter(name, levels):
 def test_neck_needs_backbone_levels_down_to_the_lowest(name):
     with pytest.raises(ConfigError, match=r"needs backbone levels \[2, 3, 4, 5\]"):
         NECKS.build(name, in_channels={3: 8, 4: 16, 5: 32}, levels=[2, 3, 4])
+    with pytest.raises(ConfigError, match=r"needs backbone levels \[2, 3, 4\]"):
+        NECKS.build(name, in_channels={2: 4, 3: 8}, levels=[2, 3, 4])
 
 
 @pytest.mark.parametrize("levels", [[1, 2, 3], [3, 5], [5], [4, 3], [3, 4, 5, 6]], ids=str)
@@ -45,6 +47,18 @@ def test_exclusive_layout_has_no_p5_output_but_reads_p5():
     base = pan(maps)
     maps[5] = maps[5] + 1.0
     assert not torch.allclose(pan(maps)[2], base[2])
+
+
+@pytest.mark.parametrize("name", NECKS.names())
+def test_exclusive_layout_without_p5_starts_the_top_down_path_at_p4(name):
+    channels = {level: c for level, c in CHANNELS.items() if level <= 4}
+    neck = NECKS.build(name, in_channels=channels, levels=[2, 3, 4], depth_multiple=0.33)
+    assert neck.in_levels == [2, 3, 4]
+    maps = {level: m for level, m in backbone_maps().items() if level <= 4}
+    outputs = neck(maps)
+    assert [tuple(o.shape[2:]) for o in outputs.values()] == [(16, 16), (8, 8), (4, 4)]
+    kept = NECKS.build(name, in_channels=CHANNELS, levels=[2, 3, 4], depth_multiple=0.33)
+    assert sum(p.numel() for p in neck.parameters()) < sum(p.numel() for p in kept.parameters())
 
 
 def test_weighted_fusion_is_non_negative_and_normalised():

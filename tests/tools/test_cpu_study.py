@@ -6,27 +6,48 @@ from omegaconf import OmegaConf
 from yoloz.tasks.api import compose_config
 
 
-def test_plan_runs_the_headline_seeds_then_every_variant_once(cpu_study):
+def test_plan_picks_lr0_then_draws_the_input_size_curve_then_the_ablation(cpu_study):
     jobs = cpu_study.plan()
     names = [job.name for job in jobs]
-    assert len(names) == len(set(names)) == 6 + 12 + 6
-    assert names[:6] == [f"study_{v}-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
+    assert len(names) == len(set(names))
+    assert names[:2] == ["study_yolov5-seed0", "study_lr02-seed0"]
+    curve = [f"study_{v}-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
+    curve += [f"study_{v}-416-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
+    curve += ["study_yolov5-640-seed0", "study_yoloz-640-seed0"]
+    assert [n for n in names[2:] if n in curve or n == "study_yolov5-seed0"] == curve[1:]
     assert names[-6:] == [f"study_{v}_s-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
-    assert {job.variant for job in jobs} == set(cpu_study.VARIANTS)
-    assert len(cpu_study.VARIANTS) == 14
+    ablation = set(cpu_study.VARIANTS) - {"yolov5", "yoloz", "deep", "wide"}
+    for variant in ablation:
+        assert {j.seed for j in jobs if j.variant == variant} == {0, 1, 2}, variant
+    assert {j.variant for j in jobs} == set(cpu_study.VARIANTS) - {"deep", "wide"}
+
+
+def test_variants_left_out_of_the_plan_compose_the_training_of_a_pair_job(cpu_study, tmp_path):
+    from yoloz.provenance import training_fingerprint
+
+    def fingerprint(job):
+        cfg = compose_config(job.overrides(), tmp_path)
+        return training_fingerprint(OmegaConf.to_container(cfg, resolve=True))
+
+    assert fingerprint(cpu_study.Job("deep", 0)) == fingerprint(cpu_study.Job("yolov5", 0))
+    assert fingerprint(cpu_study.Job("wide", 0)) == fingerprint(cpu_study.Job("yolov5", 0, "s"))
+    assert fingerprint(cpu_study.Job("wide", 0)) != fingerprint(cpu_study.Job("yolov5", 0))
+    assert set(cpu_study.duplicates(cpu_study.plan())) == set()
+    assert cpu_study.duplicates([cpu_study.Job("deep", 0)]) == {"deep": "yolov5"}
 
 
 def test_every_job_composes_with_the_same_protocol(cpu_study, tmp_path):
     protocol = None
     for job in cpu_study.plan():
         cfg = compose_config(job.overrides(), tmp_path)
-        assert cfg.model.name.endswith(f"_{job.scale}") and cfg.img_size == 256
+        assert cfg.model.name.endswith(f"_{job.scale}") and cfg.img_size == job.img_size
         assert cfg.seed == job.seed
         assert cfg.trainer.max_epochs == 20 and cfg.hyp.optimizer == "AdamW"
         assert cfg.data.synthetic.num_images == 800
         expected_lr = {"lr02": 0.004, "lr005": 0.001}.get(job.variant, 0.002)
         assert cfg.hyp.lr0 == expected_lr, job.name
         same = (cfg.batch_size, cfg.nominal_batch_size, cfg.hyp.warmup_epochs, cfg.latency_images)
+        assert cfg.data.cache_images == "ram"
         protocol = protocol or same
         assert same == protocol
 

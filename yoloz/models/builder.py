@@ -2,13 +2,14 @@
 
 A model config is the Hydra ``model`` node::
 
-    {name, depth_multiple, width_multiple, levels, anchors_per_level, anchors,
+    {name, depth_multiple, width_multiple, levels, unused_levels, anchors_per_level, anchors,
      backbone: {name, ...options}, neck: {name, ...options}, head: {name, ...options}}
 
 Component ``name`` keys are resolved through the registries. The builder passes each
 component what it derives from the rest of the config, so channels are never retyped:
 
-* backbone: ``depth_multiple``, ``width_multiple``, ``out_levels`` (``min(levels)`` .. 5);
+* backbone: ``depth_multiple``, ``width_multiple``, ``out_levels`` (``min(levels)`` .. 5, or
+  .. ``max(levels)`` with ``unused_levels: drop``);
 * neck: ``in_channels`` (the backbone's ``out_channels``), ``levels``, ``depth_multiple``;
 * head: ``in_channels`` (the neck's ``out_channels``), ``levels``, ``num_classes``,
   ``anchors`` (``[L, A, 2]`` pixels).
@@ -31,7 +32,7 @@ from yoloz.config import compose, config_options, read_option
 from yoloz.errors import ConfigError
 from yoloz.models.anchors import check_anchors_per_level, resolve_anchors
 from yoloz.models.detector import Detector, size_divisibility_of
-from yoloz.models.levels import check_levels, input_levels
+from yoloz.models.levels import check_levels, check_unused_levels, input_levels
 from yoloz.registry import BACKBONES, HEADS, NECKS, Registry
 
 MODEL_GROUP = "model"
@@ -40,6 +41,7 @@ CONFIG_DEFAULTS: dict[str, Any] = {
     "depth_multiple": 1.0,
     "width_multiple": 1.0,
     "levels": [3, 4, 5],
+    "unused_levels": "keep",
     "anchors_per_level": 3,
     "anchors": "default",
 }
@@ -69,7 +71,7 @@ def build_model_from_config(cfg: Mapping[str, Any], num_classes: int) -> Detecto
         config["backbone"],
         depth_multiple=depth,
         width_multiple=width,
-        out_levels=input_levels(levels),
+        out_levels=input_levels(levels, config["unused_levels"]),
     )
     neck = build_component(
         "neck",
@@ -113,6 +115,7 @@ def normalize_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
             )
         config[part] = node
     config["levels"] = check_levels(config["levels"])
+    config["unused_levels"] = check_unused_levels(config["unused_levels"])
     config["anchors_per_level"] = check_anchors_per_level(config["anchors_per_level"])
     for key in ("depth_multiple", "width_multiple"):
         value = config[key]
@@ -138,19 +141,21 @@ def size_divisibility(cfg: Mapping[str, Any] | None = None) -> int:
 
     `Detector.size_divisibility` of ``build_model_from_config(cfg, ...)``: the same formula
     (`yoloz.models.detector.size_divisibility_of`) over the maps the builder asks the backbone
-    for (``input_levels(levels)``, always up to P5), so 32 for ``[2, 3, 4]`` as for
-    ``[3, 4, 5]``. Commands that build a data module before the model pass it as its stride.
+    for (``input_levels(levels, unused_levels)``), so 32 for ``[2, 3, 4]`` as for ``[3, 4, 5]``,
+    and 16 for ``[2, 3, 4]`` with ``unused_levels: drop``. Commands that build a data module
+    before the model pass it as its stride.
 
     Args:
-        cfg: A model config (see the module docstring); only ``levels`` matters. None: the
-            default levels.
+        cfg: A model config (see the module docstring); only ``levels`` and ``unused_levels``
+            matter. None: the default levels.
 
     Raises:
         ConfigError: For a non-mapping or invalid levels.
     """
     plain = plain_mapping(cfg if cfg is not None else {})
     levels = check_levels(plain.get("levels", CONFIG_DEFAULTS["levels"]))
-    return size_divisibility_of([*input_levels(levels), *levels])
+    unused = plain.get("unused_levels", CONFIG_DEFAULTS["unused_levels"])
+    return size_divisibility_of([*input_levels(levels, unused), *levels])
 
 
 def check_img_size(img_size: int, multiple: int) -> int:

@@ -38,13 +38,36 @@ def check_levels(levels: Sequence[int]) -> list[int]:
     return values
 
 
-def input_levels(levels: Sequence[int]) -> list[int]:
-    """Backbone levels a neck consumes: from the lowest detection level up to the deepest map.
+#: What becomes of the backbone levels above the highest detection level (P5 in the exclusive
+#: layout ``[2, 3, 4]``): ``keep`` computes them and starts the neck's top-down path there
+#: (YOLOv5's wiring, no head on them); ``drop`` computes them nowhere, so backbone and neck stop
+#: at the highest detection level (the paper's "getting rid of the original lower-resolution
+#: feature map reduces the amount of processing needed").
+UNUSED_LEVELS = ("keep", "drop")
 
-    The top-down path always starts at the deepest backbone map (P5), even when no head sits
-    on P5 (the extra-small exclusive layout ``[2, 3, 4]``).
+
+def check_unused_levels(value: object) -> str:
+    """Validates a model config's ``unused_levels`` value.
+
+    Raises:
+        ConfigError: If it is not ``keep`` or ``drop``.
     """
-    return list(range(min(levels), MAX_LEVEL + 1))
+    if value not in UNUSED_LEVELS:
+        raise ConfigError(
+            f"unused_levels must be one of {', '.join(UNUSED_LEVELS)} (the backbone levels above "
+            f"the highest detection level: computed, or not at all); got {value!r}"
+        )
+    return str(value)
+
+
+def input_levels(levels: Sequence[int], unused_levels: str = "keep") -> list[int]:
+    """Backbone levels a neck consumes: from the lowest detection level up to its deepest map.
+
+    With ``keep`` the deepest map is P5 even when no head sits on P5 (the extra-small exclusive
+    layout ``[2, 3, 4]``); with ``drop`` it is the highest detection level.
+    """
+    top = MAX_LEVEL if check_unused_levels(unused_levels) == "keep" else max(levels)
+    return list(range(min(levels), top + 1))
 
 
 def stride_of(level: int) -> int:

@@ -118,8 +118,9 @@ class BiFPN(Neck):
 
     Every level keeps the backbone's channel count; the 1x1 and strided 3x3 convs on the
     resampling edges match channels between levels. Intermediate layers build every level up
-    to P5 (the next layer needs it); the last layer stops at ``max(levels)``, so the exclusive
-    layout ``[2, 3, 4]`` has no P5 node and no unused parameter.
+    to the backbone's deepest map (the next layer needs it); the last layer stops at
+    ``max(levels)``, so the exclusive layout ``[2, 3, 4]`` has no P5 output node and no unused
+    parameter (and no P5 at all when the backbone drops it, ``unused_levels: drop``).
 
     Args:
         in_channels: Backbone channels by level.

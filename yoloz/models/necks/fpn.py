@@ -29,7 +29,8 @@ class FPN(Neck):
         B3 ---------------------->  cat -> Conv1x1(C3) -> C3 -> P3
 
     ``[2, 3, 4, 5]`` adds one more top-down step to B2; ``[2, 3, 4]`` does too but returns no
-    P5 (its C3 node still feeds the path below).
+    P5 (its C3 node still feeds the path below), unless the backbone drops P5 (model config
+    ``unused_levels: drop``): then the path starts at B4 and no P5 node exists.
 
     Args:
         in_channels: Backbone channels by level.

@@ -31,7 +31,8 @@ class PAN(Neck):
 
     ``[2, 3, 4, 5]`` extends the top-down path one level to B2 and the bottom-up path starts
     there; ``[2, 3, 4]`` does the same but stops the bottom-up path at P4, so no P5 output is
-    built (the top-down path still starts from B5).
+    built (the top-down path still starts from B5, unless the backbone drops P5 with the model
+    config's ``unused_levels: drop``: then it starts from B4).
 
     Args:
         in_channels: Backbone channels by level.

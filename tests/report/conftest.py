@@ -23,10 +23,19 @@ def _model_cfg(
     anchor_mode="default",
     depth: float | None = None,
     width: float | None = None,
+    unused_levels: str | None = None,
 ) -> dict:
-    """A resolved model config as ``yoloz-train`` stores it under ``config.model``."""
+    """A resolved model config as ``yoloz-train`` stores it under ``config.model``.
+
+    ``unused_levels`` is left out (older files) unless given; layouts below P5 drop P5 by
+    default, as the study's overlays do.
+    """
     d, w = SCALE_MULT[scale]
+    if unused_levels is None and max(levels) < 5:
+        unused_levels = "drop"
+    extra = {} if unused_levels is None else {"unused_levels": unused_levels}
     return {
+        **extra,
         "backbone": {"name": backbone, "weights": None},
         "neck": {"name": neck},
         "head": {"name": "detect"},

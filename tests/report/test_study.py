@@ -30,23 +30,23 @@ def test_report_averages_seeds_and_ratios_to_baseline(multirun, tmp_path):
     report = build_report([multirun], out)
     rows = as_mapping(report.rows)
     assert set(rows) == {
-        ("yolov5", "s"),
-        ("resnet50", "s"),
-        ("xs_excl", "s"),
-        ("deep", "s"),
-        ("yolov5", "m"),
-        ("fpn+5a+wide", "m"),
+        ("yolov5", "s", 256),
+        ("resnet50", "s", 256),
+        ("xs_excl", "s", 256),
+        ("deep", "s", 256),
+        ("yolov5", "m", 256),
+        ("fpn+5a+wide", "m", 256),
     }
     assert report.use_subset
-    base = rows[("yolov5", "s")]
+    base = rows[("yolov5", "s", 256)]
     assert base.n == 2
     assert base.mean["map50_subset"] == pytest.approx(0.91)
     assert base.mean["map50_small_subset"] == pytest.approx(0.82)
     assert base.std["latency_inference_ms"] == pytest.approx(math.sqrt(50.0))
-    xs = rows[("xs_excl", "s")]
+    xs = rows[("xs_excl", "s", 256)]
     assert ratio(xs, base, "map50_small_subset") == pytest.approx(0.924 / 0.82)
     assert ratio(xs, base, "latency_inference_ms") == pytest.approx(126.0 / 105.0)
-    assert ratio(rows[("fpn+5a+wide", "m")], rows[("yolov5", "m")], "map50_subset") == (
+    assert ratio(rows[("fpn+5a+wide", "m", 256)], rows[("yolov5", "m", 256)], "map50_subset") == (
         pytest.approx(0.88 / 0.80)
     )
     # Order: by scale, the baseline first.
@@ -71,8 +71,9 @@ def test_report_averages_seeds_and_ratios_to_baseline(multirun, tmp_path):
     assert markdown.splitlines()[2].endswith("in YOLO-Z's recipe |")
     assert next(line for line in markdown.splitlines() if "| xs_excl |" in line).endswith("| yes |")
     assert record["in_recipe"] == "yes"
-    assert "| s | xs_excl | 1 | 0.9500 | 1.044 | 0.9240 | 1.127 | 126.0 | 1.200 |" in markdown
-    assert "| s | yolov5 | 2 | 0.9100 ± 0.0141 | 1.000 |" in markdown
+    assert "| S 256 | xs_excl | 1 | 0.9500 | 1.044 | 0.9240 | 1.127 | 126.0 † | 1.200 |" in markdown
+    assert "| S 256 | yolov5 | 2 | 0.9100 ± 0.0141 | 1.000 |" in markdown
+    assert record["latency_source"] == "in-run" and record["img_size"] == "256"
 
 
 def test_mixed_subset_falls_back_to_all_classes(tmp_path, write_run, model_cfg):
@@ -82,8 +83,8 @@ def test_mixed_subset_falls_back_to_all_classes(tmp_path, write_run, model_cfg):
     assert not report.use_subset
     text = (tmp_path / "out" / "ablation.md").read_text()
     assert "all classes" in text
-    assert "| s | yolov5 | 1 | 0.8900 | 1.000 | 0.7900 |" in text  # the all-class values
-    assert f"| s | fpn | 1 | 0.9400 | {0.94 / 0.89:.3f} | 0.8400 | {0.84 / 0.79:.3f} |" in text
+    assert "| S 256 | yolov5 | 1 | 0.8900 | 1.000 | 0.7900 |" in text  # the all-class values
+    assert f"| S 256 | fpn | 1 | 0.9400 | {0.94 / 0.89:.3f} | 0.8400 | {0.84 / 0.79:.3f} |" in text
     report = build_report([tmp_path / "a"], tmp_path / "out2", prefer_subset=False)
     assert not report.use_subset
 
@@ -92,7 +93,7 @@ def test_missing_baseline_gives_nan_ratio(tmp_path, write_run, model_cfg):
     write_run(tmp_path / "a", model_cfg("l", neck="bifpn"), 0.90, 0.80, 100.0)
     report = build_report([tmp_path], tmp_path / "out")
     assert [r.variant for r in report.rows] == ["bifpn"]
-    assert "| l | bifpn | 1 | 0.9000 | - |" in (tmp_path / "out" / "ablation.md").read_text()
+    assert "| L 256 | bifpn | 1 | 0.9000 | - |" in (tmp_path / "out" / "ablation.md").read_text()
 
 
 def test_label_key_names_variants(tmp_path, write_run, model_cfg):
@@ -130,14 +131,13 @@ def test_preset_family_names_unchanged_presets(tmp_path, write_run, model_cfg):
     write_run(tmp_path / "d", model_cfg("m", anchor_mode="auto"), 0.81, 0.72, 200.0)
     rows = as_mapping(build_report([tmp_path], tmp_path / "out").rows)
     assert set(rows) == {
-        ("yolov5", "m"),
-        ("yoloz", "m"),
-        ("densenet+bifpn+xs_excl+5a", "m"),
-        ("3a", "m"),
+        ("yolov5", "m", 256),
+        ("yoloz", "m", 256),
+        ("densenet+bifpn+xs_excl+5a", "m", 256),
+        ("3a", "m", 256),
     }
-    assert ratio(rows[("yoloz", "m")], rows[("yolov5", "m")], "map50_small_subset") == (
-        pytest.approx(0.84 / 0.70)
-    )
+    yoloz, base = rows[("yoloz", "m", 256)], rows[("yolov5", "m", 256)]
+    assert ratio(yoloz, base, "map50_small_subset") == (pytest.approx(0.84 / 0.70))
 
 
 def test_lr_variants_in_the_report(tmp_path, write_run, model_cfg):

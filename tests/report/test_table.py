@@ -8,23 +8,30 @@ import pytest
 from yoloz.metrics import keys
 from yoloz.report import collect_runs
 from yoloz.report.collect import METRIC_KEYS, VALUE_KEYS
+from yoloz.report.plots import plot_curve
 from yoloz.report.table import (
     HEADLINE_COLUMNS,
+    HEADLINE_SUBSET_COLUMNS,
+    IN_RUN_MARK,
+    IN_RUN_NOTE,
     NUMERIC_COLUMNS,
     RESULTS_COLUMNS,
     aggregate,
     as_mapping,
+    curve_markdown,
     headline_markdown,
     report_markdown,
     results_csv,
+    standard_error,
     summary_csv,
     verdict,
+    welch_t,
 )
 
 EXPECTED_COLUMNS = [
     "variant", "scale", "img_size", "epochs", "seed", "map50", "map50_small", "map50_medium",
     "map50_large", "map50_small_input", "map50_subset", "map", "latency_inference_ms", "params",
-    "gflops", "latency_total_ms", "fingerprint", "commit", "run",
+    "gflops", "latency_total_ms", "latency_source", "fingerprint", "commit", "run",
 ]  # fmt: skip
 
 
@@ -49,51 +56,86 @@ def test_aggregate_means_and_seed_std(noisy):
         ("n", "yolov5"), ("n", "bifpn"), ("n", "fpn"), ("n", "lr×2"),
         ("s", "yolov5"), ("s", "fpn"), ("m", "fpn"),
     ]  # fmt: skip
-    base = as_mapping(rows)[("yolov5", "n")]
+    assert {r.img_size for r in rows} == {256}
+    base = as_mapping(rows)[("yolov5", "n", 256)]
     assert base.n == 3
     assert [r.values["seed"] for r in base.runs] == [0, 1, 2]
     assert base.mean["map50"] == pytest.approx(0.51)
     assert base.std["map50"] == pytest.approx(0.02)
     assert base.mean["latency_inference_ms"] == pytest.approx(31.0)
     assert base.mean["latency_total_ms"] == pytest.approx(36.0)
-    assert math.isnan(as_mapping(rows)[("fpn", "n")].std["map50"])  # one run: no std
+    assert math.isnan(as_mapping(rows)[("fpn", "n", 256)].std["map50"])  # one run: no std
     assert math.isnan(base.mean["map50_small_input"])  # no run has it
 
 
-def test_verdicts(noisy):
+def test_verdicts_follow_welchs_t(noisy):
     rows = as_mapping(aggregate(noisy))
-    base = rows[("yolov5", "n")]
-    assert verdict(0.08, base, "map50") == "better"
-    assert verdict(-0.041, base, "map50") == "worse"
-    assert verdict(0.04, base, "map50") == "within noise"  # 2 σ exactly is noise
-    assert verdict(0.2, rows[("yolov5", "s")], "map50") == "n/a (1 seed)"
-    assert verdict(0.2, None, "map50") == "n/a (no baseline)"
+    base = rows[("yolov5", "n", 256)]
+    # a single-run variant takes the baseline's σ: se = 0.02 * sqrt(1/3 + 1)
+    error = 0.02 * math.sqrt(4 / 3)
+    fpn, bifpn, lr = (rows[(v, "n", 256)] for v in ("fpn", "bifpn", "lr×2"))
+    assert standard_error(fpn, base, "map50") == pytest.approx(error)
+    assert welch_t(fpn, base, "map50") == pytest.approx(0.08 / error)
+    assert welch_t(base, base, "map50") != welch_t(base, base, "map50")  # NaN for itself
+    assert verdict(fpn, base, "map50") == "better"
+    assert verdict(bifpn, base, "map50") == "worse"
+    assert verdict(lr, base, "map50") == "within noise"
+    assert verdict(fpn, base, "map50_small") == "within noise"
+    assert verdict(rows[("fpn", "s", 256)], rows[("yolov5", "s", 256)], "map50") == "n/a (1 seed)"
+    assert verdict(fpn, None, "map50") == "n/a (no baseline)"
 
 
-def test_report_markdown_per_scale(noisy):
+def test_welch_t_uses_each_sides_own_seed_std(tmp_path, write_run, model_cfg):
+    root = tmp_path / "runs"
+    for seed, m in enumerate([0.50, 0.52, 0.54]):
+        write_run(root / f"base-{seed}", model_cfg("n"), m, m, 30.0, seed=seed)
+    for seed, m in enumerate([0.58, 0.72]):
+        write_run(root / f"fpn-{seed}", model_cfg("n", neck="fpn"), m, m, 30.0, seed=seed)
+    rows = as_mapping(aggregate(collect_runs([root])))
+    base, fpn = rows[("yolov5", "n", 256)], rows[("fpn", "n", 256)]
+    error = math.sqrt(0.02**2 / 3 + (0.14 / math.sqrt(2)) ** 2 / 2)
+    assert standard_error(fpn, base, "map50") == pytest.approx(error)
+    assert welch_t(fpn, base, "map50") == pytest.approx(0.13 / error)  # 1.8
+    # 0.13 is more than 2 baseline σ (0.04), but the variant's own seeds spread by 0.1
+    assert verdict(fpn, base, "map50") == "within noise"
+
+
+def test_report_markdown_per_setting(noisy):
     text = report_markdown(aggregate(noisy))
     assert text.startswith("# Study report: 9 runs\n")
-    assert text.index("## Scale N") < text.index("## Scale S") < text.index("## Scale M")
-    assert "image size 256 px, 36 epochs, seeds 0, 1, 2." in text
+    first, second, third = "## Scale N, 256 px", "## Scale S, 256 px", "## Scale M, 256 px"
+    assert text.index(first) < text.index(second) < text.index(third)
+    assert "36 epochs, seeds 0, 1, 2." in text
     header = (
         "| variant | n | mAP@0.5 | small mAP@0.5 | small mAP@0.5 (input px) | subset mAP@0.5 | "
-        "inference ms | params M | GFLOPs | Δ mAP@0.5 (base σ) | mAP@0.5 vs noise | "
-        "Δ small mAP@0.5 (base σ) | small mAP@0.5 vs noise |"
+        "inference ms | params M | GFLOPs | Δ mAP@0.5 (Welch t) | mAP@0.5 vs noise | "
+        "Δ small mAP@0.5 (Welch t) | small mAP@0.5 vs noise |"
     )
     assert text.count(header) == 3
     assert (
-        "| yolov5 | 3 | 0.5100 ± 0.0200 | 0.4100 ± 0.0200 | - | 0.5200 ± 0.0200 | 31.0 ± 1.0 | "
+        "| yolov5 | 3 | 0.5100 ± 0.0200 | 0.4100 ± 0.0200 | - | 0.5200 ± 0.0200 | 31.0 ± 1.0 † | "
         "1.77 | 0.66 | baseline (σ 0.0200) | baseline | baseline (σ 0.0200) | baseline |"
     ) in text
     assert (
-        "| fpn | 1 | 0.5900 | 0.4100 | 0.5000 | 0.6000 | 28.0 | 1.77 | 0.66 | "
-        "+0.0800 (σ 0.0200) | better | +0.0000 (σ 0.0200) | within noise |"
+        "| fpn | 1 | 0.5900 | 0.4100 | 0.5000 | 0.6000 | 28.0 † | 1.77 | 0.66 | "
+        "+0.0800 (t +3.5) | better | +0.0000 (t +0.0) | within noise |"
     ) in text
     assert "| bifpn | 1 | 0.4500 | 0.2900 |" in text
-    assert "-0.0600 (σ 0.0200) | worse | -0.1200 (σ 0.0200) | worse |" in text
-    assert "| fpn | 1 | 0.8900 | 0.5900 | - | 0.9000 | 50.0 | 1.77 | 0.66 | +0.2000 | " in text
+    assert "-0.0600 (t -2.6) | worse | -0.1200 (t -5.2) | worse |" in text
+    assert "| lr×2 | 1 | 0.5200 | 0.4200 |" in text and "(t +0.4) | within noise |" in text
+    assert "| fpn | 1 | 0.8900 | 0.5900 | - | 0.9000 | 50.0 † | 1.77 | 0.66 | +0.2000 | " in text
     assert "+0.2000 | n/a (1 seed) | +0.0000 | n/a (1 seed) |" in text
     assert "| - | n/a (no baseline) | - | n/a (no baseline) |" in text
+    assert text.endswith(IN_RUN_NOTE + "\n")  # no run here has a re-timed latency.json
+
+
+def test_retimed_latency_carries_no_mark(tmp_path, write_run, model_cfg):
+    path = write_run(tmp_path / "runs" / "a", model_cfg("n"), 0.5, 0.4, 30.0)
+    (path.parent / "latency.json").write_text('{"inference_ms": 12.5}')
+    runs = collect_runs([tmp_path / "runs"])
+    assert runs[0].latency_source == "retimed"
+    text = report_markdown(aggregate(runs))
+    assert "| 12.5 | 1.77 |" in text and IN_RUN_MARK not in text
 
 
 def test_results_csv_columns_and_cells(noisy):
@@ -116,18 +158,24 @@ def test_results_csv_columns_and_cells(noisy):
     seeds = {by_run[f"yolov5-seed{s}"]["fingerprint"] for s in range(3)}
     assert len(seeds) == 1 and seeds != {""} and fpn["fingerprint"] not in seeds
     assert fpn["commit"] == ""
+    assert fpn["latency_source"] == "in-run"
 
 
 def test_summary_csv(noisy):
     records = list(csv.DictReader(io.StringIO(summary_csv(aggregate(noisy)))))
     assert len(records) == 7
     base = records[0]
-    assert (base["variant"], base["scale"], base["n"]) == ("yolov5", "n", "3")
+    assert (base["variant"], base["scale"], base["img_size"], base["n"]) == (
+        "yolov5",
+        "n",
+        "256",
+        "3",
+    )
     assert float(base["map50_mean"]) == pytest.approx(0.51)
     assert float(base["map50_std"]) == pytest.approx(0.02)
     assert base["seed_mean"] == "1" and base["latency_inference_ms_std"] == "1"
     assert base["map50_small_input_mean"] == "" and records[1]["map50_std"] == ""
-    assert list(base)[:5] == ["variant", "scale", "n", "img_size_mean", "img_size_std"]
+    assert list(base)[:6] == ["variant", "scale", "img_size", "n", "img_size_mean", "img_size_std"]
     assert list(base)[-2:] == ["latency_total_ms_mean", "latency_total_ms_std"]
 
 
@@ -148,15 +196,44 @@ def test_headline_compares_the_recipe_with_the_baseline(tmp_path, write_run, mod
     text = headline_markdown(aggregate(collect_runs([root])))
     lines = text.splitlines()
     assert lines[0] == "## Headline: yoloz against yolov5"
-    assert lines[4].startswith("| scale | model | runs | mAP@0.5 | small | medium | large | small")
+    # the paper's metric (the class subset) first, then all classes
+    assert lines[4].startswith(
+        "| setting | model | runs | subset mAP@0.5 | subset small | mAP@0.5 | small | medium | "
+    )
     body = lines[6:]
     assert len(body) == 3  # N only: baseline, recipe, difference; fpn is not in the headline
-    assert body[0].startswith("| N | yolov5_n | 3 | 0.510 ± 0.020 | 0.410 ± 0.020 | 0.520 ± 0.020")
-    assert body[1].startswith("| N | yoloz_n | 2 | 0.610 ± 0.028 | 0.560 ± 0.028 | 0.620 ± 0.028")
+    assert body[0].startswith("| N 256 | yolov5_n | 3 | 0.520 ± 0.020 | 0.420 ± 0.020 | 0.510 ± ")
+    assert body[1].startswith("| N 256 | yoloz_n | 2 | 0.620 ± 0.028 | 0.570 ± 0.028 | 0.610 ± ")
     # medium mAP is the subset figure in these files; large has no objects: "-"
-    assert body[2].startswith("| N | Δ yoloz − yolov5 |  | +0.100 | +0.150 | +0.100 | - |")
+    assert body[2].startswith(
+        "| N 256 | Δ yoloz − yolov5 |  | +0.100 (t +4.3) | +0.150 (t +6.5) | +0.100 (t +4.3) | "
+        "+0.150 (t +6.5) | +0.100 (t +4.3) | - |"
+    )
     assert "| +2.00 (× 1.065) | × 1.00 |  |" in body[2]
-    assert text in report_markdown(aggregate(collect_runs([root])))
+    rows = aggregate(collect_runs([root]))
+    assert text in report_markdown(rows)
+    assert curve_markdown(rows) == ""  # one image size: no curve
+
+
+def test_the_curve_follows_the_gain_over_image_sizes(tmp_path, write_run, model_cfg):
+    root = tmp_path / "runs"
+    for size, base, ours in ((256, (0.50, 0.54), (0.60, 0.64)), (416, (0.70, 0.72), (0.74, 0.76))):
+        for seed in (0, 1):
+            m, z = base[seed], ours[seed]
+            write_run(
+                root / f"b{size}-{seed}", model_cfg("n"), m, m, 30.0, seed=seed, img_size=size
+            )
+            write_run(
+                root / f"z{size}-{seed}", _yoloz_n(model_cfg), z, z, 33.0, seed=seed, img_size=size
+            )
+    rows = aggregate(collect_runs([root]))
+    text = curve_markdown(rows)
+    assert text.startswith("## yoloz − yolov5 against the training image size")
+    # se = sqrt(s_b² / 2 + s_z² / 2); seeds 0.04 apart at 256 (s 0.0283), 0.02 at 416 (0.0141)
+    assert "| N | 256 | 2 / 2 | +0.100 ± 0.028 (+3.5) |" in text
+    assert "| N | 416 | 2 / 2 | +0.040 ± 0.014 (+2.8) |" in text
+    assert text in report_markdown(rows)
+    assert plot_curve(rows, tmp_path / "curve.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_headline_is_left_out_without_both_models(noisy):
@@ -178,12 +255,10 @@ def test_the_report_columns_are_the_metrics_published_keys():
         keys.MAP,
     ]
     headline = [key for key, _, _ in HEADLINE_COLUMNS if key in METRIC_KEYS]
-    assert headline == [
-        keys.MAP50,
-        *keys.MAP50_BY_SIZE,
-        *keys.MAP50_BY_SIZE_INPUT,
+    assert headline == [keys.MAP50, *keys.MAP50_BY_SIZE, *keys.MAP50_BY_SIZE_INPUT, keys.MAP]
+    assert [key for key, _, _ in HEADLINE_SUBSET_COLUMNS] == [
         keys.MAP50_SUBSET,
-        keys.MAP,
+        keys.MAP50_SMALL_SUBSET,
     ]
     labels = [label for key, label, _ in HEADLINE_COLUMNS if key in keys.MAP50_BY_SIZE]
     assert labels == list(keys.SIZE_BINS)

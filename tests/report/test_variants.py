@@ -33,7 +33,7 @@ def test_component_names(model_cfg):
     assert name(model_cfg("s")) == "yolov5"
     assert name(model_cfg("s", backbone="densenet", neck="bifpn")) == "densenet+bifpn"
     assert name(model_cfg("s", levels=(2, 3, 4, 5))) == "xs_incl"
-    assert name(model_cfg("s", levels=(3, 4))) == "P34"
+    assert name(model_cfg("s", levels=(3, 4), unused_levels="keep")) == "P34"
     assert name(model_cfg("m", depth=1.0)) == "deep"
     assert name(model_cfg("x", width=1.5, neck="fpn")) == "fpn+wide"
 
@@ -48,6 +48,12 @@ def test_anchor_names(model_cfg):
     assert name(model_cfg("s", levels=(2, 3, 4), anchor_mode="auto")) == "xs_excl"
     assert name(model_cfg("s", levels=(2, 3, 4), anchor_mode="default")) == "xs_excl"
     assert name(model_cfg("s", levels=(2, 3, 4), anchors=5, anchor_mode="auto")) == "xs_excl+5a"
+    keep = model_cfg("s", levels=(2, 3, 4), anchor_mode="auto", unused_levels="keep")
+    assert name(keep) == "xs_excl_keepP5"
+    assert name({k: v for k, v in keep.items() if k != "unused_levels"}) == "xs_excl_keepP5"
+    assert name(model_cfg("s", levels=(3, 4), unused_levels="drop")) == "P34_drop"
+    assert name(model_cfg("s", levels=(3, 4), unused_levels="keep")) == "P34"
+    assert name(model_cfg("s", unused_levels="drop")) == "yolov5"  # nothing above P5
     explicit = [[[10, 13], [16, 30], [33, 23]]] * 3
     assert name(model_cfg("s", anchor_mode=explicit)) == "custom_anchors"
     signature = variants.component_signature(model_cfg("s", anchor_mode="auto"))
@@ -146,6 +152,7 @@ def test_every_preset_names_its_family(scale):
         ("bifpn", "x", "yes"),
         ("bifpn", "s", "no"),
         ("xs_excl", "m", "yes"),
+        ("xs_excl_keepP5", "m", "no"),
         ("xs_incl", "m", "no"),
         ("3a", "s", "yes"),
         ("5a", "s", "no"),

@@ -92,6 +92,14 @@ class Run:
             yoloz version, "" when unknown.
         latency_under_load: The latency was measured while other processes used the cores
             (``under_load`` of the latency record, `yoloz.host.HostLoad`).
+        latency_source: ``"retimed"`` (``latency.json`` beside the results: all runs timed
+            together), ``"in-run"`` (the test after training; other work may share the
+            cores) or ``""`` without a latency.
+        pool_key: What the run trained, for pooling runs of one training under one name: the
+            training fingerprint of its config (today's rules) with the model's anchors
+            replaced by those it trained with (``anchors.yaml``), so a variant whose fitted
+            anchors equal another's auto-anchored ones pools with it ("" without a config).
+        subset_names: The class subset of the ``*_subset`` figures (e.g. yellow, blue).
     """
 
     path: Path
@@ -105,6 +113,9 @@ class Run:
     fingerprint: str = ""
     commit: str = ""
     latency_under_load: bool = False
+    latency_source: str = ""
+    pool_key: str = ""
+    subset_names: tuple[str, ...] = ()
 
     @property
     def has_subset(self) -> bool:
@@ -283,6 +294,7 @@ def read_run(path: Path, root: Path | None = None) -> Run:
     )
     lr0 = _number(_lookup(config, "hyp", "lr0"))
     origin = results.get("provenance") if isinstance(results.get("provenance"), dict) else {}
+    subset = results.get("class_subset")
     return Run(
         path=path,
         name=run_name(root if root is not None else path.parent, path),
@@ -293,7 +305,42 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         fingerprint=origin.get("fingerprint") or training_fingerprint(config) or "",
         commit=code_label(origin.get("code")),
         latency_under_load=latency.get("under_load") is True,
+        latency_source=_latency_source(path, values[LATENCY_INFERENCE]),
+        pool_key=pool_key(config, path.parent / ANCHORS_FILE),
+        subset_names=tuple(str(n) for n in subset) if isinstance(subset, list) else (),
     )
+
+
+#: The anchors a run trained with (written at fit start by `yoloz.callbacks.AutoAnchor`).
+ANCHORS_FILE = "anchors.yaml"
+
+
+def trained_anchors(path: Path) -> list | None:
+    """The ``anchors`` list of an ``anchors.yaml`` (pixels per level); None when unusable."""
+    import yaml
+
+    try:
+        record = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+        return None
+    anchors = record.get("anchors") if isinstance(record, Mapping) else None
+    return anchors if isinstance(anchors, list) and anchors else None
+
+
+def pool_key(config: Mapping[str, Any], anchors_file: Path) -> str:
+    """The run's training fingerprint with the anchors it trained with (see `Run.pool_key`)."""
+    if not config:
+        return ""
+    anchors = trained_anchors(anchors_file)
+    if anchors is not None and isinstance(config.get("model"), Mapping):
+        config = {**config, "model": {**config["model"], "anchors": anchors}}
+    return training_fingerprint(config) or ""
+
+
+def _latency_source(path: Path, inference_ms: float) -> str:
+    if math.isnan(inference_ms):
+        return ""
+    return "retimed" if (path.parent / LATENCY_FILE).is_file() else "in-run"
 
 
 def code_label(code: Any) -> str:

@@ -5,12 +5,16 @@ Outputs in the report folder (all regenerated; the same runs give the same bytes
 ====================== ======================================================================
 ``results.csv``        one row per run (`yoloz.report.table.RESULTS_COLUMNS`)
 ``summary.csv``        per variant and scale: n, mean and std of every numeric column
-``report.md``          per scale: mean ± std, Δ to the baseline with its seed σ, verdicts;
-                       then the sweeps' failed jobs (``failed.json``), if any
+``report.md``          the headline, the gain against image size, then per setting (scale
+                       and image size): mean ± std, Δ to the baseline with Welch's t,
+                       verdicts; the pooled runs; the sweeps' failed jobs, if any
 ``ablation.md``        the study's table: figures and ratios to the baseline
 ``ablation.csv``       the same per variant and scale, with stds and run folders
 ``ablation_*.png``     bars, family, tradeoff and ratio plots (`yoloz.report.plots`)
+``headline_curve.png`` the recipe's gain against image size (when trained at several)
 ====================== ======================================================================
+
+Runs that trained the same thing are pooled under one name first (`yoloz.report.pooling`).
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ from yoloz.report.collect import (
     find_results,
     read_run,
 )
+from yoloz.report.pooling import pool_runs
 from yoloz.report.table import (
     Row,
     ablation_csv,
@@ -52,6 +57,7 @@ BARS_PNG = "ablation_bars.png"
 FAMILY_PNG = "ablation_family.png"
 TRADEOFF_PNG = "ablation_tradeoff.png"
 RATIOS_PNG = "ablation_ratios.png"
+CURVE_PNG = "headline_curve.png"
 
 
 @dataclass
@@ -65,6 +71,7 @@ class Report:
         files: The written files, in writing order.
         markdown: The text of ``report.md``.
         failed: The failed sweep jobs found (`yoloz.report.collect.find_failed_jobs`).
+        pooled: One note per variant pooled into another (`yoloz.report.pooling.pool_runs`).
     """
 
     runs: list[Run]
@@ -73,6 +80,7 @@ class Report:
     files: list[Path]
     markdown: str
     failed: list[dict[str, Any]] = field(default_factory=list)
+    pooled: list[str] = field(default_factory=list)
 
 
 def failed_jobs_markdown(failed: Sequence[dict[str, Any]]) -> str:
@@ -102,7 +110,7 @@ def failed_jobs_markdown(failed: Sequence[dict[str, Any]]) -> str:
 def collect_runs(
     roots: Sequence[Path], label_key: str | None = None, skip_broken: bool = False
 ) -> list[Run]:
-    """Reads and names every run below the roots.
+    """Reads and names every run below the roots (not pooled: see `pool_runs`).
 
     Args:
         roots: Run folders, multirun folders or results files.
@@ -153,6 +161,9 @@ def build_report(
         ReportError: See :func:`collect_runs`.
     """
     runs = collect_runs(roots, label_key=label_key, skip_broken=skip_broken)
+    pooled: list[str] = []
+    if label_key is None:
+        runs, pooled = pool_runs(runs)
     rows = aggregate(runs)
     for warning in mixed_settings(rows):
         print(f"warning: {warning}", file=sys.stderr)
@@ -160,7 +171,7 @@ def build_report(
     note = "class subset" if use_subset else "all classes"
     keys = ablation_keys(use_subset)
     failed = find_failed_jobs(roots)
-    markdown = report_markdown(rows)
+    markdown = report_markdown(rows, keys[:2], pooled)
     if failed:
         markdown = markdown.rstrip("\n") + "\n\n" + failed_jobs_markdown(failed)
     loaded = under_load_note(runs)
@@ -183,10 +194,13 @@ def build_report(
     for name, text in texts.items():
         (out / name).write_text(text, encoding="utf-8")
         files.append(out / name)
-    files.append(plots.plot_bars(rows, out / BARS_PNG))
+    files.append(plots.plot_bars(rows, out / BARS_PNG, keys[:2], note))
     files.append(plots.plot_family(rows, out / FAMILY_PNG))
     files.append(plots.plot_tradeoff(rows, out / TRADEOFF_PNG, note, keys[1]))
     files.append(plots.plot_ratios(rows, out / RATIOS_PNG, keys))
+    curve = plots.plot_curve(rows, out / CURVE_PNG)
+    if curve is not None:
+        files.append(curve)
     return Report(
         runs=runs,
         rows=rows,
@@ -194,6 +208,7 @@ def build_report(
         files=files,
         markdown=markdown,
         failed=failed,
+        pooled=pooled,
     )
 
 

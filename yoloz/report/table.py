@@ -3,10 +3,13 @@
 - ``results.csv``: one row per run (:data:`RESULTS_COLUMNS`).
 - ``summary.csv``: one row per (variant, scale): ``n``, then ``<column>_mean`` and
   ``<column>_std`` of every numeric column of ``results.csv``.
-- ``report.md``: per scale, each variant's mean ± std (std when n > 1), its difference to the
-  baseline with the baseline's seed std, and whether that difference exceeds the noise.
-- ``report.md`` opens with the headline: per scale, the baseline against the YOLO-Z recipe
-  (the ``yoloz`` family's preset) on every size bin in both frames, with the difference.
+- ``report.md``: per setting (scale and training image size), each variant's mean ± std (std
+  when n > 1), its difference to the baseline at the same setting with Welch's t, and whether
+  that difference exceeds the noise (|t| > 2).
+- ``report.md`` opens with the headline: per setting, the baseline against the YOLO-Z recipe
+  (the ``yoloz`` family's preset), the class-subset figures first (the paper's metric), then
+  every size bin in both frames, with the difference; then, where a scale was trained at
+  several image sizes, the recipe's gain against the image size.
 - ``ablation.md`` / ``ablation.csv``: the study's table: mAP@0.5, small-object mAP@0.5 and
   inference latency per variant and scale with the ratio to the baseline at the same scale.
 
@@ -56,7 +59,15 @@ NUMERIC_COLUMNS = (
     "gflops",
     LATENCY_TOTAL,
 )
-RESULTS_COLUMNS = ("variant", "scale", *NUMERIC_COLUMNS, "fingerprint", "commit", "run")
+RESULTS_COLUMNS = (
+    "variant",
+    "scale",
+    *NUMERIC_COLUMNS,
+    "latency_source",
+    "fingerprint",
+    "commit",
+    "run",
+)
 # Metrics whose difference to the baseline is judged against the baseline's seed noise.
 COMPARED = (MAP50, MAP50_SMALL)
 NOISE_FACTOR = 2.0
@@ -65,8 +76,15 @@ LABELS = {
     MAP50_SMALL: "small mAP@0.5",
     MAP50_SMALL_INPUT: "small mAP@0.5 (input px)",
     MAP50_SUBSET: "subset mAP@0.5",
+    MAP50_SMALL_SUBSET: "subset small mAP@0.5",
     LATENCY_INFERENCE: "inference ms",
 }
+#: Marks a latency measured in the training run's test step rather than re-timed with the rest.
+IN_RUN_MARK = "†"
+IN_RUN_NOTE = (
+    f"{IN_RUN_MARK} latency measured in the training run's own test step (other work may have "
+    "shared the cores), not re-timed with the other runs."
+)
 # The figures of a scale's table, after the run count: metrics, then the latency.
 SCALE_TABLE_METRICS = (MAP50, MAP50_SMALL, MAP50_SMALL_INPUT, MAP50_SUBSET)
 
@@ -79,6 +97,7 @@ class Row:
         variant: Variant name.
         scale: Scale letter.
         runs: The runs, ordered by seed then name.
+        img_size: The training image size of the runs (0 when unknown).
         mean: Mean of each figure over the runs that have it (NaN when none has).
         std: Sample standard deviation over those runs (NaN with fewer than two).
     """
@@ -86,8 +105,19 @@ class Row:
     variant: str
     scale: str
     runs: list[Run]
+    img_size: int = 0
     mean: dict[str, float] = field(default_factory=dict)
     std: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def setting(self) -> tuple[str, int]:
+        """``(scale, img_size)``: what a variant is compared within."""
+        return (self.scale, self.img_size)
+
+    @property
+    def in_run_latency(self) -> bool:
+        """Whether a run's latency comes from its own test step (not re-timed)."""
+        return any(run.latency_source == "in-run" for run in self.runs)
 
     @property
     def n(self) -> int:
@@ -99,38 +129,45 @@ class Row:
         return sum(not math.isnan(run.values[key]) for run in self.runs)
 
 
-def _row_key(variant: str, scale: str) -> tuple[int, str, bool, str]:
-    return (scale_order(scale), scale, variant != BASELINE, variant)
+def _row_key(variant: str, scale: str, img_size: int) -> tuple[int, str, int, bool, str]:
+    return (scale_order(scale), scale, img_size, variant != BASELINE, variant)
+
+
+def img_size_of(run: Run) -> int:
+    """The run's training image size (0 when unknown)."""
+    size = run.values["img_size"]
+    return 0 if math.isnan(size) else int(size)
 
 
 def sort_runs(runs: Sequence[Run]) -> list[Run]:
-    """Runs in report order: scale, baseline first, variant, seed, run name."""
+    """Runs in report order: scale, image size, baseline first, variant, seed, run name."""
 
     def key(run: Run) -> tuple:
         seed = run.values["seed"]
-        return (*_row_key(run.variant, run.scale), math.isnan(seed), seed, run.name)
+        row = _row_key(run.variant, run.scale, img_size_of(run))
+        return (*row, math.isnan(seed), seed, run.name)
 
     return sorted(runs, key=key)
 
 
 def aggregate(runs: Sequence[Run]) -> list[Row]:
-    """Groups runs per (variant, scale) and computes each figure's mean and seed std.
+    """Groups runs per (variant, scale, image size); computes each figure's mean and seed std.
 
     Returns:
-        Rows ordered by scale, the baseline first, then variants by name.
+        Rows ordered by scale, image size, the baseline first, then variants by name.
     """
-    groups: dict[tuple[str, str], list[Run]] = {}
+    groups: dict[tuple[str, str, int], list[Run]] = {}
     for run in sort_runs(runs):
-        groups.setdefault((run.variant, run.scale), []).append(run)
+        groups.setdefault((run.variant, run.scale, img_size_of(run)), []).append(run)
     rows = []
-    for (variant, scale), members in groups.items():
-        row = Row(variant=variant, scale=scale, runs=members)
+    for (variant, scale, size), members in groups.items():
+        row = Row(variant=variant, scale=scale, runs=members, img_size=size)
         for key in members[0].values:
             values = [m.values[key] for m in members if not math.isnan(m.values[key])]
             row.mean[key] = statistics.fmean(values) if values else math.nan
             row.std[key] = statistics.stdev(values) if len(values) > 1 else math.nan
         rows.append(row)
-    return sorted(rows, key=lambda r: _row_key(r.variant, r.scale))
+    return sorted(rows, key=lambda r: _row_key(r.variant, r.scale, r.img_size))
 
 
 def ordered_scales(rows: Sequence[Row]) -> list[str]:
@@ -138,9 +175,20 @@ def ordered_scales(rows: Sequence[Row]) -> list[str]:
     return sorted({row.scale for row in rows}, key=lambda s: (scale_order(s), s))
 
 
-def baselines(rows: Sequence[Row], baseline: str = BASELINE) -> dict[str, Row]:
-    """The baseline row of each scale that has one."""
-    return {row.scale: row for row in rows if row.variant == baseline}
+def ordered_settings(rows: Sequence[Row]) -> list[tuple[str, int]]:
+    """The ``(scale, img_size)`` settings of ``rows``: scales N to X, then by image size."""
+    return sorted({row.setting for row in rows}, key=lambda s: (scale_order(s[0]), s))
+
+
+def setting_label(setting: tuple[str, int]) -> str:
+    """``N 256`` (``N`` when the image size is unknown)."""
+    scale, size = setting
+    return f"{scale.upper()} {size}" if size else scale.upper()
+
+
+def baselines(rows: Sequence[Row], baseline: str = BASELINE) -> dict[tuple[str, int], Row]:
+    """The baseline row of each setting (scale, image size) that has one."""
+    return {row.setting: row for row in rows if row.variant == baseline}
 
 
 def ratio(row: Row, base: Row | None, key: str) -> float:
@@ -155,22 +203,49 @@ def difference(row: Row, base: Row | None, key: str) -> float:
     return math.nan if base is None else row.mean[key] - base.mean[key]
 
 
-def verdict(diff: float, base: Row | None, key: str, factor: float = NOISE_FACTOR) -> str:
-    """Whether a difference to the baseline is larger than the baseline's seed noise.
+def standard_error(row: Row, base: Row, key: str) -> float:
+    """The standard error of ``row.mean[key] - base.mean[key]`` (Welch).
+
+    ``sqrt(s_b² / n_b + s_r² / n_r)`` with each row's seed std; a row with a single run takes
+    the baseline's std as its own (the seed noise of one training of the same protocol). NaN
+    when the baseline has fewer than two runs with the figure.
+    """
+    n_base, n_row = base.count(key), row.count(key)
+    if n_base < 2 or n_row < 1:
+        return math.nan
+    s_base = base.std[key]
+    s_row = row.std[key] if n_row > 1 else s_base
+    return math.sqrt(s_base**2 / n_base + s_row**2 / n_row)
+
+
+def welch_t(row: Row, base: Row | None, key: str) -> float:
+    """Welch's t of the difference to the baseline (NaN when it cannot be computed)."""
+    if base is None or row is base:
+        return math.nan
+    error = standard_error(row, base, key)
+    diff = difference(row, base, key)
+    if math.isnan(error) or math.isnan(diff) or error == 0:
+        return math.nan
+    return diff / error
+
+
+def verdict(row: Row, base: Row | None, key: str, factor: float = NOISE_FACTOR) -> str:
+    """Whether a difference to the baseline is larger than the seed noise.
 
     Returns:
-        ``better`` / ``worse`` when ``|diff| > factor`` × the baseline's seed std, ``within
-        noise`` otherwise, ``n/a (1 seed)`` when the baseline has a single run and
-        ``n/a (no baseline)`` when the scale has none.
+        ``better`` / ``worse`` when Welch's ``|t| > factor`` (`welch_t`), ``within noise``
+        otherwise, ``n/a (1 seed)`` when the baseline has a single run and ``n/a (no
+        baseline)`` when the setting has none.
     """
     if base is None:
         return "n/a (no baseline)"
-    if math.isnan(diff):
+    if math.isnan(difference(row, base, key)):
         return "-"
     if base.count(key) < 2:
         return "n/a (1 seed)"
-    if abs(diff) > factor * base.std[key]:
-        return "better" if diff > 0 else "worse"
+    t = welch_t(row, base, key)
+    if not math.isnan(t) and abs(t) > factor:
+        return "better" if t > 0 else "worse"
     return "within noise"
 
 
@@ -201,6 +276,7 @@ def results_csv(runs: Sequence[Run]) -> str:
             run.variant,
             run.scale,
             *(run.values[c] for c in NUMERIC_COLUMNS),
+            run.latency_source,
             run.fingerprint,
             run.commit,
             run.name,
@@ -212,12 +288,12 @@ def results_csv(runs: Sequence[Run]) -> str:
 
 def summary_csv(rows: Sequence[Row]) -> str:
     """The per-(variant, scale) CSV text: ``n`` and mean and std of every numeric column."""
-    header = ["variant", "scale", "n"]
+    header = ["variant", "scale", "img_size", "n"]
     for column in NUMERIC_COLUMNS:
         header += [f"{column}_mean", f"{column}_std"]
     records = []
     for row in rows:
-        record: list = [row.variant, row.scale, row.n]
+        record: list = [row.variant, row.scale, row.img_size, row.n]
         for column in NUMERIC_COLUMNS:
             record += [row.mean[column], row.std[column]]
         records.append(record)
@@ -235,6 +311,11 @@ def _fmt_mean(row: Row, key: str, digits: int) -> str:
     return text
 
 
+def _fmt_latency(row: Row, digits: int) -> str:
+    text = _fmt_mean(row, LATENCY_INFERENCE, digits)
+    return f"{text} {IN_RUN_MARK}" if text != "-" and row.in_run_latency else text
+
+
 def _fmt_params(row: Row) -> str:
     return _fmt(row.mean["params"] / 1e6, 2)
 
@@ -250,11 +331,13 @@ def _markdown(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
 
 
 def _delta_cell(row: Row, base: Row | None, key: str) -> str:
-    noise = "" if base is None or math.isnan(base.std[key]) else f" (σ {base.std[key]:.4f})"
     if row is base:
-        return f"baseline{noise}"
+        return "baseline" if math.isnan(base.std[key]) else f"baseline (σ {base.std[key]:.4f})"
     diff = difference(row, base, key)
-    return "-" if math.isnan(diff) else f"{diff:+.4f}{noise}"
+    if math.isnan(diff):
+        return "-"
+    t = welch_t(row, base, key)
+    return f"{diff:+.4f}" + ("" if math.isnan(t) else f" (t {t:+.1f})")
 
 
 def _distinct(rows: Sequence[Row], key: str) -> str:
@@ -265,37 +348,72 @@ def _distinct(rows: Sequence[Row], key: str) -> str:
 
 
 def scale_table(rows: Sequence[Row], compared: Sequence[str] = COMPARED) -> str:
-    """The report table of one scale's rows (see the module docstring)."""
-    base = baselines(rows).get(rows[0].scale) if rows else None
+    """The report table of one setting's rows (see the module docstring)."""
+    base = baselines(rows).get(rows[0].setting) if rows else None
     header = ["variant", "n"]
     header += [LABELS[k] for k in SCALE_TABLE_METRICS]
     header += [LABELS[LATENCY_INFERENCE], "params M", "GFLOPs"]
     for key in compared:
-        header += [f"Δ {LABELS[key]} (base σ)", f"{LABELS[key]} vs noise"]
+        header += [f"Δ {LABELS[key]} (Welch t)", f"{LABELS[key]} vs noise"]
     body = []
     for row in rows:
         cells = [row.variant, str(row.n)]
         cells += [_fmt_mean(row, k, 4) for k in SCALE_TABLE_METRICS]
-        cells += [_fmt_mean(row, LATENCY_INFERENCE, 1), _fmt_params(row), _fmt_gflops(row)]
+        cells += [_fmt_latency(row, 1), _fmt_params(row), _fmt_gflops(row)]
         for key in compared:
-            diff = difference(row, base, key)
             cells += [
                 _delta_cell(row, base, key),
-                "baseline" if row is base else verdict(diff, base, key),
+                "baseline" if row is base else verdict(row, base, key),
             ]
         body.append(cells)
     return _markdown(header, body)
 
 
-# The headline's figures: (key, label, digits), both size frames, then the cost.
+# The headline's figures: (key, label, digits): the class subset first (the paper's Table 2
+# averages yellow and blue), then all classes over both size frames, then the cost.
+HEADLINE_SUBSET_COLUMNS = (
+    (MAP50_SUBSET, "subset mAP@0.5", 3),
+    (MAP50_SMALL_SUBSET, "subset small", 3),
+)
 HEADLINE_COLUMNS = (
     (MAP50, "mAP@0.5", 3),
     *((result_key(MAP50, size), size, 3) for size in SIZE_BINS),
     *((result_key(MAP50, size, frame=INPUT_FRAME), f"{size} (input px)", 3) for size in SIZE_BINS),
-    (MAP50_SUBSET, "subset mAP@0.5", 3),
     (MAP, "mAP@.5:.95", 3),
     (LATENCY_INFERENCE, "inference ms", 2),
 )
+#: The figures the input-size curve follows: (key, label).
+CURVE_KEYS = (
+    (MAP50_SUBSET, "subset mAP@0.5"),
+    (MAP50_SMALL_SUBSET, "subset small mAP@0.5"),
+    (MAP50, "mAP@0.5"),
+    (MAP50_SMALL, "small mAP@0.5"),
+)
+
+
+def subset_label(rows: Sequence[Row]) -> str:
+    """The class subset's names joined by ``+`` (``subset`` when no run names it)."""
+    for row in rows:
+        for run in row.runs:
+            if run.subset_names:
+                return "+".join(run.subset_names)
+    return "subset"
+
+
+def has_subset(rows: Sequence[Row]) -> bool:
+    """Whether any row has the class-subset mAP@0.5."""
+    return any(row.count(MAP50_SUBSET) for row in rows)
+
+
+def headline_columns(rows: Sequence[Row]) -> tuple[tuple[str, str, int], ...]:
+    """The headline's columns: the subset figures (named by the subset) when any row has them."""
+    if not has_subset(rows):
+        return HEADLINE_COLUMNS
+    name = subset_label(rows)
+    subset = tuple(
+        (key, label.replace("subset", name), d) for key, label, d in HEADLINE_SUBSET_COLUMNS
+    )
+    return subset + HEADLINE_COLUMNS
 
 
 def _headline_difference(row: Row, base: Row, key: str, digits: int) -> str:
@@ -304,64 +422,127 @@ def _headline_difference(row: Row, base: Row, key: str, digits: int) -> str:
         return "-"
     if key == LATENCY_INFERENCE:
         return f"{diff:+.{digits}f} (× {ratio(row, base, key):.3f})"
-    return f"{diff:+.{digits}f}"
+    t = welch_t(row, base, key)
+    return f"{diff:+.{digits}f}" + ("" if math.isnan(t) else f" (t {t:+.1f})")
+
+
+def headline_pairs(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> list[tuple[Row, Row]]:
+    """``(baseline, recipe)`` rows of every setting that has both, in setting order."""
+    table = as_mapping(rows)
+    pairs = []
+    for scale, size in ordered_settings(rows):
+        base, ours = table.get((BASELINE, scale, size)), table.get((recipe, scale, size))
+        if base is not None and ours is not None:
+            pairs.append((base, ours))
+    return pairs
 
 
 def headline_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
-    """The headline table: per scale with both, the baseline, the recipe and their difference.
+    """The headline table: per setting with both, the baseline, the recipe and the difference.
 
-    Columns are mAP@0.5 over every size bin in original-image pixels and again in input pixels,
-    the class-subset mAP@0.5, mAP@.5:.95, batch-1 inference ms, parameters and GFLOPs; cells are
-    mean ± seed std. Empty text when no scale has both rows.
+    Columns are the class-subset mAP@0.5 and small-object mAP@0.5 (the paper's metric) when
+    the runs have them, then mAP@0.5 over every size bin in original-image pixels and again in
+    input pixels, mAP@.5:.95, batch-1 inference ms, parameters and GFLOPs; cells are mean ±
+    seed std, differences with Welch's t. Empty text when no setting has both rows.
     """
-    table = as_mapping(rows)
-    scales = ordered_scales(rows)
-    header = ["scale", "model", "runs", *(label for _, label, _ in HEADLINE_COLUMNS)]
+    columns = headline_columns(rows)
+    header = ["setting", "model", "runs", *(label for _, label, _ in columns)]
     header += ["params M", "GFLOPs"]
     body = []
-    for scale in scales:
-        base, ours = table.get((BASELINE, scale)), table.get((recipe, scale))
-        if base is None or ours is None:
-            continue
+    for base, ours in headline_pairs(rows, recipe):
+        label = setting_label(base.setting)
         for row in (base, ours):
-            cells = [scale.upper(), f"{row.variant}_{scale}", str(row.n)]
-            cells += [_fmt_mean(row, key, digits) for key, _, digits in HEADLINE_COLUMNS]
+            cells = [label, f"{row.variant}_{row.scale}", str(row.n)]
+            cells += [
+                _fmt_latency(row, digits)
+                if key == LATENCY_INFERENCE
+                else _fmt_mean(row, key, digits)
+                for key, _, digits in columns
+            ]
             body.append([*cells, _fmt_params(row), _fmt_gflops(row)])
-        cells = [scale.upper(), f"Δ {recipe} − {BASELINE}", ""]
-        cells += [_headline_difference(ours, base, k, d) for k, _, d in HEADLINE_COLUMNS]
+        cells = [label, f"Δ {recipe} − {BASELINE}", ""]
+        cells += [_headline_difference(ours, base, k, d) for k, _, d in columns]
         params = ratio(ours, base, "params")
         body.append([*cells, "-" if math.isnan(params) else f"× {params:.2f}", ""])
     if not body:
         return ""
+    first = "the class subset, then " if has_subset(rows) else ""
     return (
-        f"## Headline: {recipe} against {BASELINE}\n\nmAP@0.5 per size bin ({size_bins_text()}) "
-        "in original-image pixels, then in network-input pixels; mean ± seed std over the "
-        "runs.\n\n" + _markdown(header, body)
+        f"## Headline: {recipe} against {BASELINE}\n\nSettings are scale and training image "
+        f"size. mAP@0.5 over {first}all classes per size bin ({size_bins_text()}) in "
+        "original-image pixels, then in network-input pixels; mean ± seed std over the runs; "
+        "Δ with Welch's t.\n\n" + _markdown(header, body)
     )
 
 
-def report_markdown(rows: Sequence[Row], compared: Sequence[str] = COMPARED) -> str:
-    """The report: one section and table per scale, with the rules the verdicts follow."""
+def curve_rows(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> list[tuple[Row, Row]]:
+    """The headline pairs of the scales trained at more than one image size."""
+    pairs = headline_pairs(rows, recipe)
+    sizes: dict[str, set[int]] = {}
+    for base, _ in pairs:
+        sizes.setdefault(base.scale, set()).add(base.img_size)
+    return [(base, ours) for base, ours in pairs if len(sizes[base.scale]) > 1]
+
+
+def curve_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
+    """The recipe's gain against the training image size (empty without two sizes)."""
+    pairs = curve_rows(rows, recipe)
+    if not pairs:
+        return ""
+    name = subset_label(rows)
+    keys = [(k, label.replace("subset", name)) for k, label in CURVE_KEYS]
+    header = ["scale", "image size", f"runs ({BASELINE} / {recipe})"]
+    header += [f"Δ {label} ± se (t)" for _, label in keys]
+    body = []
+    for base, ours in pairs:
+        cells = [base.scale.upper(), str(base.img_size), f"{base.n} / {ours.n}"]
+        for key, _ in keys:
+            diff, error = difference(ours, base, key), standard_error(ours, base, key)
+            if math.isnan(diff):
+                cells.append("-")
+            elif math.isnan(error) or error == 0:
+                cells.append(f"{diff:+.3f}")
+            else:
+                cells.append(f"{diff:+.3f} ± {error:.3f} ({diff / error:+.1f})")
+        body.append(cells)
+    return (
+        f"## {recipe} − {BASELINE} against the training image size\n\nThe difference of the "
+        "means with its standard error (Welch) and t; test images are letterboxed to the same "
+        "input scale as training, so the objects grow in input pixels with the image size.\n\n"
+        + _markdown(header, body)
+    )
+
+
+def report_markdown(
+    rows: Sequence[Row], compared: Sequence[str] = COMPARED, notes: Sequence[str] = ()
+) -> str:
+    """The report: the headline, the size curve, one table per setting, pooled-run notes."""
     runs = sum(row.n for row in rows)
     parts = [
         f"# Study report: {runs} run{'' if runs == 1 else 's'}\n",
-        "Metrics are over all classes; subset mAP@0.5 is the class subset (the study's "
-        "yellow + blue average); small mAP@0.5 (input px) bins objects by their size in "
-        "network-input pixels. Latency is the batch-1 median of the forward pass alone. "
-        f"Values are mean ± std over seeds (std when n > 1). Δ is the difference to "
-        f"{BASELINE} at the same scale, with the baseline's seed std σ; a difference is "
-        f"better/worse when |Δ| > {NOISE_FACTOR:g} σ, else within noise.\n",
+        "Metrics are over all classes unless named by a class subset (the study's yellow + blue "
+        "average, the metric of the paper's Table 2); small mAP@0.5 (input px) bins objects by "
+        "their size in network-input pixels. Latency is the batch-1 median of the forward pass "
+        f"alone. Values are mean ± std over seeds (std when n > 1). Δ is the difference to "
+        f"{BASELINE} at the same scale and image size, with Welch's t (a single-run variant "
+        f"takes the baseline's seed std as its own); a difference is better/worse when "
+        f"|t| > {NOISE_FACTOR:g}, else within noise.\n",
     ]
-    headline = headline_markdown(rows)
-    if headline:
-        parts.append(headline)
-    for scale in ordered_scales(rows):
-        members = [row for row in rows if row.scale == scale]
+    for section in (headline_markdown(rows), curve_markdown(rows)):
+        if section:
+            parts.append(section)
+    for setting in ordered_settings(rows):
+        members = [row for row in rows if row.setting == setting]
+        size = f", {setting[1]} px" if setting[1] else ""
         parts.append(
-            f"## Scale {scale.upper()}\n\nimage size {_distinct(members, 'img_size')} px, "
+            f"## Scale {setting[0].upper()}{size}\n\n"
             f"{_distinct(members, 'epochs')} epochs, seeds {_distinct(members, 'seed')}.\n\n"
             + scale_table(members, compared)
         )
+    if any(row.in_run_latency for row in rows):
+        parts.append(IN_RUN_NOTE + "\n")
+    if notes:
+        parts.append("## Pooled runs\n\n" + "\n".join(f"- {note}" for note in notes) + "\n")
     return "\n".join(parts)
 
 
@@ -377,7 +558,7 @@ def ablation_markdown(rows: Sequence[Row], use_subset: bool) -> str:
     keys = ablation_keys(use_subset)
     base = baselines(rows)
     header = [
-        "scale",
+        "setting",
         "variant",
         "runs",
         "mAP@0.5",
@@ -392,10 +573,15 @@ def ablation_markdown(rows: Sequence[Row], use_subset: bool) -> str:
     ]
     body = []
     for row in rows:
-        ref = base.get(row.scale)
-        cells = [row.scale, row.variant, str(row.n)]
+        ref = base.get(row.setting)
+        cells = [setting_label(row.setting), row.variant, str(row.n)]
         for key, digits in zip(keys, (4, 4, 1), strict=True):
-            cells += [_fmt_mean(row, key, digits), _fmt(ratio(row, ref, key), 3)]
+            mean = (
+                _fmt_latency(row, digits)
+                if key == LATENCY_INFERENCE
+                else _fmt_mean(row, key, digits)
+            )
+            cells += [mean, _fmt(ratio(row, ref, key), 3)]
         cells += [_fmt_params(row), _fmt_gflops(row), recipe_membership(row.variant, row.scale)]
         body.append(cells)
     return _markdown(header, body)
@@ -409,16 +595,20 @@ def ablation_csv(rows: Sequence[Row], use_subset: bool) -> str:
     keys = ablation_keys(use_subset)
     names = ablation_keys(use_subset=False)
     base = baselines(rows)
-    header = ["scale", "variant", "runs"]
+    header = ["scale", "img_size", "variant", "runs"]
     for name in names:
         header += [name, f"{name}_std", f"{name}_ratio"]
-    header += [LATENCY_TOTAL, f"{LATENCY_TOTAL}_std", "params", "gflops", "in_recipe"]
+    header += ["latency_source", LATENCY_TOTAL, f"{LATENCY_TOTAL}_std", "params", "gflops"]
+    header += ["in_recipe"]
     header += ["folders"]
     records = []
     for row in rows:
-        record: list = [row.scale, row.variant, row.n]
+        record: list = [row.scale, row.img_size, row.variant, row.n]
         for key in keys:
-            record += [row.mean[key], row.std[key], ratio(row, base.get(row.scale), key)]
+            record += [row.mean[key], row.std[key], ratio(row, base.get(row.setting), key)]
+        record += [
+            "in-run" if row.in_run_latency else "retimed" if row.count(LATENCY_INFERENCE) else ""
+        ]
         record += [row.mean[LATENCY_TOTAL], row.std[LATENCY_TOTAL]]
         record += [row.mean["params"], row.mean["gflops"]]
         record += [recipe_membership(row.variant, row.scale), ";".join(r.name for r in row.runs)]
@@ -427,10 +617,10 @@ def ablation_csv(rows: Sequence[Row], use_subset: bool) -> str:
 
 
 def mixed_settings(rows: Sequence[Row]) -> list[str]:
-    """Warnings for rows that average runs of different image sizes or epoch counts."""
+    """Warnings for rows that average runs of different epoch counts."""
     warnings = []
     for row in rows:
-        for key in ("img_size", "epochs"):
+        for key in ("epochs",):
             values = {run.values[key] for run in row.runs if not math.isnan(run.values[key])}
             if len(values) > 1:
                 listed = ", ".join(f"{v:g}" for v in sorted(values))
@@ -438,6 +628,6 @@ def mixed_settings(rows: Sequence[Row]) -> list[str]:
     return warnings
 
 
-def as_mapping(rows: Sequence[Row]) -> Mapping[tuple[str, str], Row]:
-    """Rows keyed by ``(variant, scale)``."""
-    return {(row.variant, row.scale): row for row in rows}
+def as_mapping(rows: Sequence[Row]) -> Mapping[tuple[str, str, int], Row]:
+    """Rows keyed by ``(variant, scale, img_size)``."""
+    return {(row.variant, row.scale, row.img_size): row for row in rows}

@@ -5,7 +5,9 @@ level, at a standard scale's depth and width multiples. Every difference from it
 joined by ``+`` in this order:
 
 - the backbone and the neck, by their registry names (``densenet``, ``bifpn``);
-- the levels: ``xs_incl`` (P2-P5), ``xs_excl`` (P2-P4), else ``P`` + the levels (``P2345``);
+- the levels: ``xs_incl`` (P2-P5), ``xs_excl`` (P2-P4 without P5, the paper's layout and the
+  presets': ``unused_levels: drop``), ``xs_excl_keepP5`` (P2-P4 with P5 computed for the neck),
+  else ``P`` + the levels (``P234``), with ``_drop`` when the maps above them are dropped;
 - the anchors: ``Na`` for N anchors per level other than 3 (always fitted to the data);
   ``3a`` for ``anchors: auto`` with 3 anchors per level on the P3-P5 layout (3 anchors fitted
   to the data instead of YOLOv5's defaults); ``custom_anchors`` for an explicit anchor list.
@@ -32,6 +34,7 @@ from typing import Any
 
 from yoloz.errors import YolozError
 from yoloz.models.builder import scales
+from yoloz.models.levels import MAX_LEVEL
 from yoloz.report.collect import Run
 
 # (depth, width) multiples of the standard scales, in scale order, from conf/scale/
@@ -46,7 +49,11 @@ NEXT_MULTIPLES: dict[str, tuple[float, float]] = {
 BASELINE = "yolov5"
 BASELINE_LEVELS = (3, 4, 5)
 BASELINE_ANCHORS = 3
-LEVEL_NAMES = {(2, 3, 4, 5): "xs_incl", (2, 3, 4): "xs_excl"}
+LEVEL_NAMES = {
+    ((2, 3, 4, 5), "keep"): "xs_incl",
+    ((2, 3, 4), "drop"): "xs_excl",
+    ((2, 3, 4), "keep"): "xs_excl_keepP5",
+}
 PRESET_NAME = re.compile(r"^(?P<family>[A-Za-z0-9]+)_(?P<scale>[nsmlx])$")
 UNKNOWN_SCALE = "?"
 
@@ -62,6 +69,8 @@ class Signature:
         anchors: Anchors per level.
         anchor_mode: ``"default"`` (YOLOv5's anchors), ``"auto"`` (fitted to the data) or
             ``"list"`` (explicit anchors), as training treats the config's ``anchors``.
+        unused_levels: ``"drop"`` when the maps above the highest detection level are not
+            computed, else ``"keep"`` (also when the levels reach P5: nothing is above).
     """
 
     backbone: str | None
@@ -69,6 +78,7 @@ class Signature:
     levels: tuple[int, ...]
     anchors: int
     anchor_mode: str
+    unused_levels: str = "keep"
 
 
 BASELINE_SIGNATURE = Signature("cspdarknet", "pan", BASELINE_LEVELS, BASELINE_ANCHORS, "default")
@@ -132,12 +142,15 @@ def anchor_mode(model_cfg: Mapping[str, Any]) -> str:
 
 def component_signature(model_cfg: Mapping[str, Any]) -> Signature:
     """Returns the ablated components of a model config."""
+    levels = tuple(int(v) for v in model_cfg.get("levels", BASELINE_LEVELS))
+    dropped = model_cfg.get("unused_levels", "keep") == "drop" and max(levels) < MAX_LEVEL
     return Signature(
         backbone=_component_name(model_cfg.get("backbone")),
         neck=_component_name(model_cfg.get("neck")),
-        levels=tuple(int(v) for v in model_cfg.get("levels", BASELINE_LEVELS)),
+        levels=levels,
         anchors=int(model_cfg.get("anchors_per_level", BASELINE_ANCHORS)),
         anchor_mode=anchor_mode(model_cfg),
+        unused_levels="drop" if dropped else "keep",
     )
 
 
@@ -150,8 +163,9 @@ def describe_changes(signature: Signature) -> list[str]:
         if value != reference
     ]
     if signature.levels != base.levels:
-        levels = signature.levels
-        parts.append(LEVEL_NAMES.get(levels, "P" + "".join(str(v) for v in levels)))
+        levels, unused = signature.levels, signature.unused_levels
+        plain = "P" + "".join(str(v) for v in levels) + ("_drop" if unused == "drop" else "")
+        parts.append(LEVEL_NAMES.get((levels, unused), plain))
     fitted_on_baseline_layout = signature.anchor_mode == "auto" and signature.levels == base.levels
     if signature.anchors != base.anchors or fitted_on_baseline_layout:
         parts.append(f"{signature.anchors}a")

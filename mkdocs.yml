@@ -17,6 +17,7 @@ nav:
   - The study: study.md
   - Architecture: architecture.md
   - Design choices: choices.md
+  - Coming from YOLOv5: yolov5.md
   - API reference: api.md
 validation:
   omitted_files: warn

@@ -7,11 +7,19 @@
 # The export folder (out=...) holds model.onnx | model.torchscript | model.xml + model.bin |
 # model.engine and metadata.yaml; run it with yoloz-test/yoloz-detect backend=... or
 # yoloz.Predictor(folder).
+# A checkpoint's export goes beside it (or to out=): the command makes no run folder of its own
+# (no runs/export/<date> with Hydra's .hydra/ and export.log), only a preset's export folder.
 defaults:
   - hydra: default
   # model=PRESET composes conf/model/<preset>.yaml (model.levels=... etc. override it).
   - model: null
   - _self_
+  - override hydra/job_logging: stdout
+
+hydra:
+  run:
+    dir: .
+  output_subdir: null
 
 task_name: export
 ckpt: null
@@ -48,11 +56,12 @@ calib_images: 100
 device: cpu
 # Compare the runtime's outputs with PyTorch's on a few images after export.
 check: true
-# The export folder; null: <ckpt folder>/<ckpt stem>_<format>[_int8], or the run folder for a
+# The export folder; null: <ckpt folder>/<ckpt stem>_<format>[_int8], or paths.preset_dir for a
 # preset. An existing export is kept unless overwrite=true.
 out: null
 overwrite: false
 
 paths:
   runs_dir: runs/export
-  output_dir: ${hydra:runtime.output_dir}
+  # The export folder of a preset without out=: one per command.
+  preset_dir: ${paths.runs_dir}/${now:%Y-%m-%d}_${now:%H-%M-%S}

@@ -163,7 +163,7 @@ class Predictor:
             model = (model.half() if self.half else model).eval()
         self.model: nn.Module | Callable[[Tensor], Tensor] = model
         if class_names is None:
-            class_names = hparams.get("class_names")
+            class_names = hparams.get("class_names") or getattr(model, "class_names", None)
         if class_names is None and hasattr(model, "num_classes"):
             class_names = [str(i) for i in range(int(model.num_classes))]
         self.class_names: list[str] = [str(n) for n in class_names or []]

@@ -23,7 +23,13 @@ from yoloz.callbacks import (
     plot_results,
     read_results,
 )
-from yoloz.callbacks.results import VAL_COLUMNS, format_epoch_line
+from yoloz.callbacks.results import (
+    VAL_COLUMNS,
+    YOLOV5_COLUMNS,
+    format_epoch_line,
+    results_figure,
+    with_yolov5_columns,
+)
 from yoloz.metrics import keys
 
 
@@ -94,6 +100,8 @@ def test_results_csv_png_and_resume_keep_every_row_once(tmp_path, capsys):
     assert float(rows[1]["train/cls_loss"]) == pytest.approx(7.5)  # mean of 6..9
     assert rows[1]["map50"] == "0.1" and rows[0]["map50_large"] == ""  # COCO's -1: empty
     assert rows[0]["lr/pg0"] == "0.01" and (tmp_path / "results.png").stat().st_size > 0
+    assert rows[1]["metrics/mAP_0.5"] == "0.1" and rows[1]["metrics/mAP_0.5:0.95"] == "0.05"
+    assert rows[0]["x/lr0"] == "0.01" and rows[0]["x/lr1"] == ""  # the toy has one group
     assert "Epoch 2/2: val mAP@0.5 0.1000" in capsys.readouterr().out
     before = metric_rows(tmp_path)
 
@@ -230,6 +238,60 @@ def test_batch_mosaic_tiles_the_batch_and_draws_its_boxes():
     assert not mosaic[:64, 96:192].any()  # tile 1 has no box
     big = batch_mosaic(torch.zeros(16, 3, 640, 640, dtype=torch.uint8), None, ["a"])
     assert max(big.shape) <= 1280
+
+
+YOLOV5_HEADER = (
+    "epoch,train/box_loss,train/obj_loss,train/cls_loss,metrics/precision,metrics/recall,"
+    "metrics/mAP_0.5,metrics/mAP_0.5:0.95,val/box_loss,val/obj_loss,val/cls_loss,x/lr0,x/lr1,x/lr2"
+)  # YOLOv5's train.py / utils/loggers: its keys after "epoch", in its order
+
+
+def test_results_csv_starts_with_yolov5_columns_then_ours(tmp_path):
+    fit(tmp_path, ToyModule(), epochs=1)
+    header = (tmp_path / "results.csv").read_text().splitlines()[0].split(",")
+    assert ",".join(header[:14]) == YOLOV5_HEADER
+    assert header[14:] == [
+        "precision", "recall", "map50", "map", "map50_small", "map50_medium", "map50_large",
+        "lr/pg0",
+    ]  # fmt: skip
+    row = read_results(tmp_path / "results.csv")[0]
+    for theirs, ours in YOLOV5_COLUMNS.items():
+        assert row[theirs] == row.get(ours, ""), theirs
+
+
+def test_rows_of_the_earlier_layout_get_yolov5_columns():
+    old = {"epoch": "3", "train/box_loss": "0.5", "precision": "0.7", "map50": "0.4", "lr/pg2": "1"}
+    row = with_yolov5_columns(old)
+    assert ",".join(row)[: len(YOLOV5_HEADER)] == YOLOV5_HEADER
+    assert row["metrics/precision"] == "0.7" and row["metrics/mAP_0.5"] == "0.4"
+    assert row["x/lr2"] == "1" and row["x/lr0"] == "" and row["map50"] == "0.4"
+    assert with_yolov5_columns(row) == row
+
+
+def _panels(figure) -> dict[str, object]:
+    return {ax.get_title(): ax for ax in figure.axes if ax.get_title()}
+
+
+def test_results_png_says_when_a_size_bin_has_no_objects():
+    rows = [
+        with_yolov5_columns(
+            {"epoch": str(e), "map50": str(0.1 * e), "map50_small": "0.2", "map50_large": ""}
+        )
+        for e in range(3)
+    ]
+    figure = results_figure(rows)
+    try:
+        panels = _panels(figure)
+        large, small = panels["map50_large"], panels["map50_small"]
+        assert not large.lines and [t.get_text() for t in large.texts] == ["no objects in this bin"]
+        assert len(small.lines) == 1 and not small.texts
+        assert [t.get_text() for t in panels["x/lr0"].texts] == ["no values"]
+        assert len(panels["metrics/mAP_0.5"].lines) == 1
+        assert "map50" not in panels and "lr/pg0" not in panels  # aliases drawn once
+    finally:
+        import matplotlib.pyplot as plt
+
+        plt.close(figure)
 
 
 def test_results_csv_columns_are_the_logged_metric_keys():

@@ -65,9 +65,23 @@ def test_loads_ema_weights_that_fit_and_reports_the_rest(source_ckpt, caplog):
     assert torch.equal(ours["backbone.stem.conv.weight"], ema["backbone.stem.conv.weight"])
     assert torch.equal(model.anchors, source.model.anchors)
     assert model.config["anchors"][0][0] == pytest.approx([15.0, 19.5])
-    line = next(r.getMessage() for r in caplog.records if "init_from" in r.getMessage())
+    record = next(r for r in caplog.records if "init_from" in r.getMessage())
+    line = record.getMessage()
     assert f"loaded {report.loaded}/{report.total}" in line and "6 skipped" in line
-    assert "head.m.0.weight" in line
+    assert "head.m.0.weight" in line and record.levelno == logging.INFO  # (nearly) all loaded
+
+
+def test_a_mostly_skipped_transfer_warns_and_names_the_source_model(source_ckpt, caplog):
+    path, _ = source_ckpt  # a yolov5_n run
+    model = yoloz.build_model("yoloz_n", num_classes=3)
+    with caplog.at_level(logging.INFO, logger="yoloz"):
+        report = init_from(model, path)
+    assert 0 < report.loaded < report.total / 2 and report.source_model == "yolov5_n"
+    record = next(r for r in caplog.records if "init_from" in r.getMessage())
+    line = record.getMessage()
+    assert record.levelno == logging.WARNING
+    assert f"loaded {report.loaded}/{report.total}" in line and report.skipped[0] in line
+    assert "the checkpoint holds a yolov5_n (model=yolov5_n loads it all)" in line
 
 
 def test_anchors_kept_when_the_layouts_differ(source_ckpt):

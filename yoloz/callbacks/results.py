@@ -1,11 +1,23 @@
 """Per-epoch ``results.csv`` and ``results.png`` in the run folder, and one printed line an epoch.
 
-`ResultsCallback` writes one row per validated epoch (YOLOv5's ``results.csv``, with our
-size-binned mAP): the epoch's mean train losses, the val losses, precision and recall at the
-best-F1 confidence, mAP@0.5, mAP@0.5:0.95, mAP@0.5 by object size and the learning rate of each
-parameter group. The train sums travel in the checkpoint, so a run resumed mid-epoch still
-averages over the whole epoch; a resumed run replaces the rows of the epochs it runs again, so
-each epoch is in the file once. Empty cells: not computed (COCO's -1, e.g. no large boxes).
+`ResultsCallback` writes one row per validated epoch: the epoch's mean train losses, the val
+losses, precision and recall at the best-F1 confidence, mAP@0.5, mAP@0.5:0.95, mAP@0.5 by
+object size and the learning rate of each parameter group. The train sums travel in the
+checkpoint, so a run resumed mid-epoch still averages over the whole epoch; a resumed run
+replaces the rows of the epochs it runs again, so each epoch is in the file once. Empty cells:
+not computed (COCO's -1, e.g. no large boxes).
+
+The first columns are YOLOv5's, with its names and in its order (`YOLOV5_COLUMNS`), so scripts
+written for YOLOv5's ``results.csv`` read ours::
+
+    epoch, train/box_loss, train/obj_loss, train/cls_loss, metrics/precision, metrics/recall,
+    metrics/mAP_0.5, metrics/mAP_0.5:0.95, val/box_loss, val/obj_loss, val/cls_loss,
+    x/lr0, x/lr1, x/lr2
+
+(``x/lr<j>``: parameter group j, bias / weight / norm as in YOLOv5; empty for a group the
+optimiser lacks.) Ours follow: ``precision``, ``recall``, ``map50``, ``map`` (the same figures
+under their metric keys, `yoloz.metrics.keys`), ``map50_small``, ``map50_medium``,
+``map50_large`` and ``lr/pg<j>`` for every group. `plot_results` draws each figure once.
 """
 
 from __future__ import annotations
@@ -42,6 +54,23 @@ VAL_COLUMNS = (
     *((f"val/{name}_loss", f"val/{name}_loss") for name in TRAIN_LOSSES),
     *((key, f"val/{key}") for key in VAL_METRICS),
 )
+#: How many parameter groups have a YOLOv5 column (``x/lr0..2``: bias, weight, norm).
+YOLOV5_LR_GROUPS = 3
+#: YOLOv5's ``results.csv`` columns after ``epoch``, in its order, each with our column of the
+#: same figure (the losses have one name in both).
+YOLOV5_COLUMNS: dict[str, str] = {
+    **{f"train/{name}_loss": f"train/{name}_loss" for name in TRAIN_LOSSES},
+    "metrics/precision": PRECISION,
+    "metrics/recall": RECALL,
+    "metrics/mAP_0.5": MAP50,
+    "metrics/mAP_0.5:0.95": MAP,
+    **{f"val/{name}_loss": f"val/{name}_loss" for name in TRAIN_LOSSES},
+    **{f"x/lr{j}": f"lr/pg{j}" for j in range(YOLOV5_LR_GROUPS)},
+}
+#: Our columns that repeat a YOLOv5 column under another name (drawn once, as YOLOv5's).
+ALIASES = {ours: theirs for theirs, ours in YOLOV5_COLUMNS.items() if ours != theirs}
+#: Columns whose figure is that of one object-size bin.
+SIZE_BIN_COLUMNS = frozenset(MAP50_BY_SIZE)
 
 
 def read_results(path: str | Path) -> list[dict[str, str]]:
@@ -60,8 +89,71 @@ def _number(text: Any) -> float:
         return math.nan
 
 
+def with_yolov5_columns(row: Mapping[str, Any]) -> dict[str, Any]:
+    """A row with YOLOv5's columns first (`YOLOV5_COLUMNS`), then the rest in its order.
+
+    A YOLOv5 column the row lacks takes our column of the same figure (rows written before
+    the YOLOv5 names existed), else stays empty.
+    """
+    first: dict[str, Any] = {"epoch": row.get("epoch", "")}
+    for theirs, ours in YOLOV5_COLUMNS.items():
+        value = row.get(theirs, "")
+        first[theirs] = row.get(ours, "") if value in ("", None) else value
+    return {**first, **{key: value for key, value in row.items() if key not in first}}
+
+
+def plotted_columns(columns: Sequence[str]) -> list[str]:
+    """The columns `plot_results` draws: all but ``epoch`` and the aliases of shown columns."""
+    shown = set(columns)
+    return [c for c in columns if c != "epoch" and ALIASES.get(c) not in shown]
+
+
+def results_figure(rows: Sequence[Mapping[str, Any]]) -> Any:
+    """The figure of `plot_results`: one panel per plotted column against the epoch.
+
+    A column without any value (a size bin without objects in the val split: COCO's -1 in
+    every epoch) gets a panel that says so instead of an empty plot.
+
+    Args:
+        rows: ``results.csv`` rows (``epoch`` and numeric columns).
+
+    Returns:
+        A matplotlib ``Figure`` (the Agg backend's; close it after use).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    columns = plotted_columns(list(rows[0])) if rows else []
+    cols = 5
+    lines = max(1, math.ceil(len(columns) / cols))
+    fig, axes = plt.subplots(lines, cols, figsize=(3.2 * cols, 2.6 * lines), squeeze=False)
+    epochs = [int(_number(r["epoch"])) for r in rows]
+    for ax, column in zip(axes.flat, columns, strict=False):
+        values = [_number(r.get(column)) for r in rows]
+        ax.set_title(column, fontsize=10)
+        if all(math.isnan(v) for v in values):
+            _no_values(ax, column)
+            continue
+        ax.plot(epochs, values, marker=".", linewidth=1.5)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(columns) :]:
+        ax.axis("off")
+    fig.tight_layout()
+    return fig
+
+
+def _no_values(ax: Any, column: str) -> None:
+    """Writes in an empty panel why it is empty."""
+    text = "no objects in this bin" if column in SIZE_BIN_COLUMNS else "no values"
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes, color="0.4")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
 def plot_results(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
-    """Draws every column of ``rows`` against the epoch, one panel each (matplotlib Agg).
+    """Draws ``rows`` as `results_figure` into a PNG (matplotlib Agg).
 
     Args:
         rows: ``results.csv`` rows (``epoch`` and numeric columns).
@@ -70,24 +162,9 @@ def plot_results(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
     Returns:
         ``path``.
     """
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    columns = [c for c in rows[0] if c != "epoch"] if rows else []
-    cols = 5
-    lines = max(1, math.ceil(len(columns) / cols))
-    fig, axes = plt.subplots(lines, cols, figsize=(3.2 * cols, 2.6 * lines), squeeze=False)
-    epochs = [int(_number(r["epoch"])) for r in rows]
-    for ax, column in zip(axes.flat, columns, strict=False):
-        values = [_number(r.get(column)) for r in rows]
-        ax.plot(epochs, values, marker=".", linewidth=1.5)
-        ax.set_title(column, fontsize=10)
-        ax.grid(alpha=0.3)
-    for ax in list(axes.flat)[len(columns) :]:
-        ax.axis("off")
-    fig.tight_layout()
+    fig = results_figure(rows)
     path = Path(path)
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -162,6 +239,7 @@ class ResultsCallback(L.Callback):
             return
         row = self.epoch_row(trainer)
         rows = [r for r in read_results(self.csv_path) if int(_number(r["epoch"])) < row["epoch"]]
+        rows = [with_yolov5_columns(r) for r in rows]
         rows.append({k: str(v) for k, v in row.items()})
         fields = list(dict.fromkeys(key for r in rows for key in r))
         self.dirpath.mkdir(parents=True, exist_ok=True)
@@ -180,7 +258,10 @@ class ResultsCallback(L.Callback):
                 print(line, flush=True)
 
     def epoch_row(self, trainer: L.Trainer) -> dict[str, Any]:
-        """The row of the current epoch: ``epoch`` (from 0), losses, figures, ``lr/pg<j>``."""
+        """The row of the current epoch, YOLOv5's columns first (`with_yolov5_columns`).
+
+        ``epoch`` (from 0), losses, figures, ``lr/pg<j>``.
+        """
         metrics = trainer.callback_metrics
         row: dict[str, Any] = {"epoch": int(trainer.current_epoch)}
         for name in TRAIN_LOSSES:
@@ -192,7 +273,7 @@ class ResultsCallback(L.Callback):
         for optimizer in trainer.optimizers:
             for j, group in enumerate(optimizer.param_groups):
                 row[f"lr/pg{j}"] = f"{float(group['lr']):.6g}"
-        return row
+        return with_yolov5_columns(row)
 
     def state_dict(self) -> dict[str, Any]:
         """The running epoch's loss sums (so a mid-epoch resume averages the whole epoch)."""

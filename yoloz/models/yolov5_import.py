@@ -17,12 +17,20 @@ same layers with the same parameter counts). YOLOv5 numbers its layers ``model.0
 
 (11, 12, 15, 16, 19, 22 are upsampling and concatenation, without weights.) Within a layer the
 tensors are paired in definition order and their shapes checked. YOLOv5 keeps anchors in grid
-units (pixels / stride) in ``model.24.anchors``; they are converted to pixels.
+units (pixels / stride) in ``model.24.anchors``; they are converted to pixels. The class names
+(``model.names``, a list or an index-to-name dict) are kept: `import_yolov5` puts them on the
+detector's ``class_names``.
+
+`is_yolov5_checkpoint` tells a YOLOv5 file apart without unpickling anything: it reads the
+names of the classes the archive's pickle refers to (its opcodes, not its objects), so a
+command given ``yolov5s.pt`` where it expects a yoloz checkpoint can say what the file is.
 """
 
 from __future__ import annotations
 
 import logging
+import pickletools
+import zipfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -74,6 +82,14 @@ PRESETS: dict[int, tuple[str, int]] = {
 }
 #: Head entries that are not weights (taken from the file's anchors, or constant).
 HEAD_CONSTANTS = ("head.anchors", "head.stride")
+#: Modules of YOLOv5's model classes (repository layout and pip package): a pickle that refers
+#: to a class of one of them is a YOLOv5 checkpoint (`is_yolov5_checkpoint`).
+YOLOV5_MODEL_MODULES = (
+    "models.yolo",
+    "models.common",
+    "yolov5.models.yolo",
+    "yolov5.models.common",
+)
 
 
 @dataclass
@@ -85,8 +101,9 @@ class YoloV5Checkpoint:
         preset: The matching yoloz preset (``yolov5_s``, ...).
         num_classes: Number of classes.
         anchors: ``[L, A, 2]`` anchors in pixels.
-        names: Class names, when the file has them.
+        names: Class names by index, when the file has one for every class.
         epoch: The stored epoch (``-1`` for released weights), when present.
+        img_size: The training image size (``opt['imgsz']`` of a YOLOv5 run), when present.
     """
 
     state: dict[str, torch.Tensor]
@@ -95,6 +112,7 @@ class YoloV5Checkpoint:
     anchors: torch.Tensor
     names: list[str] = field(default_factory=list)
     epoch: int | None = None
+    img_size: int | None = None
 
 
 def read_yolov5(path: str | Path) -> YoloV5Checkpoint:
@@ -145,38 +163,73 @@ def read_yolov5(path: str | Path) -> YoloV5Checkpoint:
         raise CheckpointError(
             f"{path}: Detect has {out_channels} outputs for {num_anchors} anchors"
         )
-    names = model.state.get("names") or []
-    if isinstance(names, Mapping):
-        names = [names[key] for key in sorted(names)]
-    epoch = ckpt.get("epoch") if isinstance(ckpt, dict) else None
+    info = ckpt if isinstance(ckpt, dict) else {}
+    names = class_names_of(model.state.get("names") or info.get("names"), num_classes)
+    epoch = info.get("epoch")
+    opt = info.get("opt")
+    img_size = opt.get("imgsz") if isinstance(opt, dict) else None
     return YoloV5Checkpoint(
         state=state,
         preset=preset,
         num_classes=num_classes,
         anchors=anchors,
-        names=[str(name) for name in names],
+        names=names,
         epoch=epoch if isinstance(epoch, int) else None,
+        img_size=img_size if isinstance(img_size, int) and img_size > 0 else None,
     )
+
+
+def class_names_of(names: object, num_classes: int) -> list[str]:
+    """YOLOv5's ``names`` (a list, or a dict from class index to name) as a list by index.
+
+    Returns:
+        One name per class, or an empty list when ``names`` does not name every class.
+    """
+    if isinstance(names, Mapping):
+        try:
+            by_index = {int(key): value for key, value in names.items()}
+        except (TypeError, ValueError):
+            return []
+        names = [by_index.get(index) for index in range(num_classes)]
+    if not isinstance(names, list | tuple) or len(names) != num_classes:
+        return []
+    if any(not isinstance(name, str | int) for name in names):
+        return []
+    return [str(name) for name in names]
 
 
 def import_yolov5(path: str | Path) -> Detector:
     """Builds the yoloz detector of an official YOLOv5 v6/v7 checkpoint, with its weights.
 
     The preset (n/s/m/l/x) comes from the channel widths, the class count from the Detect
-    convolutions, the anchors from the file (converted to pixels). Eval-mode outputs equal
-    those of the YOLOv5 model.
+    convolutions, the anchors from the file (converted to pixels), the class names from the
+    file's ``names`` (on the detector's ``class_names``; ``"0"``, ``"1"``, ... when the file
+    has none). Eval-mode outputs equal those of the YOLOv5 model.
 
     Example::
 
         model = yoloz.models.import_yolov5("yolov5s.pt")   # yolov5_s, 80 classes
+        predictor = yoloz.Predictor(model, class_names=model.class_names)
+
+    `yoloz.loading.convert_yolov5` writes the same model as a yoloz checkpoint, for the
+    commands.
 
     Raises:
         CheckpointError: See `read_yolov5`; also if a tensor's shape does not fit the preset.
     """
-    source = read_yolov5(path)
+    return yolov5_detector(read_yolov5(path), path)
+
+
+def yolov5_detector(source: YoloV5Checkpoint, path: str | Path = "checkpoint") -> Detector:
+    """The yoloz detector of what `read_yolov5` read, in eval mode (see `import_yolov5`).
+
+    Raises:
+        CheckpointError: If a tensor's shape does not fit the preset.
+    """
     model = build_model(source.preset, source.num_classes)
     model.load_state_dict(yolov5_to_yoloz(source.state, model, path))
     model.set_anchors(source.anchors)
+    model.class_names = source.names or [str(i) for i in range(source.num_classes)]
     model.eval()
     log.info(
         "imported %s: %s, %d classes, %d tensors",
@@ -186,6 +239,53 @@ def import_yolov5(path: str | Path) -> Detector:
         len(source.state),
     )
     return model
+
+
+def is_yolov5_checkpoint(path: str | Path) -> bool:
+    """Whether a file is a YOLOv5 checkpoint, told without unpickling anything.
+
+    The pickle of a torch zip archive (``<archive>/data.pkl``) is read as opcodes only
+    (``pickletools.genops``): no object is built and no class looked up. The file is YOLOv5's
+    when the pickle refers to a class of `YOLOV5_MODEL_MODULES` (``models.yolo.DetectionModel``,
+    ``models.common.Conv``, ...). Any file that cannot be read that way gives False.
+    """
+    try:
+        with zipfile.ZipFile(Path(path)) as archive:
+            pickles = [name for name in archive.namelist() if _is_archive_pickle(name)]
+            if not pickles:
+                return False
+            data = archive.read(pickles[0])
+        modules = pickled_modules(data)
+    except (OSError, zipfile.BadZipFile, ValueError, KeyError, IndexError, EOFError):
+        return False
+    return any(module in YOLOV5_MODEL_MODULES for module in modules)
+
+
+def pickled_modules(data: bytes) -> set[str]:
+    """The modules of the globals (classes, functions) a pickle refers to, from its opcodes.
+
+    ``GLOBAL`` and ``INST`` name module and class in their argument (protocols 0-3, torch's
+    2); ``STACK_GLOBAL`` (protocol 4+) takes them from the two strings pushed before it.
+
+    Raises:
+        ValueError: If ``data`` is not a well-formed pickle.
+    """
+    modules: set[str] = set()
+    strings: list[str] = []
+    for opcode, arg, _ in pickletools.genops(data):
+        if opcode.name in ("GLOBAL", "INST") and isinstance(arg, str):
+            modules.add(arg.split(" ", 1)[0])
+        elif opcode.name == "STACK_GLOBAL" and len(strings) >= 2:
+            modules.add(strings[-2])
+        if isinstance(arg, str):
+            strings.append(arg)
+    return modules
+
+
+def _is_archive_pickle(name: str) -> bool:
+    """Whether a member of a torch zip archive is its object pickle (``<archive>/data.pkl``)."""
+    parts = name.split("/")
+    return len(parts) == 2 and parts[1] == "data.pkl"
 
 
 def yolov5_to_yoloz(

@@ -14,13 +14,16 @@ from yoloz.export import FORMATS, ExportResult, export
 def export_from_config(cfg: DictConfig) -> ExportResult:
     """Runs ``yoloz-export`` with a composed ``conf/export.yaml`` and prints where it wrote.
 
+    The export goes to ``out``; without it, beside the checkpoint, or for a preset to
+    ``paths.preset_dir`` (``runs/export/<date>_<time>``). The command makes no other folder.
+
     Raises:
         ConfigError: For a bad option, a missing runtime package or a failed self-check.
         CheckpointError: If ``ckpt`` is not a yoloz checkpoint.
     """
     out = cfg.out
     if out is None and cfg.ckpt is None:
-        out = str(cfg.paths.output_dir)
+        out = str(cfg.paths.preset_dir)
     img_size: Any = to_plain(cfg.img_size)
     result = export(
         ckpt=cfg.ckpt,

@@ -35,29 +35,34 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from parity_yolov5 import BATCH, DATA_SEED, EPOCHS, NUM_IMAGES, PROTOCOLS
+from parity_yolov5 import IMG_SIZE as PARITY_IMG_SIZE
+
 ROOT = Path(__file__).resolve().parents[1]
 REPORT_RUNS = ROOT / "reports" / "cpu_study" / "runs"
 WORK = ROOT / "runs" / "cpu_study"
 SCALE = "n"
 KEPT_FILES = ("results.json", "config.yaml", "anchors.yaml", "metrics.csv", "results.csv")
 
-# The CPU quickstart recipe (conf/experiment/quickstart_cpu.yaml) on a larger synthetic set,
-# the same for every job. The lr variants keep the study's ratios (x2, x0.5) to this lr0.
-# ``cache_images=ram`` gives the same samples as decoding each time (it is not part of the
-# training fingerprint) and leaves the two cores to the training step.
-LR0 = 0.002
-IMG_SIZE = 256
+# The recipe is the parity tool's ``study`` protocol (tools/parity_yolov5.py), the one whose
+# baseline was checked against YOLOv5's own train.py on five seeds a side: the same data, image
+# size, epochs, batch, optimiser, lr0 and warm-up (YOLOv5's at least 100 warm-up iterations).
+# The lr variants keep the study's ratios (x2, x0.5) to this lr0. ``cache_images=ram`` gives
+# the same samples as decoding each time (not part of the training fingerprint) and leaves the
+# two cores to the training step.
+STUDY = PROTOCOLS["study"]
+LR0 = STUDY.hyp["lr0"]
+IMG_SIZE = PARITY_IMG_SIZE
 PROTOCOL = (
-    "batch_size=16",
-    "nominal_batch_size=16",
+    f"batch_size={BATCH}",
+    f"nominal_batch_size={STUDY.nominal_batch}",
     "workers=2",
     "data.cache_images=ram",
-    "trainer.max_epochs=20",
-    "++hyp.optimizer=AdamW",
-    "hyp.warmup_epochs=1.0",
-    "module.warmup_min_iters=10",
-    "data.synthetic.num_images=800",
-    "data.synthetic.seed=0",
+    f"trainer.max_epochs={EPOCHS}",
+    f"++hyp.optimizer={STUDY.optimizer}",
+    *(f"hyp.{key}={value}" for key, value in STUDY.hyp.items() if key != "lr0"),
+    f"data.synthetic.num_images={NUM_IMAGES}",
+    f"data.synthetic.seed={DATA_SEED}",
     "latency_images=50",
     "latency_warmup=5",
     "trainer.enable_model_summary=false",
@@ -180,7 +185,11 @@ def run_job(job: Job, work: Path) -> int:
 
 
 def time_finished_runs(rounds: int, warmup: int, threads: int) -> dict[str, dict[str, float]]:
-    """Times the models of every finished run round-robin; writes their ``latency.json``."""
+    """Times the models of every finished run round-robin; writes their ``latency.json``.
+
+    Runs tested at the same input shape are timed together in one round-robin run (one
+    forward pass of each model per round), one shape after the other.
+    """
     import json
     import statistics
 
@@ -189,35 +198,35 @@ def time_finished_runs(rounds: int, warmup: int, threads: int) -> dict[str, dict
     import yaml
     from bench_latency import time_round_robin
 
+    from yoloz.host import cpu_model
     from yoloz.models.builder import build_model_from_config
 
     torch.set_num_threads(threads)
-    models: dict[str, torch.nn.Module] = {}
-    shapes = set()
+    by_shape: dict[tuple[int, int], dict[str, torch.nn.Module]] = {}
     for folder in sorted(p.parent for p in REPORT_RUNS.glob("*/results.json")):
         config = yaml.safe_load((folder / "config.yaml").read_text())
         results = json.loads((folder / "results.json").read_text())
         model = build_model_from_config(config["model"], len(results["class_names"]))
-        models[folder.name] = model.eval().fuse()
-        shapes.add(tuple(results["latency"]["img_size"]))
-    if len(shapes) != 1:
-        raise SystemExit(f"the runs were tested at different input shapes: {sorted(shapes)}")
-    (height, width) = shapes.pop()
-    image = torch.rand(1, 3, height, width)
-    with torch.inference_mode():
-        times = time_round_robin(models, image, warmup, rounds)
+        shape = tuple(results["latency"]["img_size"])
+        by_shape.setdefault(shape, {})[folder.name] = model.eval().fuse()
     out: dict[str, dict[str, float]] = {}
-    for name, values in times.items():
-        out[name] = {
-            "inference_ms": statistics.median(values),
-            "inference_ms_p90": float(np.percentile(values, 90)),
-            "rounds": rounds,
-            "warmup": warmup,
-            "threads": threads,
-            "img_size": [height, width],
-            "models_in_round": len(models),
-        }
-        (REPORT_RUNS / name / "latency.json").write_text(json.dumps(out[name], indent=2) + "\n")
+    for (height, width), models in sorted(by_shape.items()):
+        image = torch.rand(1, 3, height, width)
+        with torch.inference_mode():
+            times = time_round_robin(models, image, warmup, rounds)
+        for name, values in times.items():
+            out[name] = {
+                "inference_ms": statistics.median(values),
+                "inference_ms_p90": float(np.percentile(values, 90)),
+                "rounds": rounds,
+                "warmup": warmup,
+                "threads": threads,
+                "img_size": [height, width],
+                "models_in_round": len(models),
+                "cpu_model": cpu_model(),
+            }
+            text = json.dumps(out[name], indent=2) + "\n"
+            (REPORT_RUNS / name / "latency.json").write_text(text)
     return out
 
 

@@ -10,7 +10,8 @@ def compare_detections(load_tool) -> ModuleType:
 
 @pytest.fixture(scope="session")
 def cpu_study(load_tool) -> ModuleType:
-    load_tool("bench_latency")  # cpu_study imports it as a sibling script
+    load_tool("bench_latency")  # cpu_study imports these as sibling scripts
+    load_tool("parity_yolov5")
     return load_tool("cpu_study")
 
 

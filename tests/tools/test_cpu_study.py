@@ -52,20 +52,38 @@ def test_every_job_composes_with_the_same_protocol(cpu_study, tmp_path):
         assert same == protocol
 
 
+def test_the_baseline_job_trains_the_parity_checked_baseline(cpu_study, tmp_path):
+    import sys
+
+    from yoloz.provenance import training_fingerprint
+
+    parity = sys.modules["parity_yolov5"].PROTOCOLS["study"]
+
+    def fingerprint(overrides):
+        cfg = compose_config(overrides, tmp_path)
+        return training_fingerprint(OmegaConf.to_container(cfg, resolve=True))
+
+    ours = fingerprint(cpu_study.Job("yolov5", 0).overrides())
+    assert ours == fingerprint([*parity.yoloz_overrides(), "seed=0"])
+    assert ours != fingerprint([*cpu_study.Job("yolov5", 0).overrides(), "hyp.warmup_epochs=2"])
+
+
 def test_latency_round_robin_writes_one_file_per_finished_run(cpu_study, tmp_path, monkeypatch):
     runs = tmp_path / "runs"
-    for name, model in (("a", "yolov5_n"), ("b", "yoloz_n")):
+    shapes = {"a": [64, 96], "b": [64, 96], "c": [96, 128]}
+    for name, model in (("a", "yolov5_n"), ("b", "yoloz_n"), ("c", "yolov5_n")):
         folder = runs / name
         folder.mkdir(parents=True)
         cfg = compose_config([f"model={model}", "experiment=none"], tmp_path)
         model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
         (folder / "config.yaml").write_text(yaml.safe_dump({"model": model_cfg}))
-        results = {"class_names": ["a", "b"], "latency": {"img_size": [64, 96]}}
+        results = {"class_names": ["a", "b"], "latency": {"img_size": shapes[name]}}
         (folder / "results.json").write_text(json.dumps(results))
     monkeypatch.setattr(cpu_study, "REPORT_RUNS", runs)
     rows = cpu_study.time_finished_runs(rounds=3, warmup=1, threads=1)
-    assert set(rows) == {"a", "b"}
+    assert set(rows) == {"a", "b", "c"}
     for name in rows:
         saved = json.loads((runs / name / "latency.json").read_text())
-        assert saved["inference_ms"] > 0 and saved["rounds"] == 3 and saved["img_size"] == [64, 96]
-        assert saved["models_in_round"] == 2
+        assert saved["inference_ms"] > 0 and saved["rounds"] == 3
+        assert saved["img_size"] == shapes[name] and saved["cpu_model"]
+        assert saved["models_in_round"] == (1 if name == "c" else 2)  # one round per shape

@@ -21,6 +21,22 @@ def test_throughput_per_cache_and_the_data_wait_share(bench_dataloader, capsys):
     assert "load average" in out
 
 
+def test_feed_times_the_step_behind_each_loader_in_turn(bench_dataloader, capsys):
+    argv = [*TINY, "--batch-size", "2", "--workers", "0", "1", "--cache", "none", "ram"]
+    argv += ["--feed", "--rounds", "2", "--steps", "1"]
+    assert bench_dataloader.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "fed step: yolov5_n at 128, batch 2" in out
+    lines = [line for line in out.splitlines() if "s per step" in line]
+    assert [line.split("  ")[1].strip() for line in lines] == [
+        "cache none, 0 workers",
+        "cache none, 1 workers",
+        "cache ram, 0 workers",
+        "cache ram, 1 workers",
+    ]
+    assert "x 1.000 of the first" in lines[0]
+
+
 def test_paired_ratios_alternate_the_order(bench_dataloader):
     calls = []
     ratios, ours, theirs, cpu = bench_dataloader.paired_ratios(

@@ -1,32 +1,41 @@
 """yoloz: YOLOv5 with swappable backbones, necks and heads for small-object detection.
 
-``import yoloz`` registers every component, so ``yoloz.build_model`` and the registries
-see all of them regardless of what else the caller imported. ``yoloz.Predictor`` (from
-`yoloz.inference`) and its ``Detections`` (from `yoloz.detections`) are imported on first use:
-OpenCV and torchvision load only for a caller that detects. The export subpackage is
-``yoloz.export`` (``from yoloz.export import export``), also imported on first use.
+``import yoloz`` is light: PyTorch loads on first use of the models, so the commands answer
+``--help`` and argument errors without it. The registries see every component whatever the
+caller imported: their first lookup imports `yoloz.models`, which registers them all, and so does
+first access to ``yoloz.build_model``, ``yoloz.list_models``, ``yoloz.model_summary`` or
+``yoloz.models``. ``yoloz.Predictor`` (from `yoloz.inference`) and its ``Detections`` (from
+`yoloz.detections`) are imported on first use too: OpenCV and torchvision load only for a caller
+that detects. The export subpackage is ``yoloz.export`` (``from yoloz.export import export``),
+also imported on first use.
 """
 
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from yoloz import models  # noqa: F401  (fills the registries)
-from yoloz.models import build_model, list_models, model_summary
 from yoloz.registry import BACKBONES, HEADS, NECKS, Registry, RegistryError
 
 if TYPE_CHECKING:
+    from yoloz import models
     from yoloz.detections import Detections
     from yoloz.inference import Predictor
+    from yoloz.models import build_model, list_models, model_summary
 
 __version__ = "0.1.0"
 
-_LAZY = {"Detections": "yoloz.detections", "Predictor": "yoloz.inference"}
+_LAZY = {
+    "Detections": "yoloz.detections",
+    "Predictor": "yoloz.inference",
+    "build_model": "yoloz.models",
+    "list_models": "yoloz.models",
+    "model_summary": "yoloz.models",
+}
 
 
 def __getattr__(name: str) -> Any:
-    """Imports the inference and export APIs on first access (PEP 562)."""
-    if name == "export":  # the subpackage: yoloz.export.export(ckpt=..., format=...)
-        return importlib.import_module("yoloz.export")
+    """Imports the models, inference and export APIs on first access (PEP 562)."""
+    if name in ("export", "models"):  # subpackages: yoloz.export.export(ckpt=..., format=...)
+        return importlib.import_module(f"yoloz.{name}")
     if name in _LAZY:
         value = getattr(importlib.import_module(_LAZY[name]), name)
         globals()[name] = value
@@ -47,4 +56,5 @@ __all__ = [
     "export",
     "list_models",
     "model_summary",
+    "models",
 ]

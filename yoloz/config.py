@@ -6,8 +6,10 @@ rewrote their conveniences) and read the running job with :func:`hydra_job`, and
 group with :func:`config_options`. :func:`register_schemas` stores `yoloz.schema`'s typed nodes
 in Hydra's ConfigStore, and :func:`check_overrides` turns a misspelled ``hyp.*``/``module.*``
 override, a misspelled top-level key (``img_sise=320``) or ``trainer.*`` key
-(``trainer.max_epoch=3``) into one line naming the close matches (in :func:`compose` and
-:func:`run_hydra`, before Hydra composes).
+(``trainer.max_epoch=3``) into one line naming the close matches, and so does an unknown
+option of a config group (``model=yolov5_q``; in :func:`compose` and :func:`run_hydra`, before
+Hydra composes). :func:`command_groups` and :func:`command_keys` tell a command's help what it can
+be given. Checking a command line imports neither PyTorch nor Lightning.
 
 The config tree ``conf/`` is installed as the package ``yoloz.conf`` (see pyproject.toml), so the
 same code finds it in editable and regular installs. Its files are read as plain YAML by
@@ -187,8 +189,10 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
     would silently accept ``+hyp.mosiac=0``; here both are one line naming the close match.
     Top-level keys (``img_sise=320``) and ``trainer.*`` keys (``trainer.max_epoch=3``) that are
     changed (no ``+``) are checked against the config tree (`_tree_keys`): Hydra's own message
-    is several lines and suggests ``+key=``, which adds a key nothing reads.
-    Overrides Hydra cannot parse, sweeps and interpolations are left to Hydra.
+    is several lines and suggests ``+key=``, which adds a key nothing reads. The option chosen
+    for a config group (``model=yolov5_q``, each value of a sweep ``model=a,b`` or a list
+    ``callbacks=[a,b]``) must be one of the group's (`group_options`); Hydra's message would be
+    twenty lines. Overrides Hydra cannot parse, other sweeps and interpolations are left to Hydra.
 
     Args:
         name: The primary config; only the nodes its defaults list types are checked.
@@ -197,7 +201,8 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
     Raises:
         ConfigError: ``unknown key hyp.mosiac; did you mean hyp.mosaic?``, or a value of the
             wrong type (``hyp.lr0=abc: Value 'abc' of type 'str' could not be converted ...``),
-            or ``unknown key img_sise; did you mean img_size?``.
+            or ``unknown key img_sise; did you mean img_size?``, or ``unknown option
+            model=yolov5_q; did you mean yolov5_n or yolov5_s? model has: yolov5_l, ...``.
     """
     nodes = _schema_nodes(name)
     from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -213,6 +218,8 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
         key = override.key_or_group
         if override.package is None and override.type in (OverrideType.CHANGE, OverrideType.DEL):
             _check_tree_key(name, key)
+        if not override.is_delete():
+            _check_choice(key, override.get_key_element(), _chosen_options(override))
         if override.package is not None or key.partition(".")[0] not in nodes or "." not in key:
             continue
         check_key(key)
@@ -225,6 +232,159 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
         value = override.value()
         if not (isinstance(value, str) and "${" in value):
             check_value(key, value, text)
+
+
+def _chosen_options(override: Any) -> list[Any]:
+    """The option names an override chooses: its value, a list's items or a choice sweep's."""
+    from hydra.core.override_parser.types import ChoiceSweep
+
+    if override.is_sweep_override():
+        value = override.value()
+        return list(value.list) if isinstance(value, ChoiceSweep) else []
+    value = override.value()
+    return list(value) if isinstance(value, list) else [value]
+
+
+def _check_choice(group: str, key: str, chosen: Sequence[Any]) -> None:
+    """Raises a one-line `ConfigError` when ``group`` is a config group and an option is unknown.
+
+    A key that is no group (``img_size``, ``model.levels``) has no options and passes; so do
+    ``null`` (no option) and interpolations, which Hydra resolves. ``key`` is the override's
+    key as written (``model/multiples@model``).
+    """
+    options = group_options(group) if "." not in group else []
+    if not options:
+        return
+    for option in chosen:
+        if option is None or (isinstance(option, str) and "${" in option):
+            continue
+        if str(option) not in options:
+            raise unknown_option_error(key, str(option), options)
+
+
+def unknown_option_error(key: str, option: str, options: Sequence[str]) -> ConfigError:
+    """``unknown option model=yolov5_q; did you mean yolov5_x or yolov5_s? model has: ...``.
+
+    Args:
+        key: The group as the override names it (``model``, ``model/multiples@model``).
+        option: The unknown option.
+        options: The group's options.
+    """
+    import difflib
+
+    close = difflib.get_close_matches(option, options, n=2, cutoff=0.6)
+    hint = f"; did you mean {' or '.join(close)}?" if close else ";"
+    group = key.partition("@")[0]
+    return ConfigError(f"unknown option {key}={option}{hint} {group} has: {', '.join(options)}")
+
+
+@functools.cache
+def _repository() -> Any:
+    """Hydra's view of the config tree: yoloz's files, Hydra's own and its plugins' configs."""
+    from hydra._internal.config_repository import ConfigRepository
+    from hydra._internal.utils import create_config_search_path
+
+    return ConfigRepository(create_config_search_path(CONFIG_PATH))
+
+
+def group_options(group: str) -> list[str]:
+    """The options Hydra offers for a config group, sorted (none for a key that is no group).
+
+    Unlike :func:`config_options` (the tree's own files), these include Hydra's and its plugins'
+    configs: ``hydra/launcher`` offers ``basic`` and ``joblib`` beside ``parallel``.
+    """
+    from hydra.core.object_type import ObjectType
+
+    if not _repository().group_exists(group):
+        return []
+    return sorted(_repository().get_group_options(group, results_filter=ObjectType.CONFIG))
+
+
+def _group_of(entry: str) -> str:
+    """A defaults-list key's group (``override /model/multiples@model`` -> ``model/multiples``)."""
+    return entry.removeprefix("override ").strip().lstrip("/").partition("@")[0]
+
+
+def command_groups(name: str, extra: Sequence[str] = ()) -> dict[str, list[str]]:
+    """The config groups a command line of the primary config ``name`` chooses from, with options.
+
+    The groups of its defaults list, each followed by the groups its options' defaults lists
+    name relative to it (``model`` -> ``model/backbone``, ...), then ``extra`` (groups of Hydra's
+    own, such as ``hydra/launcher``, that the command supports). A group placed at a package of
+    its own is named as an override names it (``model/multiples@model``). The typed schema nodes
+    and Hydra's groups that the file chooses for itself are left out.
+
+    Args:
+        name: The primary config (``"train"``, ``"test"``, ``"detect"``, ``"export"``).
+        extra: More groups the command supports.
+
+    Returns:
+        ``{group: options}``.
+    """
+    keys = [
+        str(key).removeprefix("override ").strip()
+        for entry in read_config(name).get("defaults") or []
+        if isinstance(entry, dict)
+        for key in entry
+    ]
+    groups: dict[str, list[str]] = {}
+    for key in keys:
+        if _group_of(key).split("/")[0] not in ("hydra", SCHEMA_GROUP):
+            _add_group(groups, key)
+    for key in extra:
+        groups.setdefault(key, group_options(key))
+    return {key: options for key, options in groups.items() if options}
+
+
+def _add_group(groups: dict[str, list[str]], key: str) -> None:
+    """Adds a group (``key`` as an override names it), then the groups its options name."""
+    group = _group_of(key)
+    if any(_group_of(known) == group for known in groups):
+        return
+    groups[key] = group_options(group)
+    below = []
+    for option in config_options(group):
+        for entry in read_option(group, option).get("defaults") or []:
+            for child in entry if isinstance(entry, dict) else ():
+                if not str(child).startswith(("/", "override")):
+                    below.append(f"{group}/{_group_of(str(child))}")
+    for child in sorted(set(below)):
+        _add_group(groups, child)
+
+
+def command_keys(name: str) -> list[str]:
+    """The keys of the primary config ``name`` a command line sets: ``img_size``, ``hyp.*``, ...
+
+    Its schema nodes and own keys (a node as ``node.*``), in file order; ``task_name``, the
+    folders' ``paths`` node and Hydra's ``hydra`` node are left out.
+    """
+    keys = [f"{node}.*" for node in _schema_nodes(name)]
+    for key, value in read_config(name).items():
+        if key not in ("defaults", "task_name", "paths", "hydra"):
+            keys.append(f"{key}.*" if isinstance(value, dict) else str(key))
+    return list(dict.fromkeys(keys))
+
+
+def override_values(overrides: Sequence[str]) -> dict[str, Any]:
+    """The values a command line sets, by dotted key (``{"ckpt": "best.ckpt", ...}``).
+
+    Only plain ``key=value`` and ``+key=value`` overrides count: sweeps, deletions, group choices
+    with a package and lines Hydra cannot parse are left out; the last value of a key wins.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    values: dict[str, Any] = {}
+    for text in overrides:
+        try:
+            override = parser.parse_override(text)
+        except HydraException:
+            continue
+        plain = not (override.is_delete() or override.is_sweep_override())
+        if override.package is None and plain:
+            values[override.key_or_group] = override.value()
+    return values
 
 
 #: Nodes whose direct keys `check_overrides` checks against every option file of their group.
@@ -279,12 +439,40 @@ def _tree_keys(name: str) -> dict[str, frozenset[str]]:
     return {"": frozenset(top), **{node: frozenset(keys) for node, keys in below.items()}}
 
 
+@functools.cache
 def _trainer_arguments() -> list[str]:
+    """The arguments of Lightning's ``Trainer``, read from its source (Lightning stays unloaded).
+
+    Importing Lightning takes seconds, too long for checking a command line; its signature is
+    imported only when the source is not where Lightning keeps it.
+    """
+    import importlib.util
+
+    spec = importlib.util.find_spec("lightning")
+    if spec is not None and spec.origin:
+        source = Path(spec.origin).parent / "pytorch" / "trainer" / "trainer.py"
+        names = _init_arguments(source, "Trainer") if source.is_file() else None
+        if names:
+            return names
     import inspect
 
     from lightning.pytorch import Trainer
 
     return [p for p in inspect.signature(Trainer.__init__).parameters if p != "self"]
+
+
+def _init_arguments(source: Path, class_name: str) -> list[str] | None:
+    """The argument names of ``class_name.__init__`` in a Python file (None if not found)."""
+    import ast
+
+    for node in ast.parse(source.read_text()).body:
+        if not (isinstance(node, ast.ClassDef) and node.name == class_name):
+            continue
+        for item in node.body:
+            if isinstance(item, ast.FunctionDef) and item.name == "__init__":
+                args = [*item.args.posonlyargs, *item.args.args, *item.args.kwonlyargs]
+                return [a.arg for a in args if a.arg != "self"]
+    return None
 
 
 def _check_tree_key(name: str, key: str) -> None:
@@ -337,7 +525,7 @@ def run_hydra(
 
     register_resolvers()
     arguments = list(sys.argv[1:] if arguments is None else arguments)
-    report_errors(check_overrides)(name, _overrides_of(arguments))
+    report_errors(check_overrides)(name, command_line_overrides(arguments))
     main = hydra.main(version_base=VERSION_BASE, config_path=CONFIG_PATH, config_name=name)(task)
     with _command_line(arguments):
         main()
@@ -361,7 +549,7 @@ def is_multirun() -> bool:
     return job is not None and job.mode == RunMode.MULTIRUN
 
 
-def _overrides_of(arguments: Sequence[str]) -> list[str]:
+def command_line_overrides(arguments: Sequence[str]) -> list[str]:
     """The overrides of a Hydra command line (its flags and their values left out).
 
     Parsed with the parser `hydra.main` itself uses, so ``--cfg job`` or ``--info config`` are

@@ -35,7 +35,6 @@ from typing import Any
 
 import yaml
 
-from yoloz.checkpoint import to_plain
 from yoloz.errors import ConfigError
 
 #: The package holding the config tree ``conf/`` (installed as ``yoloz.conf``; pyproject.toml).
@@ -286,6 +285,8 @@ def complete(path: str, mapping: Mapping[str, Any] | None = None) -> dict[str, A
     Raises:
         ConfigError: For a key the schema lacks, naming the close matches.
     """
+    from yoloz.checkpoint import to_plain  # imports PyTorch: not needed to check a command line
+
     given = to_plain(mapping) if mapping is not None else {}
     fields = _field_types(_schema_at(path))
     for key in given:

@@ -62,7 +62,10 @@ def test_test_prints_table_writes_plots_and_plain_results(
     logged = trainer([cb], tmp_path).test(tiny_module_class(), tiny_loader(8), verbose=False)[0]
     assert "test/map50" in logged and "test/map50_large" in logged
     out = capsys.readouterr()
-    assert "mAP50-small" in out.out + out.err and "subset (yellow, blue)" in out.out + out.err
+    assert "small/medium/large: mAP50 by size" in out.out + out.err
+    assert "subset: yellow+blue" in out.out + out.err
+    table = format_results_table(cb.results["test"], cb.details["test"])
+    assert table in out.out and max(len(line) for line in table.splitlines()) <= 80
     for name in ("pr_curves", "map50_by_size", "confusion_matrix"):
         path = cb.plot_paths[name]
         assert path.exists() and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

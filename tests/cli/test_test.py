@@ -175,7 +175,7 @@ def test_command_line_with_data_file(trained_run, tmp_path):
     )
     output = done.stdout + done.stderr
     assert done.returncode == 0, output
-    assert "Test results" in output and "subset (orange)" in output and "Latency" in output
+    assert "Test results" in output and "subset: orange" in output and "Latency" in output
     for name in ("results.json", "predictions.json", "metrics.csv", "pr_curves.png"):
         assert (run_dir / name).is_file(), name
     results = json.loads((run_dir / "results.json").read_text())

@@ -179,7 +179,7 @@ def test_study_deep_at_m_prints_the_m_width_and_l_depth(tmp_path):
 def test_study_sweeps_list_every_variant():
     ablation = compose_train(["hparams_search=study_ablation"])
     variants = str(ablation.hydra.sweeper.params.experiment).split(",")
-    assert len(variants) == len(set(variants)) == 14
+    assert len(variants) == len(set(variants)) == 16
     assert set(variants) == {o for o in options("experiment") if o.startswith("study_")}
     paper = compose_train(["hparams_search=study_paper"])
     assert str(paper.hydra.sweeper.params.scale).split(",") == ["s", "m", "l", "x"]

@@ -353,6 +353,9 @@ def _fmt(value: float | None) -> str:
 def format_results_table(results: Mapping[str, Tensor], details: Mapping[str, Any]) -> str:
     """The test table: mAP@0.5 overall and by size, mAP@.5:.95, per class and for the subset.
 
+    Short headers keep it within 80 columns for the cone classes: the size columns are named by
+    their bin (``small``, ``medium``, ``large``: mAP@0.5 of each size bin, as the title says).
+
     Args:
         results: :meth:`SizeBinnedMAP.compute` output.
         details: :attr:`SizeBinnedMAP.details` after that compute.
@@ -363,9 +366,9 @@ def format_results_table(results: Mapping[str, Tensor], details: Mapping[str, An
     """
     bins = list(details["bin_names"])
     names = list(details["class_names"])
-    header = ["class", "labels", "P", "R", "mAP50", *[f"mAP50-{b}" for b in bins], "mAP50-95"]
+    header = ["class", "labels", "P", "R", "mAP50", *bins, "mAP50-95"]
     subset = list(details.get("subset_indices", []))
-    subset_label = "subset (" + ", ".join(names[i] for i in subset) + ")"
+    subset_label = "subset: " + "+".join(names[i] for i in subset)
     table = [header]
     for index, row in enumerate(results_rows(results, details)):
         # The subset's row (second, when there is one) is labelled with its classes.
@@ -380,5 +383,8 @@ def format_results_table(results: Mapping[str, Tensor], details: Mapping[str, An
         )
         for r in table
     ]
-    title = f"Test results ({details['num_images']} images; P and R at the best-F1 confidence)"
+    title = (
+        f"Test results ({details['num_images']} images; P, R at best F1; "
+        f"{'/'.join(bins)}: mAP50 by size)"
+    )
     return "\n".join([title, *lines])

@@ -1,9 +1,13 @@
-"""What the commands share: quiet warnings, one-line errors, failed sweep jobs, loader workers.
+"""What the commands share: help, quiet output, one-line errors, failed sweep jobs, workers.
 
 Commands import the package and this module only; the work itself lives in `yoloz.tasks`. The
 command-line conveniences (``data=<file>.yaml``, ``slice=true``) are
 `yoloz.config.normalise_overrides`, imported here for the commands; the quickstart choice of
 ``yoloz-train`` is `yoloz.tasks.api.quickstart_overrides`, which the Python API applies too.
+
+A command answers ``--help``, a mistyped key or group option and a missing input file before it
+imports PyTorch or Lightning (`print_help`, `check_command_line`, `check_input_files`): its
+module imports them inside the task, after Hydra composed the config.
 """
 
 from __future__ import annotations
@@ -15,20 +19,34 @@ import json
 import logging
 import multiprocessing
 import os
+import re
 import sys
+import textwrap
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from yoloz.config import hydra_job, is_multirun, normalise_overrides
-from yoloz.errors import TRACEBACK_ENV, USER_ERRORS, report_errors
+from yoloz.config import (
+    check_overrides,
+    command_groups,
+    command_keys,
+    command_line_overrides,
+    hydra_job,
+    is_multirun,
+    normalise_overrides,
+    override_values,
+)
+from yoloz.errors import TRACEBACK_ENV, USER_ERRORS, CheckpointError, ConfigError, report_errors
 
 __all__ = [
     "FAILED_FILE",
+    "check_command_line",
+    "check_input_files",
     "fit_loader_workers_to_launcher",
     "is_multirun",
     "normalise_overrides",
+    "print_help",
     "quiet_expected_warnings",
     "record_failed_job",
     "report_errors",
@@ -36,20 +54,192 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+#: Lightning warnings that ask nothing of a yoloz user (regular expressions of their messages).
+EXPECTED_WARNINGS = (
+    # The EMA model stays in eval mode inside the training module, on purpose.
+    r"Found \d+ module\(s\) in eval mode",
+    # Manual optimisation (gradient accumulation that ramps during warm-up) with checkpointing.
+    r"Using ModelCheckpoint with manual optimization",
+    # The size-binned mAP is already gathered across ranks: no second sync of the logged value.
+    r"It is recommended to use `self\.log\('(val|test)/",
+    # Small datasets: the per-epoch results do not depend on the step logging interval.
+    r"The number of training batches \(\d+\) is smaller than the logging interval",
+    # The loader workers are the config's `workers` (machine-sized in the quickstart).
+    r"The '\w+' does not have many workers",
+    # Lightning's use of a PyTorch helper that PyTorch deprecated.
+    r"`isinstance\(treespec, LeafSpec\)` is deprecated",
+)
+
+#: Lightning's information lines that every Trainer prints and nobody acts on: the accelerators
+#: present (the run's first lines name the device used), advertisements, and the note that
+#: yoloz's own model summary replaces Lightning's.
+EXPECTED_INFO = re.compile(
+    r"(GPU|TPU) available: |.*Tip: |Trainer already configured with model summary callbacks"
+)
+#: The loggers of Lightning's rank-zero messages (Lightning points its helper at one of them).
+LIGHTNING_INFO_LOGGERS = (
+    "lightning.pytorch.utilities.rank_zero",
+    "lightning.fabric.utilities.rank_zero",
+    "lightning_utilities.core.rank_zero",
+)
+
+
+class _DropExpectedInfo(logging.Filter):
+    """Drops `EXPECTED_INFO` records."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return EXPECTED_INFO.match(record.getMessage()) is None
+
 
 def quiet_expected_warnings() -> None:
-    """Silences Lightning warnings that are expected by design in yoloz runs.
+    """Silences the Lightning warnings and information lines a yoloz run expects by design.
 
-    - the EMA model stays in eval mode inside the training module;
-    - manual optimisation (gradient accumulation that ramps during warm-up) with checkpointing;
-    - the size-binned mAP is already gathered across ranks, so Lightning's advice to sync the
-      logged value again does not apply.
-
-    Entry points call it; importing the package changes no warning filter.
+    `EXPECTED_WARNINGS` become warning filters and `EXPECTED_INFO` a filter of Lightning's
+    rank-zero loggers. A command's ``main`` calls it, and so does each task function, which is
+    what a sweep's worker processes (joblib, submitit) run; calling it again changes nothing.
+    Importing the package changes no filter.
     """
-    warnings.filterwarnings("ignore", message=r"Found \d+ module\(s\) in eval mode")
-    warnings.filterwarnings("ignore", message=r"Using ModelCheckpoint with manual optimization")
-    warnings.filterwarnings("ignore", message=r"It is recommended to use `self\.log\('(val|test)/")
+    for message in EXPECTED_WARNINGS:
+        warnings.filterwarnings("ignore", message=message)
+    for name in LIGHTNING_INFO_LOGGERS:
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, _DropExpectedInfo) for f in logger.filters):
+            logger.addFilter(_DropExpectedInfo())
+
+
+# ------------------------------------------------------------------------------ help
+
+
+def wants_help(arguments: Sequence[str]) -> bool:
+    """Whether a command line asks for the help (``-h`` or ``--help``)."""
+    return any(a in ("-h", "--help") for a in arguments)
+
+
+def _doc_parts(doc: str) -> tuple[str, list[str]]:
+    """A command module's summary (its first line) and the lines of its ``Usage::`` block."""
+    lines = doc.strip().splitlines()
+    summary = lines[0].partition(": ")[2] or lines[0]
+    usage: list[str] = []
+    if "Usage::" in lines:
+        for line in lines[lines.index("Usage::") + 1 :]:
+            if line and not line.startswith(" "):
+                break
+            usage.append(line.strip())
+    text = summary.replace("``", "")
+    return text[:1].upper() + text[1:], [u for u in usage if u]
+
+
+def _wrapped(label: str, items: Sequence[str], column: int, width: int = 80) -> list[str]:
+    """``  label  a, b, c`` wrapped at ``width`` columns, the items from ``column`` on."""
+    first = f"  {label}".ljust(column)
+    return textwrap.wrap(
+        ", ".join(items), width, initial_indent=first, subsequent_indent=" " * column
+    )
+
+
+def command_help(
+    command: str,
+    config_name: str,
+    doc: str,
+    extra_groups: Sequence[str] = (),
+    multirun: bool = False,
+) -> str:
+    """The ``--help`` of a command: what it does, examples, its config groups and keys.
+
+    Args:
+        command: The program name (``yoloz-train``).
+        config_name: Its primary config (``train``).
+        doc: Its module docstring: the first line and the ``Usage::`` block are shown.
+        extra_groups: Groups of Hydra's own that the command supports (``hydra/launcher``).
+        multirun: Whether to show ``-m`` (sweeps).
+    """
+    summary, usage = _doc_parts(doc)
+    groups = command_groups(config_name, extra_groups)
+    line = f"usage: {command} {'[GROUP=OPTION ...] ' if groups else ''}[KEY=VALUE ...]"
+    out = [f"{line} {'[-m] ' if multirun else ''}[--cfg job] [-h]", "", summary]
+    if usage:
+        out += ["", "examples:", *(f"  {text}" for text in usage)]
+    if groups:
+        column = max(len(group) for group in groups) + 4
+        out += ["", "config groups (GROUP=OPTION):"]
+        for group, options in groups.items():
+            out += _wrapped(group, options, column)
+    out += ["", f"keys (KEY=VALUE; defaults in conf/{config_name}.yaml; node.KEY for a node):"]
+    out += textwrap.wrap(
+        ", ".join(command_keys(config_name)), 80, initial_indent="  ", subsequent_indent="  "
+    )
+    if groups:
+        out.append("  and a group's own keys as GROUP.KEY=VALUE")
+    out += ["", "options:"]
+    out.append("  -h, --help      this help")
+    out.append("  --cfg job       print the config this command line composes, and exit")
+    if multirun:
+        out.append("  -m, --multirun  one job per value of a sweep (model=yolov5_n,yoloz_n)")
+    out.append("  --hydra-help    Hydra's own options")
+    return "\n".join(out)
+
+
+def print_help(command: str, config_name: str, doc: str, **kwargs: Any) -> None:
+    """Prints `command_help` on standard output and exits with status 0."""
+    print(command_help(command, config_name, doc, **kwargs))
+    sys.exit(0)
+
+
+# ------------------------------------------------------------------------------ fast checks
+
+#: Keys naming an input file or folder, and how a missing one is reported (the same words as
+#: the task that reads it).
+INPUT_FILES = {
+    "ckpt": "checkpoint file not found",
+    "resume": "checkpoint file not found",
+    "init_from": "checkpoint file not found",
+    "model_file": "no such model file or export folder",
+    "source": "no such file or folder",
+    "data.path": "data.yaml not found",
+}
+#: Values of those keys that name no file (``resume=last``, a webcam, a URL, a glob).
+NOT_A_FILE = re.compile(r"^(last|\d+|[a-z]+://.*|.*[*?\[].*)$")
+
+
+def check_command_line(config_name: str, arguments: Sequence[str]) -> None:
+    """Checks keys, group options and input files of a command line, before any heavy import.
+
+    One line and exit status 2 for the first mistake (`yoloz.config.check_overrides`,
+    `check_input_files`).
+
+    Args:
+        config_name: The command's primary config.
+        arguments: The command line after the program name, normalised
+            (`yoloz.config.normalise_overrides`); Hydra's flags are told apart as Hydra does.
+    """
+    overrides = command_line_overrides(arguments)
+    report_errors(check_overrides)(config_name, overrides)
+    report_errors(check_input_files)(override_values(overrides))
+
+
+def check_input_files(values: Mapping[str, Any]) -> None:
+    """Raises a one-line error for an input file or folder (`INPUT_FILES`) that does not exist.
+
+    Args:
+        values: The dotted keys and values of a command line (`yoloz.config.override_values`).
+
+    Raises:
+        CheckpointError: For a missing checkpoint.
+        ConfigError: For another missing input.
+    """
+    for key, problem in INPUT_FILES.items():
+        value = values.get(key)
+        if value is None or not isinstance(value, str | os.PathLike) or str(value) == "":
+            continue
+        text = str(value)
+        if NOT_A_FILE.match(text):
+            continue
+        path = Path(text).expanduser()
+        if path.exists():
+            continue
+        shown = path.resolve() if key == "data.path" else path
+        error = CheckpointError if problem.startswith("checkpoint") else ConfigError
+        raise error(f"{shown}: {problem}")
 
 
 # ------------------------------------------------------------------------------ sweeps

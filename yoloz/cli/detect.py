@@ -4,7 +4,7 @@ Usage::
 
     yoloz-detect ckpt=runs/train/.../best.ckpt source=street.jpg
     yoloz-detect ckpt=best.ckpt source=frames/ conf_thres=0.4 out_dir=detections/
-    yoloz-detect ckpt=best.ckpt source=lap.mp4 trainer=gpu
+    yoloz-detect ckpt=best.ckpt source=lap.mp4 device=cuda half=true
     yoloz-detect ckpt=runs/train/.../best_onnx source=frames/ backend=onnxruntime
     yoloz-detect ckpt=best.ckpt source=frames/ slice=true slice.size=640 slice.overlap=0.2
 
@@ -25,25 +25,43 @@ The work is `yoloz.tasks.detect.detect`'s (a `~yoloz.inference.Predictor` over t
 from __future__ import annotations
 
 import sys
+from typing import TYPE_CHECKING
 
-from omegaconf import DictConfig
+from yoloz.cli.common import (
+    check_command_line,
+    normalise_overrides,
+    print_help,
+    quiet_expected_warnings,
+    report_errors,
+    wants_help,
+)
+from yoloz.config import required, run_hydra
 
-from yoloz.cli.common import normalise_overrides, quiet_expected_warnings, report_errors
-from yoloz.config import run_hydra
-from yoloz.tasks.detect import detect
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
 
 CONFIG_NAME = "detect"
+USAGE = "yoloz-detect ckpt=PATH source=IMAGE|FOLDER|VIDEO"
 
 
 @report_errors
 def _detect_task(cfg: DictConfig) -> None:
+    quiet_expected_warnings()
+    for key in ("ckpt", "source"):
+        required(cfg, key, USAGE)  # before PyTorch loads
+    from yoloz.tasks.detect import detect
+
     detect(cfg)
 
 
 def main() -> None:
     """Console entry point of ``yoloz-detect``."""
+    arguments = normalise_overrides(sys.argv[1:])
+    if wants_help(arguments):
+        print_help("yoloz-detect", CONFIG_NAME, __doc__)
+    check_command_line(CONFIG_NAME, arguments)
     quiet_expected_warnings()
-    run_hydra(CONFIG_NAME, _detect_task, normalise_overrides(sys.argv[1:]))
+    run_hydra(CONFIG_NAME, _detect_task, arguments)
 
 
 if __name__ == "__main__":

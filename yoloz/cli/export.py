@@ -14,25 +14,40 @@ The work is `yoloz.export.export` (through `yoloz.tasks.export`); this module on
 from __future__ import annotations
 
 import sys
+from typing import TYPE_CHECKING
 
-from omegaconf import DictConfig
-
-from yoloz.cli.common import normalise_overrides, quiet_expected_warnings, report_errors
+from yoloz.cli.common import (
+    check_command_line,
+    normalise_overrides,
+    print_help,
+    quiet_expected_warnings,
+    report_errors,
+    wants_help,
+)
 from yoloz.config import run_hydra
-from yoloz.tasks.export import export_from_config
+
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
 
 CONFIG_NAME = "export"
 
 
 @report_errors
 def _export_task(cfg: DictConfig) -> None:
+    quiet_expected_warnings()
+    from yoloz.tasks.export import export_from_config
+
     export_from_config(cfg)
 
 
 def main() -> None:
     """Console entry point of ``yoloz-export``."""
+    arguments = normalise_overrides(sys.argv[1:])
+    if wants_help(arguments):
+        print_help("yoloz-export", CONFIG_NAME, __doc__)
+    check_command_line(CONFIG_NAME, arguments)
     quiet_expected_warnings()
-    run_hydra(CONFIG_NAME, _export_task, normalise_overrides(sys.argv[1:]))
+    run_hydra(CONFIG_NAME, _export_task, arguments)
 
 
 if __name__ == "__main__":

@@ -22,7 +22,6 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from yoloz.cli.common import report_errors
-from yoloz.report import build_report
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -55,6 +54,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> None:
     """Console entry point of ``yoloz-report``."""
     args = parse_args(argv)
+    from yoloz.report import build_report  # after parsing: --help and usage errors answer at once
+
     report = build_report(
         args.roots,
         args.out,

@@ -27,28 +27,46 @@ this command chooses.
 from __future__ import annotations
 
 import sys
+from typing import TYPE_CHECKING
 
-from omegaconf import DictConfig
+from yoloz.cli.common import (
+    check_command_line,
+    normalise_overrides,
+    print_help,
+    quiet_expected_warnings,
+    report_errors,
+    wants_help,
+)
+from yoloz.config import required, run_hydra
 
-from yoloz.cli.common import normalise_overrides, quiet_expected_warnings, report_errors
-from yoloz.config import run_hydra
-from yoloz.slicing import slice_options
-from yoloz.tasks.sliced_test import evaluate_sliced
-from yoloz.tasks.test import evaluate
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
 
 CONFIG_NAME = "test"
+USAGE = "yoloz-test ckpt=PATH [data=...]"
 
 
 @report_errors
 def _test_task(cfg: DictConfig) -> None:
+    quiet_expected_warnings()
+    if cfg.get("model_file") is None and (cfg.get("backend") or "torch") == "torch":
+        required(cfg, "ckpt", USAGE)  # before PyTorch and Lightning load
+    from yoloz.slicing import slice_options
+    from yoloz.tasks.sliced_test import evaluate_sliced
+    from yoloz.tasks.test import evaluate
+
     sliced = slice_options(cfg.get("slice")) is not None
     (evaluate_sliced if sliced else evaluate)(cfg)
 
 
 def main() -> None:
     """Console entry point of ``yoloz-test``."""
+    arguments = normalise_overrides(sys.argv[1:])
+    if wants_help(arguments):
+        print_help("yoloz-test", CONFIG_NAME, __doc__)
+    check_command_line(CONFIG_NAME, arguments)
     quiet_expected_warnings()
-    run_hydra(CONFIG_NAME, _test_task, normalise_overrides(sys.argv[1:]))
+    run_hydra(CONFIG_NAME, _test_task, arguments)
 
 
 if __name__ == "__main__":

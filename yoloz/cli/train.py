@@ -35,25 +35,25 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
-
-from omegaconf import DictConfig
+from typing import TYPE_CHECKING, Any
 
 from yoloz.cli.common import (
+    check_command_line,
     fit_loader_workers_to_launcher,
     is_multirun,
+    normalise_overrides,
+    print_help,
     quiet_expected_warnings,
     record_failed_job,
     report_errors,
+    wants_help,
 )
 from yoloz.config import cuda_available, hydra_job, run_hydra
-from yoloz.tasks.api import (
-    CONFIG_NAME,
-    compose_config,
-    optimized_metric,
-    train_from_overrides,
-    train_overrides,
-)
-from yoloz.tasks.train import train
+
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
+
+    from yoloz.tasks.api import compose_config, optimized_metric, train_from_overrides
 
 __all__ = [
     "command_overrides",
@@ -63,21 +63,43 @@ __all__ = [
     "train_from_overrides",
 ]
 
+#: The primary config of ``yoloz-train`` (`yoloz.tasks.api.CONFIG_NAME`).
+CONFIG_NAME = "train"
+#: Hydra groups this command supports beyond those of ``conf/train.yaml`` (sweep launchers).
+HYDRA_GROUPS = ("hydra/launcher",)
+#: The Python API, importable from here too (it imports PyTorch and Lightning on first use).
+API = ("compose_config", "optimized_metric", "train_from_overrides")
+
+
+def __getattr__(name: str) -> Any:
+    """`API` names from `yoloz.tasks.api`, imported on first use (PEP 562)."""
+    if name in API:
+        from yoloz.tasks import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 def command_overrides(arguments: Sequence[str]) -> tuple[list[str], str | None]:
     """The arguments a ``yoloz-train`` command line stands for, and the quickstart note.
 
     `yoloz.tasks.api.train_overrides` on this machine (a CUDA device or not).
     """
+    from yoloz.tasks.api import train_overrides
+
     return train_overrides(arguments, cuda_available())
 
 
 def _train_and_measure(cfg: DictConfig, overrides: Sequence[str]) -> float | None:
+    from yoloz.tasks.api import optimized_metric
+    from yoloz.tasks.train import train
+
     result = train(cfg, overrides)
     return optimized_metric(cfg.get("optimized_metric"), result)
 
 
 def _train_task(cfg: DictConfig) -> float | None:
+    quiet_expected_warnings()  # a sweep's worker process runs this function, not main
     job = hydra_job()
     overrides = list(job.overrides.task) if job is not None else []
     fit_loader_workers_to_launcher()
@@ -88,8 +110,13 @@ def _train_task(cfg: DictConfig) -> float | None:
 
 def main() -> None:
     """Console entry point of ``yoloz-train``."""
+    arguments = sys.argv[1:]
+    if wants_help(arguments):
+        print_help("yoloz-train", CONFIG_NAME, __doc__, extra_groups=HYDRA_GROUPS, multirun=True)
+    # Checked before PyTorch loads: the quickstart's choice asks it for a CUDA device.
+    check_command_line(CONFIG_NAME, normalise_overrides(arguments))
     quiet_expected_warnings()
-    arguments, note = command_overrides(sys.argv[1:])
+    arguments, note = command_overrides(arguments)
     if note:
         print(note, file=sys.stderr)
     run_hydra(CONFIG_NAME, _train_task, arguments)

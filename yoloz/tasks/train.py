@@ -202,6 +202,11 @@ def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -
     return callbacks
 
 
+def test_progress_bar(cfg: DictConfig) -> list[Any]:
+    """The after-fit test's bar: the fit's kind (`EpochProgressBar`; none when it is off)."""
+    return [EpochProgressBar()] if bool(cfg.trainer.get("enable_progress_bar", True)) else []
+
+
 def after_fit_test_settings(cfg: DictConfig) -> tuple[Any, int, int]:
     """The trainer config, latency images and warm-up of the test after fit.
 
@@ -286,7 +291,7 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
             test_trainer,
             out_dir,
             config=resolved,
-            callbacks=[latency],
+            callbacks=[latency, *test_progress_bar(cfg)],
             training_config=resolved,
         )
     say(f"Results saved to {out_dir}")

@@ -22,6 +22,10 @@ Usage::
     python tools/cpu_study.py run --max-minutes 120
     python tools/cpu_study.py run --only study_yolov5-seed0
     python tools/cpu_study.py latency --rounds 100
+    python tools/cpu_study.py adopt --only study_yolov5-seed3 --source runs/parity/study/yoloz-seed3
+
+``adopt`` tests a training run made elsewhere (e.g. by the parity tool) as a job's, after checking
+that it has the job's training fingerprint and seed.
 """
 
 from __future__ import annotations
@@ -158,6 +162,24 @@ def duplicates(jobs: Sequence[Job]) -> dict[str, str]:
     return {v: same for v, same in SAME_AS_AT_N.items() if v in variants}
 
 
+def parse_job(name: str) -> Job:
+    """The job of a run folder name (``study_yolov5-seed3``, ``study_yoloz_s-416-seed0``).
+
+    Raises:
+        SystemExit: If the name is not a job name.
+    """
+    import re
+
+    match = re.fullmatch(
+        r"study_(?P<v>[a-z0-9_]+?)(_(?P<s>[smlx]))?(-(?P<i>\d+))?-seed(?P<d>\d+)", name
+    )
+    if match is None or match["v"] not in VARIANTS:
+        raise SystemExit(
+            f"{name}: not a study job name (study_<variant>[_<scale>][-<size>]-seed<N>)"
+        )
+    return Job(match["v"], int(match["d"]), match["s"] or SCALE, int(match["i"] or IMG_SIZE))
+
+
 def is_done(job: Job) -> bool:
     return (REPORT_RUNS / job.name / "results.json").is_file()
 
@@ -182,6 +204,68 @@ def run_job(job: Job, work: Path) -> int:
             if (run_dir / name).is_file():
                 shutil.copy2(run_dir / name, target / name)
     return code
+
+
+def adopt_run(job: Job, source: Path, work: Path, tmp: Path) -> Path:
+    """Tests a finished training run whose training equals the job's, as ``yoloz-train`` would.
+
+    The run folder (``best.ckpt`` and the ``config.yaml`` it was trained with, e.g. a parity
+    run of ``tools/parity_yolov5.py``) must have the job's training fingerprint and seed; its
+    best checkpoint is then tested exactly as the train command's test after fit does (the
+    same data module, evaluation and latency settings), ``results.json`` is written into
+    ``work/<job>`` with the run's small files, and those are copied to the report folder.
+
+    Raises:
+        SystemExit: If the run is incomplete or trained something else.
+    """
+    import yaml
+    from omegaconf import OmegaConf
+
+    from yoloz.callbacks import LatencyCallback
+    from yoloz.loading import load_module
+    from yoloz.provenance import training_fingerprint
+    from yoloz.tasks.api import compose_config
+    from yoloz.tasks.build import build_datamodule
+    from yoloz.tasks.test import run_test
+
+    best, saved = source / "best.ckpt", source / "config.yaml"
+    if not best.is_file() or not saved.is_file():
+        raise SystemExit(f"{source}: needs best.ckpt and config.yaml")
+    trained = yaml.safe_load(saved.read_text())
+    wanted = OmegaConf.to_container(compose_config(job.overrides(), tmp), resolve=True)
+    if training_fingerprint(trained) != training_fingerprint(wanted) or int(trained["seed"]) != int(
+        job.seed
+    ):
+        raise SystemExit(f"{source}: trained something else than {job.name} (fingerprint/seed)")
+    run_dir = work / job.name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("config.yaml", "anchors.yaml", "metrics.csv", "results.csv"):
+        if (source / name).is_file():
+            shutil.copy2(source / name, run_dir / name)
+    cfg = OmegaConf.create(trained)
+    module = load_module(best)
+    datamodule = build_datamodule(cfg, int(cfg.batch_size), module.model.size_divisibility)
+    datamodule.prepare_data()
+    datamodule.setup("fit")
+    latency = LatencyCallback(
+        num_images=int(wanted["latency_images"]), warmup=int(wanted["latency_warmup"])
+    )
+    run_test(
+        module,
+        datamodule,
+        cfg.trainer,
+        run_dir,
+        config=trained,
+        callbacks=[latency],
+        training_config=trained,
+    )
+    target = REPORT_RUNS / job.name
+    target.mkdir(parents=True, exist_ok=True)
+    for name in KEPT_FILES:
+        if (run_dir / name).is_file():
+            shutil.copy2(run_dir / name, target / name)
+    (target / "adopted_from.txt").write_text(f"{source.resolve()}\n")
+    return target
 
 
 def time_finished_runs(rounds: int, warmup: int, threads: int) -> dict[str, dict[str, float]]:
@@ -232,7 +316,10 @@ def time_finished_runs(rounds: int, warmup: int, threads: int) -> dict[str, dict
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("action", choices=("list", "run", "latency"))
+    parser.add_argument("action", choices=("list", "run", "latency", "adopt"))
+    parser.add_argument(
+        "--source", type=Path, default=None, help="adopt: the finished run folder to test"
+    )
     parser.add_argument("--only", nargs="*", default=None, help="job names to run")
     parser.add_argument("--max-minutes", type=float, default=None, help="start no job after")
     parser.add_argument("--work", type=Path, default=WORK, help="folder of the run folders")
@@ -248,6 +335,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.action == "latency":
         for name, row in time_finished_runs(args.rounds, args.warmup, args.threads).items():
             print(f"{name:32s} {row['inference_ms']:8.2f} ms (p90 {row['inference_ms_p90']:.2f})")
+        return 0
+    if args.action == "adopt":
+        if args.source is None or not args.only or len(args.only) != 1:
+            raise SystemExit("adopt needs --source RUN_DIR and --only JOB")
+        job = next((j for j in plan() if j.name == args.only[0]), None)
+        job = job or parse_job(args.only[0])
+        print(adopt_run(job, args.source, args.work, args.work / "compose"))
         return 0
     if args.action == "list":
         for job in jobs:

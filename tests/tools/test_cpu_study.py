@@ -1,5 +1,6 @@
 import json
 
+import pytest
 import yaml
 from omegaconf import OmegaConf
 
@@ -87,3 +88,26 @@ def test_latency_round_robin_writes_one_file_per_finished_run(cpu_study, tmp_pat
         assert saved["inference_ms"] > 0 and saved["rounds"] == 3
         assert saved["img_size"] == shapes[name] and saved["cpu_model"]
         assert saved["models_in_round"] == (1 if name == "c" else 2)  # one round per shape
+
+
+def test_every_job_name_parses_back_to_its_job(cpu_study):
+    for job in cpu_study.plan():
+        assert cpu_study.parse_job(job.name) == job
+    assert cpu_study.parse_job("study_yolov5-seed4") == cpu_study.Job("yolov5", 4)
+    with pytest.raises(SystemExit, match="not a study job name"):
+        cpu_study.parse_job("study_nosuch-seed0")
+
+
+def test_adopt_refuses_a_run_that_trained_something_else(cpu_study, tmp_path):
+    source = tmp_path / "run"
+    source.mkdir()
+    (source / "best.ckpt").write_bytes(b"")
+    with pytest.raises(SystemExit, match="needs best.ckpt and config.yaml"):
+        cpu_study.adopt_run(cpu_study.Job("yolov5", 1), source, tmp_path / "work", tmp_path)
+    other = compose_config(cpu_study.Job("yolov5", 1).overrides() + ["hyp.lr0=0.003"], tmp_path)
+    config = OmegaConf.to_container(other, resolve=True)
+    (source / "config.yaml").write_text(yaml.safe_dump(config))
+    with pytest.raises(SystemExit, match="trained something else than study_yolov5-seed1"):
+        cpu_study.adopt_run(cpu_study.Job("yolov5", 1), source, tmp_path / "work", tmp_path)
+    with pytest.raises(SystemExit, match="trained something else than study_lr02-seed2"):
+        cpu_study.adopt_run(cpu_study.Job("lr02", 2), source, tmp_path / "work", tmp_path)

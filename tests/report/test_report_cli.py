@@ -24,7 +24,7 @@ def test_main_writes_the_report(multirun, tmp_path, capsys):
     main([str(multirun), "--out", str(out)])
     captured = capsys.readouterr()
     assert "## Scale S" in captured.out
-    assert "| yolov5 | 2 | 0.9000 ± 0.0141 |" in captured.out
+    assert "| yolov5 | 2 | 0.9100 ± 0.0141 | 0.8200 ± 0.0283 | 0.9000 ± 0.0141 |" in captured.out
     assert captured.err.strip() == f"wrote 9 files to {out}"
     assert (out / "report.md").read_text() == captured.out
 

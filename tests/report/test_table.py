@@ -107,23 +107,29 @@ def test_report_markdown_per_setting(noisy):
     assert text.index(first) < text.index(second) < text.index(third)
     assert "36 epochs, seeds 0, 1, 2." in text
     header = (
-        "| variant | n | mAP@0.5 | small mAP@0.5 | small mAP@0.5 (input px) | subset mAP@0.5 | "
-        "inference ms | params M | GFLOPs | Δ mAP@0.5 (Welch t) | mAP@0.5 vs noise | "
+        "| variant | n | subset mAP@0.5 | subset small mAP@0.5 | mAP@0.5 | small mAP@0.5 | "
+        "small mAP@0.5 (input px) | inference ms | params M | GFLOPs | Δ mAP@0.5 (Welch t) | "
+        "mAP@0.5 vs noise | "
         "Δ small mAP@0.5 (Welch t) | small mAP@0.5 vs noise |"
     )
     assert text.count(header) == 3
     assert (
-        "| yolov5 | 3 | 0.5100 ± 0.0200 | 0.4100 ± 0.0200 | - | 0.5200 ± 0.0200 | 31.0 ± 1.0 † | "
+        "| yolov5 | 3 | 0.5200 ± 0.0200 | 0.4200 ± 0.0200 | 0.5100 ± 0.0200 | 0.4100 ± 0.0200 | - | "
+        "31.0 ± 1.0 † | "
         "1.77 | 0.66 | baseline (σ 0.0200) | baseline | baseline (σ 0.0200) | baseline |"
     ) in text
     assert (
-        "| fpn | 1 | 0.5900 | 0.4100 | 0.5000 | 0.6000 | 28.0 † | 1.77 | 0.66 | "
+        "| fpn | 1 | 0.6000 | 0.4200 | 0.5900 | 0.4100 | 0.5000 | 28.0 † | 1.77 | 0.66 | "
         "+0.0800 (t +3.5) | better | +0.0000 (t +0.0) | within noise |"
     ) in text
-    assert "| bifpn | 1 | 0.4500 | 0.2900 |" in text
+    assert "| bifpn | 1 | 0.4600 | 0.3000 | 0.4500 | 0.2900 |" in text
     assert "-0.0600 (t -2.6) | worse | -0.1200 (t -5.2) | worse |" in text
-    assert "| lr×2 | 1 | 0.5200 | 0.4200 |" in text and "(t +0.4) | within noise |" in text
-    assert "| fpn | 1 | 0.8900 | 0.5900 | - | 0.9000 | 50.0 † | 1.77 | 0.66 | +0.2000 | " in text
+    assert "| lr×2 | 1 | 0.5300 | 0.4300 | 0.5200 | 0.4200 |" in text
+    assert "(t +0.4) | within noise |" in text
+    assert (
+        "| fpn | 1 | 0.9000 | 0.6000 | 0.8900 | 0.5900 | - | 50.0 † | 1.77 | 0.66 | +0.2000 | "
+        in text
+    )
     assert "+0.2000 | n/a (1 seed) | +0.0000 | n/a (1 seed) |" in text
     assert "| - | n/a (no baseline) | - | n/a (no baseline) |" in text
     assert text.endswith(IN_RUN_NOTE + "\n")  # no run here has a re-timed latency.json

@@ -86,7 +86,7 @@ IN_RUN_NOTE = (
     "shared the cores), not re-timed with the other runs."
 )
 # The figures of a scale's table, after the run count: metrics, then the latency.
-SCALE_TABLE_METRICS = (MAP50, MAP50_SMALL, MAP50_SMALL_INPUT, MAP50_SUBSET)
+SCALE_TABLE_METRICS = (MAP50_SUBSET, MAP50_SMALL_SUBSET, MAP50, MAP50_SMALL, MAP50_SMALL_INPUT)
 
 
 @dataclass

@@ -55,7 +55,10 @@ KEPT_FILES = ("results.json", "config.yaml", "anchors.yaml", "metrics.csv", "res
 # the same samples as decoding each time (not part of the training fingerprint) and leaves the
 # two cores to the training step.
 STUDY = PROTOCOLS["study"]
-LR0 = STUDY.hyp["lr0"]
+#: Twice the parity recipe's lr0 (0.002), chosen on the validation split by the rule of
+#: reports/cpu_study/README.md: seed 0 at 0.004 reached best val mAP@0.5 0.674 against
+#: 0.612 ± 0.014 over the five seeds at 0.002, more than two σ above.
+LR0 = 2 * STUDY.hyp["lr0"]
 IMG_SIZE = PARITY_IMG_SIZE
 PROTOCOL = (
     f"batch_size={BATCH}",
@@ -130,13 +133,13 @@ class Job:
 def plan() -> list[Job]:
     """The jobs in the order they run.
 
-    First the choice of lr0 (the baseline at lr0 and at 2 x lr0, seed 0, compared on the
-    validation split), then the headline pair's input-size curve (all seeds at 256, then 416,
+    First the choice of lr0 (the baseline at the parity recipe's 0.002, ``lr005`` now, and at
+    0.004, seed 0 each, compared on the validation split), then the headline pair's input-size curve (all seeds at 256, then 416,
     then 640), every ablation variant with three seeds at 256, the pair at S. A variant whose
     composed training equals a headline or S-pair job (``deep`` and ``wide`` at N) is not
     planned: see `duplicates`.
     """
-    jobs = [Job("yolov5", 0), Job("lr02", 0)]
+    jobs = [Job("lr005", 0), Job("yolov5", 0)]
     for size, seeds in CURVE.items():
         jobs += [Job(v, s, img_size=size) for s in seeds for v in HEADLINE]
     jobs += [Job(v, s) for s in SEEDS for v in VARIANTS if v not in HEADLINE]

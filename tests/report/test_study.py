@@ -159,6 +159,18 @@ def test_lr_variants_in_the_report(tmp_path, write_run, model_cfg):
     ]
 
 
+def test_the_protocols_lr0_names_the_rates_against_it(tmp_path, write_run, model_cfg):
+    # five runs at 0.002 and one at 0.004: the most common rate would be the reference
+    for seed in range(5):
+        write_run(tmp_path / f"a{seed}", model_cfg("n"), 0.3, 0.2, 30.0, lr0=0.002, seed=seed)
+    write_run(tmp_path / "b0", model_cfg("n"), 0.4, 0.3, 30.0, lr0=0.004)
+    write_run(tmp_path / "c0", model_cfg("n"), 0.4, 0.3, 30.0, lr0=0.008)
+    guessed = build_report([tmp_path], tmp_path / "out")
+    assert [(r.variant, r.n) for r in guessed.rows] == [("yolov5", 5), ("lr×2", 1), ("lr×4", 1)]
+    given = build_report([tmp_path], tmp_path / "out2", lr0=0.004)
+    assert [(r.variant, r.n) for r in given.rows] == [("yolov5", 1), ("lr×0.5", 5), ("lr×2", 1)]
+
+
 def _run_cli(roots: list[Path], out: Path, hash_seed: str) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONHASHSEED": hash_seed}
     return subprocess.run(

@@ -114,8 +114,8 @@ def test_report_markdown_per_setting(noisy):
     )
     assert text.count(header) == 3
     assert (
-        "| yolov5 | 3 | 0.5200 ± 0.0200 | 0.4200 ± 0.0200 | 0.5100 ± 0.0200 | 0.4100 ± 0.0200 | - | "
-        "31.0 ± 1.0 † | "
+        "| yolov5 | 3 | 0.5200 ± 0.0200 | 0.4200 ± 0.0200 | 0.5100 ± 0.0200 | 0.4100 ± 0.0200 | "
+        "- | 31.0 ± 1.0 † | "
         "1.77 | 0.66 | baseline (σ 0.0200) | baseline | baseline (σ 0.0200) | baseline |"
     ) in text
     assert (

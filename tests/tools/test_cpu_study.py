@@ -11,7 +11,7 @@ def test_plan_picks_lr0_then_draws_the_input_size_curve_then_the_ablation(cpu_st
     jobs = cpu_study.plan()
     names = [job.name for job in jobs]
     assert len(names) == len(set(names))
-    assert names[:2] == ["study_yolov5-seed0", "study_lr02-seed0"]
+    assert names[:2] == ["study_lr005-seed0", "study_yolov5-seed0"]
     curve = [f"study_{v}-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
     curve += [f"study_{v}-416-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
     curve += ["study_yolov5-640-seed0", "study_yoloz-640-seed0"]
@@ -45,7 +45,7 @@ def test_every_job_composes_with_the_same_protocol(cpu_study, tmp_path):
         assert cfg.seed == job.seed
         assert cfg.trainer.max_epochs == 20 and cfg.hyp.optimizer == "AdamW"
         assert cfg.data.synthetic.num_images == 800
-        expected_lr = {"lr02": 0.004, "lr005": 0.001}.get(job.variant, 0.002)
+        expected_lr = {"lr02": 0.008, "lr005": 0.002}.get(job.variant, 0.004)
         assert cfg.hyp.lr0 == expected_lr, job.name
         same = (cfg.batch_size, cfg.nominal_batch_size, cfg.hyp.warmup_epochs, cfg.latency_images)
         assert cfg.data.cache_images == "ram"
@@ -64,9 +64,12 @@ def test_the_baseline_job_trains_the_parity_checked_baseline(cpu_study, tmp_path
         cfg = compose_config(overrides, tmp_path)
         return training_fingerprint(OmegaConf.to_container(cfg, resolve=True))
 
-    ours = fingerprint(cpu_study.Job("yolov5", 0).overrides())
+    # the baseline at the parity recipe's lr0 (0.002, the lr x0.5 variant since lr0 is 0.004)
+    ours = fingerprint(cpu_study.Job("lr005", 0).overrides())
     assert ours == fingerprint([*parity.yoloz_overrides(), "seed=0"])
-    assert ours != fingerprint([*cpu_study.Job("yolov5", 0).overrides(), "hyp.warmup_epochs=2"])
+    assert ours != fingerprint([*cpu_study.Job("lr005", 0).overrides(), "hyp.warmup_epochs=2"])
+    baseline = fingerprint(cpu_study.Job("yolov5", 0).overrides())
+    assert baseline == fingerprint([*parity.yoloz_overrides(), "seed=0", "hyp.lr0=0.004"])
 
 
 def test_latency_round_robin_writes_one_file_per_finished_run(cpu_study, tmp_path, monkeypatch):

@@ -43,6 +43,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--label-key", default=None, help="dotted config key naming the variant (e.g. tags)"
     )
     parser.add_argument(
+        "--lr0",
+        type=float,
+        default=None,
+        help="the protocol's lr0: runs at another lr0 are named lr×R (default: the baseline's "
+        "most common lr0)",
+    )
+    parser.add_argument(
         "--skip-broken",
         action="store_true",
         help="skip unusable results files with a warning instead of failing",
@@ -62,6 +69,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         prefer_subset=not args.all_classes,
         label_key=args.label_key,
         skip_broken=args.skip_broken,
+        lr0=args.lr0,
     )
     print(report.markdown, end="")
     print(f"wrote {len(report.files)} files to {args.out}", file=sys.stderr)

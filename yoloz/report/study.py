@@ -108,7 +108,10 @@ def failed_jobs_markdown(failed: Sequence[dict[str, Any]]) -> str:
 
 
 def collect_runs(
-    roots: Sequence[Path], label_key: str | None = None, skip_broken: bool = False
+    roots: Sequence[Path],
+    label_key: str | None = None,
+    skip_broken: bool = False,
+    lr0: float | None = None,
 ) -> list[Run]:
     """Reads and names every run below the roots (not pooled: see `pool_runs`).
 
@@ -116,6 +119,7 @@ def collect_runs(
         roots: Run folders, multirun folders or results files.
         label_key: Dotted config key naming the variant instead of the derived name.
         skip_broken: Skip an unusable results file with a warning on stderr instead of failing.
+        lr0: The reference lr0 runs at other rates are named against (`name_runs`).
 
     Raises:
         ReportError: For a missing root, an unusable results file (unless skipped) or when no
@@ -132,7 +136,7 @@ def collect_runs(
     if not runs:
         where = ", ".join(str(r) for r in roots)
         raise ReportError(f"{where}: no usable {RESULTS_FILE} found")
-    return name_runs(runs, label_key=label_key)
+    return name_runs(runs, label_key=label_key, lr0=lr0)
 
 
 def build_report(
@@ -141,6 +145,7 @@ def build_report(
     prefer_subset: bool = True,
     label_key: str | None = None,
     skip_broken: bool = False,
+    lr0: float | None = None,
 ) -> Report:
     """Reads every run below ``roots`` and writes the tables, CSV files and plots into ``out``.
 
@@ -153,6 +158,7 @@ def build_report(
             all-class figures with the subset mAP@0.5 as its own column.
         label_key: Dotted config key naming the variant instead of the derived name.
         skip_broken: Skip unusable results files with a warning instead of failing.
+        lr0: The reference lr0 (`name_runs`); None: the most common one of the baseline runs.
 
     Returns:
         The runs, rows and written files.
@@ -160,7 +166,7 @@ def build_report(
     Raises:
         ReportError: See :func:`collect_runs`.
     """
-    runs = collect_runs(roots, label_key=label_key, skip_broken=skip_broken)
+    runs = collect_runs(roots, label_key=label_key, skip_broken=skip_broken, lr0=lr0)
     pooled: list[str] = []
     if label_key is None:
         runs, pooled = pool_runs(runs)

@@ -14,9 +14,9 @@ joined by ``+`` in this order:
   On other layouts ``default`` anchors are placeholders fitted to the data anyway (see
   `yoloz.module.YoloZModule.anchor_mode`), so ``auto`` is not named there;
 - ``deep`` / ``wide``: the next scale's depth / width multiple (see :func:`scale_of`);
-- ``lr×R``: the run's ``hyp.lr0`` is R times the reference lr0 of its scale, the most common
-  lr0 among the runs at that scale whose components are the baseline's (see
-  :func:`name_runs`).
+- ``lr×R``: the run's ``hyp.lr0`` is R times the reference lr0 of its scale: the one given
+  (``yoloz-report --lr0``, a study's protocol lr0), else the most common lr0 among the runs
+  at that scale whose components are the baseline's (see :func:`name_runs`).
 
 A run of a preset family other than the baseline (``yoloz_m`` -> ``yoloz``) whose components
 (anchor mode included) equal its preset's is named by the family, plus deep/wide and lr.
@@ -232,7 +232,9 @@ def lr_part(lr0: float | None, reference: float | None) -> str | None:
     return f"lr×{lr0 / reference:g}"
 
 
-def name_runs(runs: Sequence[Run], label_key: str | None = None) -> list[Run]:
+def name_runs(
+    runs: Sequence[Run], label_key: str | None = None, lr0: float | None = None
+) -> list[Run]:
     """Names every run's scale and variant (see the module docstring).
 
     The lr part needs the whole report: its reference is taken per scale over ``runs``.
@@ -241,6 +243,8 @@ def name_runs(runs: Sequence[Run], label_key: str | None = None) -> list[Run]:
         runs: Runs as read by `yoloz.report.collect.read_run`.
         label_key: Dotted key of the resolved config whose value (a list is joined by ``+``)
             names the variant instead; runs without that key are named as usual.
+        lr0: The reference lr0 of every scale (the protocol's); None: `reference_lr0` of the
+            runs at each scale.
 
     Returns:
         The runs with ``variant`` and ``scale`` set, in the given order.
@@ -261,7 +265,10 @@ def name_runs(runs: Sequence[Run], label_key: str | None = None) -> list[Run]:
     for run, name, labelled in named:
         if not labelled:
             by_scale.setdefault(run.scale, []).append((name, run.lr0))
-    references = {scale: reference_lr0(members) for scale, members in by_scale.items()}
+    references = {
+        scale: lr0 if lr0 is not None else reference_lr0(members)
+        for scale, members in by_scale.items()
+    }
     result = []
     for run, name, labelled in named:
         lr = None if labelled else lr_part(run.lr0, references.get(run.scale))

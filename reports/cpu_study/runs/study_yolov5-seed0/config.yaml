@@ -1,6 +1,6 @@
 hyp:
   optimizer: AdamW
-  lr0: 0.002
+  lr0: 0.004
   lrf: 0.01
   lr_schedule: linear
   momentum: 0.937
@@ -52,7 +52,7 @@ module:
 task_name: train
 tags:
 - study
-- study_yolov5
+- study_lr02
 seed: 0
 optimized_metric: val/map50
 img_size: 256
@@ -68,7 +68,7 @@ latency_channels_last: false
 ckpt_every_n_steps: 50
 paths:
   runs_dir: runs/train
-  output_dir: /work/main/runs/cpu_study/study_yolov5-seed0
+  output_dir: /work/main/runs/cpu_study/study_lr02-seed0
 model:
   backbone:
     name: cspdarknet
@@ -99,7 +99,7 @@ data:
   num_workers: 2
   hyp:
     optimizer: AdamW
-    lr0: 0.002
+    lr0: 0.004
     lrf: 0.01
     lr_schedule: linear
     momentum: 0.937
@@ -165,7 +165,7 @@ trainer:
 callbacks:
   model_checkpoint:
     _target_: yoloz.callbacks.RunCheckpoint
-    dirpath: /work/main/runs/cpu_study/study_yolov5-seed0
+    dirpath: /work/main/runs/cpu_study/study_lr02-seed0
     filename: best
     monitor: val/map50
     mode: max
@@ -176,7 +176,7 @@ callbacks:
     save_on_train_epoch_end: false
   last_checkpoint:
     _target_: yoloz.callbacks.RunCheckpoint
-    dirpath: /work/main/runs/cpu_study/study_yolov5-seed0
+    dirpath: /work/main/runs/cpu_study/study_lr02-seed0
     filename: last
     monitor: null
     save_top_k: 1
@@ -186,20 +186,20 @@ callbacks:
     _target_: yoloz.callbacks.SizeBinnedMAPCallback
   results:
     _target_: yoloz.callbacks.ResultsCallback
-    dirpath: /work/main/runs/cpu_study/study_yolov5-seed0
+    dirpath: /work/main/runs/cpu_study/study_lr02-seed0
     plot: true
     verbose: true
   labels_plot:
     _target_: yoloz.callbacks.run_plots.LabelsPlot
-    dirpath: /work/main/runs/cpu_study/study_yolov5-seed0
+    dirpath: /work/main/runs/cpu_study/study_lr02-seed0
   train_batch_plot:
     _target_: yoloz.callbacks.run_plots.TrainBatchPlot
-    dirpath: /work/main/runs/cpu_study/study_yolov5-seed0
+    dirpath: /work/main/runs/cpu_study/study_lr02-seed0
     num_batches: 3
 logger:
   csv:
     _target_: yoloz.callbacks.csv_history.CSVLogger
-    save_dir: /work/main/runs/cpu_study/study_yolov5-seed0
+    save_dir: /work/main/runs/cpu_study/study_lr02-seed0
     name: ''
     version: ''
     flush_logs_every_n_steps: 1

@@ -134,10 +134,10 @@ def plan() -> list[Job]:
     """The jobs in the order they run.
 
     First the choice of lr0 (the baseline at the parity recipe's 0.002, ``lr005`` now, and at
-    0.004, seed 0 each, compared on the validation split), then the headline pair's input-size curve (all seeds at 256, then 416,
-    then 640), every ablation variant with three seeds at 256, the pair at S. A variant whose
-    composed training equals a headline or S-pair job (``deep`` and ``wide`` at N) is not
-    planned: see `duplicates`.
+    0.004, seed 0 each, compared on the validation split), then the headline pair's input-size
+    curve (all seeds at 256, then 416, then 640), every ablation variant with three seeds at
+    256, the pair at S. A variant whose composed training equals a headline or S-pair job
+    (``deep`` and ``wide`` at N) is not planned: see `duplicates`.
     """
     jobs = [Job("lr005", 0), Job("yolov5", 0)]
     for size, seeds in CURVE.items():

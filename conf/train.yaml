@@ -58,6 +58,9 @@ latency_warmup: 10
 latency_channels_last: false
 # last.ckpt is also written every this many optimiser steps (mid-epoch crash safety).
 ckpt_every_n_steps: 50
+# epoch<E>.ckpt (E: the 0-based epoch just trained) after every save_period-th epoch, all kept
+# (YOLOv5's --save-period); -1 (or 0): none.
+save_period: -1
 
 # YoloZModule arguments besides model, data and hyp.
 module:
@@ -75,6 +78,11 @@ module:
   # Start of the anchor evolution: kmeans (YOLOv5's whitened k-means, lowest distortion of 30
   # runs) or fittest (the fittest of k-means++ starts in pixel and log space; README).
   anchor_init: kmeans
+  # Parameters kept at their initial values (YOLOv5's --freeze; docs/yolov5.md): null or 0
+  # freezes nothing; N the backbone's first N units (its stem and stages in forward order:
+  # CSPDarknet's 5 are the whole backbone); backbone, backbone+neck, or a list of module
+  # prefixes such as [backbone.stem, backbone.stages.p2]. BatchNorm statistics still update.
+  freeze: null
   # Speed only (yoloz.acceleration; README, Training speed): true, false or auto, which picks
   # what was measured to help on the device. channels_last: the memory format of model and
   # batches (auto: on); compile: torch.compile of the training forward (auto: on for CUDA with

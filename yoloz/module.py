@@ -63,6 +63,8 @@ from yoloz.optim import (
     ModelEMA,
     apply_warmup,
     build_optimizer,
+    freeze_parameters,
+    freeze_prefixes,
     hyp_lr_lambda,
     num_warmup_iters,
     optimizer_warmup_values,
@@ -110,6 +112,11 @@ class YoloZModule(L.LightningModule):
         anchor_generations: Genetic-evolution generations of auto-anchor.
         anchor_init: Start of the anchor evolution, ``"kmeans"`` (YOLOv5's) or ``"fittest"``
             (see `yoloz.autoanchor.initial_anchors`).
+        freeze: Parameters kept at their initial values (YOLOv5's ``--freeze``): None/0
+            nothing, an int ``N`` the backbone's first ``N`` units, ``"backbone"``,
+            ``"backbone+neck"`` or a list of module prefixes (`yoloz.optim.freeze_prefixes`).
+            They get ``requires_grad=False`` and no optimiser group; the EMA copies them;
+            BatchNorm statistics among them still update (YOLOv5 does the same).
         channels_last: Train in the channels-last memory format: True, False or ``"auto"``
             (see `yoloz.acceleration`; speed only).
         compile: ``torch.compile`` the training forward: True, False or ``"auto"``.
@@ -141,6 +148,7 @@ class YoloZModule(L.LightningModule):
         autoanchor: bool | str = MODULE_DEFAULTS["autoanchor"],
         anchor_generations: int = MODULE_DEFAULTS["anchor_generations"],
         anchor_init: str = MODULE_DEFAULTS["anchor_init"],
+        freeze: int | str | Sequence[str] | None = MODULE_DEFAULTS["freeze"],
         channels_last: bool | str = MODULE_DEFAULTS["channels_last"],
         compile: bool | str = MODULE_DEFAULTS["compile"],
         optimizer_impl: str = MODULE_DEFAULTS["optimizer_impl"],
@@ -172,6 +180,7 @@ class YoloZModule(L.LightningModule):
                 "autoanchor": check_autoanchor(autoanchor),
                 "anchor_generations": int(anchor_generations),
                 "anchor_init": check_anchor_init(anchor_init),
+                "freeze": to_plain(freeze),
                 "channels_last": check_switch("channels_last", channels_last),
                 "compile": check_switch("compile", compile),
                 "optimizer_impl": check_optimizer_impl(optimizer_impl),
@@ -181,8 +190,12 @@ class YoloZModule(L.LightningModule):
         )
         self.automatic_optimization = False
         self.model = build_model_from_config(model, int(num_classes))
+        #: Names of the parameters ``freeze`` keeps at their initial values.
+        self.frozen: list[str] = freeze_parameters(self.model, freeze_prefixes(self.model, freeze))
         self.ema: ModelEMA | None = (
-            ModelEMA(self.model, decay=ema_decay, tau=ema_tau) if ema_decay > 0 else None
+            ModelEMA(self.model, decay=ema_decay, tau=ema_tau, frozen=self.frozen)
+            if ema_decay > 0
+            else None
         )
         self.loss_fn: nn.Module | None = None
         #: Report of the last auto-anchor check (set by `yoloz.callbacks.AutoAnchor`; saved in

@@ -14,13 +14,16 @@ value:
 - `num_warmup_iters`, `warmup_values`, `apply_warmup`: per-iteration warm-up of the learning
   rates, the momentum and the gradient accumulation.
 - `ModelEMA`: exponential moving average of the weights with YOLOv5's ramp.
+- `freeze_prefixes`, `freeze_parameters`: YOLOv5's ``--freeze``, parameters kept at their
+  initial values (``requires_grad=False``, so `parameter_groups` leaves them out of the
+  optimiser).
 """
 
 from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +41,8 @@ GROUP_NAMES = ("bias", "weight", "norm")
 #: Fewest warm-up iterations when warm-up is on (YOLOv5: 100; ``module.warmup_min_iters``).
 MIN_WARMUP_ITERS: int = module_defaults()["warmup_min_iters"]
 OPTIMIZERS = ("SGD", "Adam", "AdamW")
+#: The detector's parts, in forward order: what ``module.freeze`` names and ``+`` joins.
+MODEL_PARTS = ("backbone", "neck", "head")
 LR_SCHEDULES = ("linear", "cosine")
 
 _NORM_TYPES = tuple(
@@ -330,8 +335,10 @@ class ModelEMA(nn.Module):
     ``ema = d * ema + (1 - d) * model`` with ``d = decay * (1 - exp(-updates / tau))``, so early
     averages follow the model closely. Entries named in ``copy_names`` (by their last name
     component; the anchors and strides by default) are constants of the model and are copied
-    instead, so anchors set after the EMA was made reach it exactly. Integer buffers such as
-    BatchNorm's ``num_batches_tracked`` keep their copied values.
+    instead, so anchors set after the EMA was made reach it exactly; so are the entries named
+    in ``frozen`` (the parameters of `freeze_parameters`, which thereby stay bit-identical in
+    the EMA; YOLOv5 averages them, which keeps them up to float rounding). Integer buffers
+    such as BatchNorm's ``num_batches_tracked`` keep their copied values.
 
     The averaged model lives in ``self.module``, stays in eval mode (``train()`` does not
     change it), has no gradients and is what ``forward`` runs. ``state_dict`` holds
@@ -343,6 +350,7 @@ class ModelEMA(nn.Module):
         tau: Ramp constant in updates.
         updates: Updates already done (when resuming without a state dict).
         copy_names: Entry names copied instead of averaged.
+        frozen: Full entry names (``backbone.stem.conv.weight``) copied instead of averaged.
     """
 
     updates: Tensor
@@ -354,6 +362,7 @@ class ModelEMA(nn.Module):
         tau: float = 2000.0,
         updates: int = 0,
         copy_names: Sequence[str] = ("anchors", "stride", "strides"),
+        frozen: Collection[str] = (),
     ) -> None:
         super().__init__()
         self.module = copy.deepcopy(unwrap_model(model))
@@ -362,6 +371,7 @@ class ModelEMA(nn.Module):
         self.decay = float(decay)
         self.tau = float(tau)
         self.copy_names = frozenset(copy_names)
+        self.frozen = frozenset(frozen)
         self.register_buffer("updates", torch.tensor(int(updates), dtype=torch.int64))
         self.train(False)
 
@@ -404,7 +414,7 @@ class ModelEMA(nn.Module):
         key = tuple(state)
         if getattr(self, "_names_key", None) != key:
             floats = [name for name, value in state.items() if value.dtype.is_floating_point]
-            copy = [n.rsplit(".", 1)[-1] in self.copy_names for n in floats]
+            copy = [n.rsplit(".", 1)[-1] in self.copy_names or n in self.frozen for n in floats]
             averaged = [n for n, c in zip(floats, copy, strict=True) if not c]
             self._names = (averaged, [n for n, c in zip(floats, copy, strict=True) if c])
             self._names_key = key
@@ -418,3 +428,151 @@ class ModelEMA(nn.Module):
         """Keeps the averaged model in eval mode whatever ``mode`` is."""
         del mode
         return super().train(False)
+
+
+# ------------------------------------------------------------------------------- freezing
+
+
+def _has_parameters(module: nn.Module) -> bool:
+    return next(module.parameters(), None) is not None
+
+
+def part_units(model: nn.Module, part: str) -> list[str]:
+    """The units of a part of the detector: its children, a container's entries each one.
+
+    A ``ModuleDict``/``ModuleList`` child (CSPDarknet's ``stages``, DenseNet's ``blocks``) is
+    split into its entries; children without parameters are left out. Registration order.
+
+    Args:
+        model: The detector.
+        part: ``"backbone"``, ``"neck"`` or ``"head"``.
+
+    Returns:
+        Module paths, e.g. ``["backbone.stem", "backbone.stages.p2", ...]``.
+    """
+    units = []
+    for name, child in model.get_submodule(part).named_children():
+        entries = (
+            [(f"{name}.{k}", c) for k, c in child.named_children()]
+            if isinstance(child, nn.ModuleDict | nn.ModuleList)
+            else [(name, child)]
+        )
+        units += [f"{part}.{k}" for k, c in entries if _has_parameters(c)]
+    return units
+
+
+@torch.no_grad()
+def backbone_units(model: nn.Module) -> list[str]:
+    """The backbone's units (`part_units`) in the order its forward runs them.
+
+    The order is that of one forward of a zero image (eval mode, so BatchNorm statistics do
+    not move; every module's mode is restored): CSPDarknet's ``stem, stages.p2, ..., p5``,
+    DenseNet's ``stem, blocks.0, transitions.0, blocks.1, ...``.
+    """
+    backbone = model.get_submodule("backbone")
+    units = part_units(model, "backbone")
+    seen: list[str] = []
+    hooks = [model.get_submodule(u).register_forward_pre_hook(_recorder(seen, u)) for u in units]
+    modes = {m: m.training for m in backbone.modules()}
+    side = 2 * int(getattr(model, "size_divisibility", 32))
+    param = next(backbone.parameters())
+    try:
+        backbone.eval()
+        backbone(torch.zeros(1, 3, side, side, dtype=param.dtype, device=param.device))
+    finally:
+        for hook in hooks:
+            hook.remove()
+        for module, mode in modes.items():
+            module.training = mode
+    return seen + [u for u in units if u not in seen]
+
+
+def _recorder(seen: list[str], unit: str) -> Callable[..., None]:
+    """A forward pre-hook that appends ``unit`` to ``seen`` on its first call."""
+
+    def hook(*_: Any) -> None:
+        if unit not in seen:
+            seen.append(unit)
+
+    return hook
+
+
+def freeze_prefixes(model: nn.Module, spec: Any) -> list[str]:
+    """The module prefixes that ``module.freeze`` names (YOLOv5's ``--freeze``).
+
+    Args:
+        model: The detector (``backbone``, ``neck``, ``head``).
+        spec: None, False or 0: nothing. An int ``N``: the backbone's first ``N`` units in
+            forward order (`backbone_units`; YOLOv5's ``--freeze 10``, its backbone, is
+            CSPDarknet's 5 units). A string: parts or module paths joined by ``+``
+            (``"backbone"``, ``"backbone+neck"``). A list: module paths
+            (``["backbone.stem", "backbone.stages.p2"]``).
+
+    Returns:
+        Module paths, each of a module holding parameters.
+
+    Raises:
+        ConfigError: One line for a spec of another kind, a count beyond the backbone's units,
+            or a path that names no module with parameters (it lists the valid prefixes).
+    """
+    if spec is None or spec is False or (isinstance(spec, int) and spec == 0):
+        return []
+    if isinstance(spec, bool) or (isinstance(spec, int) and spec < 0):
+        raise ConfigError(
+            f"module.freeze={spec}: give a number of backbone units, backbone, backbone+neck "
+            "or a list of module prefixes (null: nothing)"
+        )
+    if isinstance(spec, int):
+        units = backbone_units(model)
+        if spec > len(units):
+            raise ConfigError(
+                f"module.freeze={spec}: the backbone has {len(units)} units ({', '.join(units)})"
+            )
+        return units[:spec]
+    if isinstance(spec, str):
+        prefixes = [p.strip() for p in spec.split("+")]
+    elif isinstance(spec, Sequence):
+        prefixes = [str(p).strip() for p in spec]
+    else:
+        raise ConfigError(f"module.freeze={spec!r}: expected null, a number, a string or a list")
+    for prefix in prefixes:
+        _check_prefix(model, prefix)
+    return prefixes
+
+
+def _check_prefix(model: nn.Module, prefix: str) -> None:
+    """Raises a one-line `ConfigError` unless ``prefix`` names a module holding parameters."""
+    modules = dict(model.named_modules())
+    if prefix and prefix in modules and _has_parameters(modules[prefix]):
+        return
+    valid = [u for part in MODEL_PARTS for u in (part, *part_units(model, part))]
+    raise ConfigError(
+        f"module.freeze: {prefix!r} names no module with parameters; valid prefixes: "
+        f"{', '.join(valid)} (or a module inside them)"
+    )
+
+
+def freeze_parameters(model: nn.Module, prefixes: Sequence[str]) -> list[str]:
+    """Sets ``requires_grad=False`` on every parameter under ``prefixes`` (YOLOv5's freeze).
+
+    Frozen parameters get no gradient, so `parameter_groups` leaves them out of the optimiser
+    (no weight decay, no momentum moves them). BatchNorm layers among them stay in train
+    mode: their running statistics still update, as in YOLOv5.
+
+    Args:
+        model: The detector.
+        prefixes: Module paths from `freeze_prefixes`.
+
+    Returns:
+        The names of the frozen parameters (``model.named_parameters`` order).
+
+    Raises:
+        ConfigError: If nothing would be left to train.
+    """
+    params = dict(model.named_parameters())
+    frozen = [n for n in params if any(n.startswith(f"{prefix}.") for prefix in prefixes)]
+    if frozen and len(frozen) == len(params):
+        raise ConfigError(f"module.freeze={'+'.join(prefixes)} freezes every parameter")
+    for name in frozen:
+        params[name].requires_grad_(False)
+    return frozen

@@ -50,6 +50,13 @@ IGNORED = {
         "profiler",
     },
 }
+#: Options that are off by default, left out of the fingerprint while they hold an off value:
+#: a run with the option off trains as one from before the option existed, and has its
+#: fingerprint (``module.freeze``: null, 0 or [] freezes nothing; ``data.single_cls``: false).
+OFF_VALUES: dict[str, dict[str, tuple[Any, ...]]] = {
+    "module": {"freeze": (None, 0, [])},
+    "data": {"single_cls": (False,)},
+}
 #: Keys that hold file locations: a dataset's path names the data; everything else is a place.
 PATH_KEYS = {"paths", "output_dir", "runs_dir", "default_root_dir", "predict_source"}
 LIBRARIES = ("torch", "torchvision", "lightning", "numpy")
@@ -63,6 +70,13 @@ def _plain(value: Any) -> Any:
     return value
 
 
+def _left_out(node: str, key: str, value: Any) -> bool:
+    """Whether ``node.key`` stays out of the fingerprint (`IGNORED`, or `OFF_VALUES` when off)."""
+    if key in IGNORED.get(node, set()):
+        return True
+    return value in OFF_VALUES.get(node, {}).get(key, ())
+
+
 def fingerprint_values(config: Mapping[str, Any]) -> dict[str, Any]:
     """The plain values of a composed training config that change training.
 
@@ -70,7 +84,8 @@ def fingerprint_values(config: Mapping[str, Any]) -> dict[str, Any]:
     cache), module and trainer (without display and logging settings) nodes, and the image
     size, batch sizes and initial weights. Left out: the seed (recorded beside the
     fingerprint), tags, paths, loggers, callbacks, the test after fit and its latency
-    settings, worker counts, and the training step's speed settings.
+    settings, worker counts, the training step's speed settings, and options at their off
+    value (`OFF_VALUES`).
 
     Args:
         config: A resolved ``train`` config as plain containers.
@@ -82,7 +97,7 @@ def fingerprint_values(config: Mapping[str, Any]) -> dict[str, Any]:
     for key in FINGERPRINT_KEYS:
         node = config.get(key)
         if isinstance(node, Mapping):
-            node = {k: v for k, v in node.items() if k not in IGNORED.get(key, set())}
+            node = {k: v for k, v in node.items() if not _left_out(key, k, v)}
         values[key] = _plain(node)
     for key in FINGERPRINT_SCALARS:
         values[key] = _plain(config.get(key))

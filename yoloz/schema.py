@@ -129,6 +129,7 @@ class ModuleSchema:
     autoanchor: Any  # true, false, "check", "force" or "off" (OmegaConf has no bool | str)
     anchor_generations: int
     anchor_init: str
+    freeze: Any  # null, a number of backbone units, "backbone", "backbone+neck" or prefixes
     channels_last: Any  # true, false or "auto"
     compile: Any  # true, false or "auto"
     optimizer_impl: str

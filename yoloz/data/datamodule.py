@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import os
@@ -15,6 +16,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from yoloz.checkpoint import to_plain
+from yoloz.classes import single_class_name
 from yoloz.data.augment import FilterCounts
 from yoloz.data.cache import cache_mode
 from yoloz.data.dataset import ImageFolderDataset, YoloDataset, collate
@@ -86,6 +88,23 @@ class TrainSampler(DistributedSampler):
         for j, position in enumerate(super().__iter__()):
             if j >= skip:
                 yield epoch, int(position)
+
+
+def single_class_index(index: SplitIndex) -> SplitIndex:
+    """A copy of a split's index with every label's class set to 0 (``single_cls``).
+
+    Args:
+        index: The scanned split; its arrays are not modified.
+
+    Returns:
+        The same images and shapes, labels float32 ``[n_i, 5]`` with column 0 all zero.
+    """
+    labels = []
+    for rows in index.labels:
+        rows = rows.copy()
+        rows[:, 0] = 0
+        labels.append(rows)
+    return dataclasses.replace(index, labels=labels)
 
 
 def resume_position(trainer: L.Trainer | None) -> tuple[int, int]:
@@ -171,6 +190,10 @@ class YoloDataModule(L.LightningDataModule):
         val_batch_size: Evaluation batch size; default ``batch_size``.
         rect_val: Evaluate batches of similar aspect ratio at their stride-aligned shape instead
             of padding every image to a square.
+        single_cls: Train and evaluate every class as one (YOLOv5's ``--single-cls``): every
+            split's labels get class 0 and `class_names` is one name
+            (`yoloz.classes.single_class_name`: ``cone`` for cone classes, else ``object``),
+            so the model, the loss, validation, the test and its metrics see one class.
         cache_images: Cache the resized training images: ``"ram"`` (or True), ``"disk"``
             (``.npy`` files under ``yoloz.paths.cache_dir()/images``, never beside the data) or
             False/None (decode every time); see `yoloz.data.cache`.
@@ -203,6 +226,7 @@ class YoloDataModule(L.LightningDataModule):
         hyp: Mapping[str, Any] | None = None,
         val_batch_size: int | None = None,
         rect_val: bool = True,
+        single_cls: bool = False,
         cache_images: bool | str | None = False,
         pin_memory: bool = True,
         persistent_workers: bool = True,
@@ -229,6 +253,7 @@ class YoloDataModule(L.LightningDataModule):
         self.num_workers = int(num_workers)
         self.hyp = complete_hyp(hyp)
         self.rect_val = rect_val
+        self.single_cls = bool(single_cls)
         self.cache_images = cache_mode(cache_images)
         self.reduced_decode = bool(reduced_decode)
         self.pin_memory = pin_memory
@@ -263,20 +288,25 @@ class YoloDataModule(L.LightningDataModule):
 
     @property
     def num_classes(self) -> int:
-        """Number of classes (available before ``setup``)."""
-        return self.config.num_classes
+        """Number of classes (available before ``setup``; 1 with ``single_cls``)."""
+        return len(self.class_names)
 
     @property
     def class_names(self) -> list[str]:
-        """Class names, index = class id (available before ``setup``)."""
-        return list(self.config.names)
+        """Class names, index = class id (available before ``setup``).
+
+        With ``single_cls``, the one name of `yoloz.classes.single_class_name`.
+        """
+        names = list(self.config.names)
+        return [single_class_name(names)] if self.single_cls else names
 
     def split_index(self, split: str) -> SplitIndex:
-        """The validated content of a split (scanned on first use)."""
+        """The validated content of a split (scanned on first use; class 0 with ``single_cls``)."""
         if split not in self._indexes:
-            self._indexes[split] = scan_split(
+            index = scan_split(
                 self.config, split, use_cache=self.scan_cache, progress=self.progress
             )
+            self._indexes[split] = single_class_index(index) if self.single_cls else index
         return self._indexes[split]
 
     def train_box_sizes(self) -> np.ndarray:

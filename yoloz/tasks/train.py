@@ -21,7 +21,7 @@ from lightning.pytorch.callbacks import Callback, ModelSummary, ProgressBar
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-from yoloz.callbacks import AutoAnchor, LatencyCallback
+from yoloz.callbacks import AutoAnchor, LatencyCallback, RunCheckpoint
 from yoloz.callbacks.csv_history import CSVHistory
 from yoloz.callbacks.interrupt import InterruptCheckpoint
 from yoloz.callbacks.progress import EpochProgressBar
@@ -180,15 +180,41 @@ def resume_command(ckpt: Path) -> str:
     return f"yoloz-train resume={ckpt}"
 
 
+def period_checkpoint(out_dir: Path, save_period: int) -> RunCheckpoint | None:
+    """``epoch<E>.ckpt`` after every ``save_period``-th epoch, all kept (YOLOv5's --save-period).
+
+    ``E`` is the 0-based index of the epoch just trained, as in YOLOv5's ``epoch{epoch}.pt``;
+    the files are written after epochs ``save_period - 1``, ``2 * save_period - 1``, ...
+    (Lightning's ``every_n_epochs``; YOLOv5 saves after epochs 0, ``save_period``, ...).
+
+    Returns:
+        The checkpoint callback, or None when ``save_period < 1`` (off).
+    """
+    if save_period < 1:
+        return None
+    return RunCheckpoint(
+        dirpath=out_dir,
+        filename="epoch{epoch}",
+        monitor=None,
+        save_top_k=-1,
+        every_n_epochs=save_period,
+        auto_insert_metric_name=False,
+        enable_version_counter=False,
+    )
+
+
 def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -> list[Any]:
     """The configured callbacks plus the run's own.
 
-    The run's own: config and anchors files, the CSV history, the interrupt checkpoint and,
+    The run's own: the ``save_period`` checkpoints (`period_checkpoint`), config and anchors
+    files, the CSV history, the interrupt checkpoint and,
     with the progress bar enabled and none configured, `EpochProgressBar`; with the model
     summary enabled and none configured, `DetectorSummary` (Lightning rejects a summary
     callback under ``trainer.enable_model_summary=false``).
     """
     callbacks = instantiate_group(cfg.get("callbacks"))
+    periodic = period_checkpoint(out_dir, int(cfg.get("save_period", -1)))
+    callbacks += [periodic] if periodic is not None else []
     callbacks.append(RunFolderCallback(out_dir, resolved))
     callbacks.append(AutoAnchor(dirpath=out_dir))
     callbacks.append(CSVHistory())

@@ -157,7 +157,7 @@ def test_stride_is_the_callers_and_required():
     with open_dict(cfg):
         cfg.data.synthetic = SMALL
     built = build_datamodule(cfg, batch_size=2)
-    assert built.stride == size_divisibility(cfg.model) == 32
+    assert built.stride == size_divisibility(cfg.model) == 16  # yoloz_n computes no P5
 
 
 def test_missing_data_yaml_is_a_dataset_error(tmp_path):

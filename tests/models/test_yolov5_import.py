@@ -369,19 +369,28 @@ def test_a_yolov5_model_yoloz_cannot_import_is_named_too(tmp_path, monkeypatch):
     assert "1 layers; only the P3-P5 detection models" in message
 
 
-def test_commands_name_a_yolov5_file_in_one_line(tmp_path, monkeypatch, source_model, run_command):
+def test_commands_name_a_yolov5_file_in_one_line(tmp_path, monkeypatch, source_model):
+    import shutil
+    import subprocess
+
+    import cv2
+
     path = tmp_path / "yolov5n.pt"
     write_yolov5_file(path, source_model, monkeypatch)
     image = tmp_path / "image.jpg"
-    import cv2
-
     cv2.imwrite(str(image), np.zeros((64, 64, 3), np.uint8))
     for command, args in (
         ("yoloz-detect", [f"ckpt={path}", f"source={image}"]),
         ("yoloz-test", [f"ckpt={path}"]),
         ("yoloz-export", [f"ckpt={path}"]),
     ):
-        status, _, err = run_command(command, *args)
+        # through the console script, in its own process: what a user runs
+        script = shutil.which(command)
+        assert script is not None, command
+        done = subprocess.run(
+            [script, *args], cwd=tmp_path, capture_output=True, text=True, timeout=300
+        )
+        status, err = done.returncode, done.stderr
         lines = err.strip().splitlines()
         assert status == 2 and lines[-1].startswith(f"error: {path}: a YOLOv5 checkpoint"), err
         assert "init_from=" in lines[-1] and "python -m yoloz.loading" in lines[-1]

@@ -127,6 +127,22 @@ def step_wait_share(dm: YoloDataModule, preset: str, steps: int) -> tuple[float,
     return wait, compute, wait / max(wait + compute, 1e-12)
 
 
+def data_module(
+    args: argparse.Namespace, data: Path, stride: int, cache: str, workers: int
+) -> YoloDataModule:
+    """The benchmark's data module: ``--img-size``, ``--batch-size``, the cache and workers."""
+    return YoloDataModule(
+        str(data),
+        img_size=args.img_size,
+        stride=stride,
+        batch_size=args.batch_size,
+        num_workers=workers,
+        cache_images=None if cache == "none" else cache,
+        reduced_decode=args.reduced_decode,
+        progress=False,
+    )
+
+
 def endless_batches(dm: YoloDataModule) -> Iterator[dict[str, Any]]:
     """The data module's training batches, epoch after epoch (its workers persist)."""
     while True:
@@ -162,15 +178,7 @@ def fed_step_times(args: argparse.Namespace, data: Path) -> None:
     step: Callable[[dict[str, Any]], None] | None = None
     for cache in args.cache:
         for workers in args.workers:
-            dm = YoloDataModule(
-                str(data),
-                img_size=args.img_size,
-                stride=stride,
-                batch_size=args.batch_size,
-                num_workers=workers,
-                cache_images=None if cache == "none" else cache,
-                progress=False,
-            )
+            dm = data_module(args, data, stride, cache, workers)
             dm.setup("fit")
             step = step or make_step(preset, dm)
             name = f"cache {cache}, {workers} workers"
@@ -209,16 +217,7 @@ def throughput(args: argparse.Namespace, data: Path) -> None:
     last: YoloDataModule | None = None
     for cache in args.cache:
         for workers in args.workers:
-            dm = YoloDataModule(
-                str(data),
-                img_size=args.img_size,
-                stride=stride,
-                batch_size=args.batch_size,
-                num_workers=workers,
-                cache_images=None if cache == "none" else cache,
-                reduced_decode=args.reduced_decode,
-                progress=False,
-            )
+            dm = data_module(args, data, stride, cache, workers)
             start = time.perf_counter()
             dm.setup("fit")
             setup_s = time.perf_counter() - start
@@ -232,16 +231,7 @@ def throughput(args: argparse.Namespace, data: Path) -> None:
             last = dm
     print(f"        {machine_line()}")
     if args.model.lower() != "none" and last is not None:
-        dm = YoloDataModule(
-            str(data),
-            img_size=args.img_size,
-            stride=stride,
-            batch_size=args.batch_size,
-            num_workers=2,
-            cache_images=None if args.cache[-1] == "none" else args.cache[-1],
-            reduced_decode=args.reduced_decode,
-            progress=False,
-        )
+        dm = data_module(args, data, stride, args.cache[-1], 2)
         dm.setup("fit")
         wait, compute, share = step_wait_share(dm, args.model, args.steps)
         print(

@@ -219,6 +219,7 @@ def test_a_tiny_fit_prints_no_lightning_tips_or_expected_warnings(
     importlib.util.find_spec("hydra_plugins.hydra_joblib_launcher") is None,
     reason="hydra-joblib-launcher missing: pip install -e '.[sweeps]'",
 )
+@pytest.mark.slow  # a two-job joblib sweep: each worker process imports torch and trains
 def test_sweep_worker_processes_print_no_expected_warnings(tmp_path, tiny_overrides):
     args = [
         *tiny_overrides,

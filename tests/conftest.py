@@ -164,9 +164,19 @@ def _logging_restored() -> Iterator[None]:
     """Puts back every logger's handlers, level and disabled flag as they were before."""
     loggers = [logging.getLogger(), *map(logging.getLogger, list(logging.root.manager.loggerDict))]
     saved = [(lg, lg.handlers[:], lg.level, lg.disabled, lg.propagate) for lg in loggers]
+    # a handler's stream too: a progress bar may wrap the stream of a console handler
+    streams = [
+        (handler, handler.stream)
+        for lg in loggers
+        for handler in lg.handlers
+        if type(handler) is logging.StreamHandler
+    ]
     try:
         yield
     finally:
+        for handler, stream in streams:
+            if handler.stream is not stream:
+                handler.setStream(stream)
         for lg, handlers, level, disabled, propagate in saved:
             lg.handlers[:] = handlers
             lg.setLevel(level)

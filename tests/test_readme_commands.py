@@ -307,7 +307,8 @@ def assert_composed(arguments: Sequence[str], cfg: dict[str, Any]) -> None:
     if keys & set(NOT_QUICKSTART):
         return
     experiment, model, img_size, epochs = QUICKSTART[machine()]
-    assert cfg["hydra"]["runtime"]["choices"]["experiment"] == experiment
+    chosen = cfg["hydra"]["runtime"]["choices"]["experiment"]
+    assert chosen == experiment, f"a line without {NOT_QUICKSTART} composes {chosen}"
     if "model" not in keys:
         assert cfg["hydra"]["runtime"]["choices"]["model"] == model
     if "img_size" not in keys:

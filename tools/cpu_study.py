@@ -201,12 +201,18 @@ def run_job(job: Job, work: Path) -> int:
         log.flush()
         code = subprocess.call([sys.executable, *command], stdout=log, stderr=log, cwd=ROOT)
     if code == 0 and (run_dir / "results.json").is_file():
-        target = REPORT_RUNS / job.name
-        target.mkdir(parents=True, exist_ok=True)
-        for name in KEPT_FILES:
-            if (run_dir / name).is_file():
-                shutil.copy2(run_dir / name, target / name)
+        keep_small_files(run_dir, job)
     return code
+
+
+def keep_small_files(run_dir: Path, job: Job) -> Path:
+    """Copies a finished run's `KEPT_FILES` into the report folder; returns that folder."""
+    target = REPORT_RUNS / job.name
+    target.mkdir(parents=True, exist_ok=True)
+    for name in KEPT_FILES:
+        if (run_dir / name).is_file():
+            shutil.copy2(run_dir / name, target / name)
+    return target
 
 
 def adopt_run(job: Job, source: Path, work: Path, tmp: Path) -> Path:
@@ -224,12 +230,11 @@ def adopt_run(job: Job, source: Path, work: Path, tmp: Path) -> Path:
     import yaml
     from omegaconf import OmegaConf
 
-    from yoloz.callbacks import LatencyCallback
     from yoloz.loading import load_module
     from yoloz.provenance import training_fingerprint
     from yoloz.tasks.api import compose_config
     from yoloz.tasks.build import build_datamodule
-    from yoloz.tasks.test import run_test
+    from yoloz.tasks.train import test_after_fit
 
     best, saved = source / "best.ckpt", source / "config.yaml"
     if not best.is_file() or not saved.is_file():
@@ -246,27 +251,14 @@ def adopt_run(job: Job, source: Path, work: Path, tmp: Path) -> Path:
         if (source / name).is_file():
             shutil.copy2(source / name, run_dir / name)
     cfg = OmegaConf.create(trained)
+    for key in ("latency_images", "latency_warmup"):  # the job's test settings
+        cfg[key] = wanted[key]
     module = load_module(best)
     datamodule = build_datamodule(cfg, int(cfg.batch_size), module.model.size_divisibility)
     datamodule.prepare_data()
     datamodule.setup("fit")
-    latency = LatencyCallback(
-        num_images=int(wanted["latency_images"]), warmup=int(wanted["latency_warmup"])
-    )
-    run_test(
-        module,
-        datamodule,
-        cfg.trainer,
-        run_dir,
-        config=trained,
-        callbacks=[latency],
-        training_config=trained,
-    )
-    target = REPORT_RUNS / job.name
-    target.mkdir(parents=True, exist_ok=True)
-    for name in KEPT_FILES:
-        if (run_dir / name).is_file():
-            shutil.copy2(run_dir / name, target / name)
+    test_after_fit(cfg, module, datamodule, run_dir)
+    target = keep_small_files(run_dir, job)
     (target / "adopted_from.txt").write_text(f"{source.resolve()}\n")
     return target
 

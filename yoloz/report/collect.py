@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from yoloz.errors import YolozError
+from yoloz.checkpoint import read_anchors_yaml
+from yoloz.errors import ConfigError, YolozError
 from yoloz.metrics.keys import (
     MAP,
     MAP50,
@@ -220,8 +221,11 @@ def _total_latency(results: Mapping[str, Any]) -> float:
 LATENCY_FILE = "latency.json"
 
 
-def _latency_record(path: Path, results: Mapping[str, Any]) -> Mapping[str, Any]:
+def _latency_record(path: Path, results: Mapping[str, Any]) -> tuple[Mapping[str, Any], bool]:
     """The latency the report uses: ``latency.json`` beside the results if any, else the run's.
+
+    Returns:
+        ``(record, retimed)``: the record, and whether it is the ``latency.json`` one.
 
     Raises:
         ReportError: If ``latency.json`` is unreadable or not a mapping.
@@ -234,9 +238,9 @@ def _latency_record(path: Path, results: Mapping[str, Any]) -> Mapping[str, Any]
             raise ReportError(f"{retimed}: not a readable latency file ({exc})") from None
         if not isinstance(record, Mapping):
             raise ReportError(f"{retimed}: not a readable latency file (not a mapping)")
-        return record
+        return record, True
     latency = results.get("latency")
-    return latency if isinstance(latency, Mapping) else {}
+    return (latency if isinstance(latency, Mapping) else {}), False
 
 
 def load_results(path: Path) -> dict[str, Any]:
@@ -280,7 +284,7 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         raise ReportError(f"{path}: metric {missing[0]!r} missing")
     values = {key: _number(metrics.get(key)) for key in METRIC_KEYS}
     img_size = results.get("img_size", config.get("img_size"))
-    latency = _latency_record(path, results)
+    latency, retimed = _latency_record(path, results)
     values.update(
         {
             "img_size": _number(img_size),
@@ -305,7 +309,9 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         fingerprint=origin.get("fingerprint") or training_fingerprint(config) or "",
         commit=code_label(origin.get("code")),
         latency_under_load=latency.get("under_load") is True,
-        latency_source=_latency_source(path, values[LATENCY_INFERENCE]),
+        latency_source=(
+            "" if math.isnan(values[LATENCY_INFERENCE]) else "retimed" if retimed else "in-run"
+        ),
         pool_key=pool_key(config, path.parent / ANCHORS_FILE),
         subset_names=tuple(str(n) for n in subset) if isinstance(subset, list) else (),
     )
@@ -316,15 +322,16 @@ ANCHORS_FILE = "anchors.yaml"
 
 
 def trained_anchors(path: Path) -> list | None:
-    """The ``anchors`` list of an ``anchors.yaml`` (pixels per level); None when unusable."""
-    import yaml
+    """The anchors of an ``anchors.yaml`` as nested lists of pixels; None when unusable.
 
-    try:
-        record = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError):
+    Read by `yoloz.checkpoint.read_anchors_yaml`, the reader training's own files are read with.
+    """
+    if not path.is_file():
         return None
-    anchors = record.get("anchors") if isinstance(record, Mapping) else None
-    return anchors if isinstance(anchors, list) and anchors else None
+    try:
+        return read_anchors_yaml(path).tolist()
+    except ConfigError:
+        return None
 
 
 def pool_key(config: Mapping[str, Any], anchors_file: Path) -> str:
@@ -335,12 +342,6 @@ def pool_key(config: Mapping[str, Any], anchors_file: Path) -> str:
     if anchors is not None and isinstance(config.get("model"), Mapping):
         config = {**config, "model": {**config["model"], "anchors": anchors}}
     return training_fingerprint(config) or ""
-
-
-def _latency_source(path: Path, inference_ms: float) -> str:
-    if math.isnan(inference_ms):
-        return ""
-    return "retimed" if (path.parent / LATENCY_FILE).is_file() else "in-run"
 
 
 def code_label(code: Any) -> str:

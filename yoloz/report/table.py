@@ -117,7 +117,13 @@ class Row:
     @property
     def in_run_latency(self) -> bool:
         """Whether a run's latency comes from its own test step (not re-timed)."""
-        return any(run.latency_source == "in-run" for run in self.runs)
+        return self.latency_source == "in-run"
+
+    @property
+    def latency_source(self) -> str:
+        """``in-run`` when any run's latency is, else ``retimed`` if any has one, else ""."""
+        sources = {run.latency_source for run in self.runs}
+        return next((kind for kind in ("in-run", "retimed") if kind in sources), "")
 
     @property
     def n(self) -> int:
@@ -606,9 +612,7 @@ def ablation_csv(rows: Sequence[Row], use_subset: bool) -> str:
         record: list = [row.scale, row.img_size, row.variant, row.n]
         for key in keys:
             record += [row.mean[key], row.std[key], ratio(row, base.get(row.setting), key)]
-        record += [
-            "in-run" if row.in_run_latency else "retimed" if row.count(LATENCY_INFERENCE) else ""
-        ]
+        record += [row.latency_source]
         record += [row.mean[LATENCY_TOTAL], row.std[LATENCY_TOTAL]]
         record += [row.mean["params"], row.mean["gflops"]]
         record += [recipe_membership(row.variant, row.scale), ";".join(r.name for r in row.runs)]

@@ -250,6 +250,36 @@ def after_fit_test_settings(cfg: DictConfig) -> tuple[Any, int, int]:
     return trainer_cfg, images, warmup
 
 
+def test_after_fit(
+    cfg: DictConfig, module: YoloZModule, datamodule: Any, out_dir: Path
+) -> dict[str, Any]:
+    """Tests a trained module as the train command does after fit; writes ``results.json``.
+
+    The test split of ``datamodule``, the run's trainer and latency settings
+    (`after_fit_test_settings`), the run's config as both the results' config and the training
+    config of their provenance.
+
+    Returns:
+        The results written to ``out_dir/results.json`` (`yoloz.tasks.test.run_test`).
+    """
+    resolved = to_plain(cfg)
+    test_trainer, images, warmup = after_fit_test_settings(cfg)
+    latency = LatencyCallback(
+        num_images=images,
+        warmup=warmup,
+        channels_last=bool(cfg.get("latency_channels_last", False)),
+    )
+    return run_test(
+        module,
+        datamodule,
+        test_trainer,
+        out_dir,
+        config=resolved,
+        callbacks=[latency, *test_progress_bar(cfg)],
+        training_config=resolved,
+    )
+
+
 def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
     """Trains with a composed config, then tests the best checkpoint.
 
@@ -305,21 +335,7 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
         test_module = YoloZModule.load_from_checkpoint(best) if best is not None else module
         if best is None:
             log.warning("no best.ckpt (no validation ran): testing the final weights")
-        test_trainer, images, warmup = after_fit_test_settings(cfg)
-        latency = LatencyCallback(
-            num_images=images,
-            warmup=warmup,
-            channels_last=bool(cfg.get("latency_channels_last", False)),
-        )
-        results = run_test(
-            test_module,
-            datamodule,
-            test_trainer,
-            out_dir,
-            config=resolved,
-            callbacks=[latency, *test_progress_bar(cfg)],
-            training_config=resolved,
-        )
+        results = test_after_fit(cfg, test_module, datamodule, out_dir)
     say(f"Results saved to {out_dir}")
     return {
         "run_dir": str(out_dir),

@@ -171,9 +171,15 @@ def _logging_restored() -> Iterator[None]:
         for handler in lg.handlers
         if type(handler) is logging.StreamHandler
     ]
+    # Hydra's job logging (``logging.config.dictConfig``) closes every handler in the process;
+    # in a process of its own a command would find none of the handlers earlier tests left
+    # (absl's closes a stream it was given, such as a capture of an earlier test).
+    earlier_handlers = logging._handlerList[:]
+    del logging._handlerList[:]
     try:
         yield
     finally:
+        logging._handlerList[:0] = earlier_handlers
         for handler, stream in streams:
             if handler.stream is not stream:
                 handler.setStream(stream)

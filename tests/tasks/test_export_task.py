@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import io
+import logging
 from pathlib import Path
 
 import pytest
@@ -41,3 +43,24 @@ def test_a_preset_export_creates_its_export_folder_only(tmp_path, run_command):
         f"runs/export/{folder.name}/metadata.yaml",
         f"runs/export/{folder.name}/model.onnx",
     ]
+
+
+class _ClosingHandler(logging.StreamHandler):
+    """A handler that closes its stream on ``close`` (as absl's does with a stream it was given)."""
+
+    def close(self) -> None:
+        self.stream.close()
+        super().close()
+
+
+def test_a_command_leaves_the_handlers_of_earlier_code_open(tmp_path, run_command):
+    stream = io.StringIO()
+    handler = _ClosingHandler(stream)
+    logger = logging.getLogger("yoloz-test-earlier-library")
+    logger.addHandler(handler)
+    try:
+        status, _, err = run_command("yoloz-export", "model=yolov5_n", "img_size=64", "check=false")
+        assert status == 0, err
+        assert not stream.closed
+    finally:
+        logger.removeHandler(handler)

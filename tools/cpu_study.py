@@ -196,7 +196,8 @@ def run_job(job: Job, work: Path) -> int:
     else:
         command = ["-m", "yoloz.cli.train", *job.overrides(), f"hydra.run.dir={run_dir}"]
     run_dir.mkdir(parents=True, exist_ok=True)
-    with (run_dir / "train.log").open("a") as log:
+    # the command's console; Hydra's own train.log beside it already holds the log records
+    with (run_dir / "console.log").open("a") as log:
         log.write(f"\n$ python {' '.join(command)}\n")
         log.flush()
         code = subprocess.call([sys.executable, *command], stdout=log, stderr=log, cwd=ROOT)

@@ -99,6 +99,11 @@ SEEDS = (0, 1, 2)
 CURVE = {256: SEEDS, 416: SEEDS, 640: (0,)}
 #: The headline pair again at S (same protocol, 256 px).
 SECOND_SCALE = "s"
+#: The ablation runs at 256 px unless the headline pair's gain at this size shows 256 px to be
+#: the unfair one (`ablation_img_size`, the rule of reports/cpu_study/README.md).
+ALTERNATIVE_ABLATION_SIZE = 416
+#: The metric of that rule: the paper's (yellow+blue mAP@0.5).
+RULE_METRIC = "map50_subset"
 
 
 @dataclass(frozen=True)
@@ -135,14 +140,16 @@ def plan() -> list[Job]:
 
     First the choice of lr0 (the baseline at the parity recipe's 0.002, ``lr005`` now, and at
     0.004, seed 0 each, compared on the validation split), then the headline pair's input-size
-    curve (all seeds at 256, then 416, then 640), every ablation variant with three seeds at
-    256, the pair at S. A variant whose composed training equals a headline or S-pair job
-    (``deep`` and ``wide`` at N) is not planned: see `duplicates`.
+    curve (all seeds at 256, then 416, then 640), every ablation variant with three seeds (at
+    `ablation_img_size`, 256 px until the 416 px pair has decided), the pair at S. A variant
+    whose composed training equals a headline or S-pair job (``deep`` and ``wide`` at N) is not
+    planned: see `duplicates`.
     """
     jobs = [Job("lr005", 0), Job("yolov5", 0)]
     for size, seeds in CURVE.items():
         jobs += [Job(v, s, img_size=size) for s in seeds for v in HEADLINE]
-    jobs += [Job(v, s) for s in SEEDS for v in VARIANTS if v not in HEADLINE]
+    size = ablation_img_size() or IMG_SIZE
+    jobs += [Job(v, s, img_size=size) for s in SEEDS for v in VARIANTS if v not in HEADLINE]
     jobs += [Job(v, s, SECOND_SCALE) for s in SEEDS for v in HEADLINE]
     skipped = set(duplicates(jobs))
     unique: list[Job] = []
@@ -157,6 +164,47 @@ def plan() -> list[Job]:
 #: with S's depth, and N and S share depth 0.33, so it is the baseline; ``wide`` at N is N's
 #: depth with S's width, which is YOLOv5 S.
 SAME_AS_AT_N = {"deep": "yolov5", "wide": "yolov5_s"}
+
+
+def pair_gain(img_size: int, runs: Path = REPORT_RUNS) -> tuple[float, float] | None:
+    """YOLO-Z's mean gain in `RULE_METRIC` over the baseline at N and ``img_size``, with its error.
+
+    The error is the standard error of the difference (Welch's denominator, the seed stds of
+    both sides).
+
+    Returns:
+        None until every seed of both sides at that size has its results.
+    """
+    import json
+    import statistics
+
+    sides = []
+    for variant in HEADLINE:
+        files = [runs / Job(variant, s, img_size=img_size).name / "results.json" for s in SEEDS]
+        if not all(f.is_file() for f in files):
+            return None
+        sides.append([json.loads(f.read_text())["metrics"][RULE_METRIC] for f in files])
+    base, yoloz = sides
+    error = (statistics.variance(base) / len(base) + statistics.variance(yoloz) / len(yoloz)) ** 0.5
+    return statistics.fmean(yoloz) - statistics.fmean(base), error
+
+
+def ablation_img_size(runs: Path = REPORT_RUNS) -> int | None:
+    """The ablation's input size by the rule fixed before the 416 px pair ran.
+
+    256 px is the unfair size (and the ablation runs at `ALTERNATIVE_ABLATION_SIZE`) when
+    YOLO-Z's gain there is smaller than at 256 px by more than two standard errors of the
+    difference of the two gains; otherwise 256 px.
+
+    Returns:
+        None while either pair is incomplete.
+    """
+    small, large = pair_gain(IMG_SIZE, runs), pair_gain(ALTERNATIVE_ABLATION_SIZE, runs)
+    if small is None or large is None:
+        return None
+    (gain_small, se_small), (gain_large, se_large) = small, large
+    z = (gain_small - gain_large) / (se_small**2 + se_large**2) ** 0.5
+    return ALTERNATIVE_ABLATION_SIZE if z > 2 else IMG_SIZE
 
 
 def duplicates(jobs: Sequence[Job]) -> dict[str, str]:
@@ -345,9 +393,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{state}  {job.name}  {' '.join(job.overrides())}")
         return 0
     start = time.monotonic()
-    for job in jobs:
-        if is_done(job):
-            continue
+    # planned again after each job: the ablation's input size is decided by finished runs
+    wanted = (lambda j: True) if args.only is None else (lambda j: j.name in args.only)
+    while job := next((j for j in plan() if not is_done(j) and wanted(j)), None):
         minutes = (time.monotonic() - start) / 60
         if args.max_minutes is not None and minutes > args.max_minutes:
             print(f"stopping after {minutes:.0f} min; the rest stays to do", flush=True)
@@ -355,6 +403,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{time.strftime('%H:%M:%S')} start {job.name}", flush=True)
         code = run_job(job, args.work)
         print(f"{time.strftime('%H:%M:%S')} end {job.name} (exit {code})", flush=True)
+        if code != 0:
+            return code
     return 0
 
 

@@ -114,3 +114,45 @@ def test_adopt_refuses_a_run_that_trained_something_else(cpu_study, tmp_path):
         cpu_study.adopt_run(cpu_study.Job("yolov5", 1), source, tmp_path / "work", tmp_path)
     with pytest.raises(SystemExit, match="trained something else than study_lr02-seed2"):
         cpu_study.adopt_run(cpu_study.Job("lr02", 2), source, tmp_path / "work", tmp_path)
+
+
+def _write_pair(cpu_study, runs, img_size, base, yoloz):
+    """results.json files of the headline pair at ``img_size``: one value per seed a side."""
+    for variant, values in (("yolov5", base), ("yoloz", yoloz)):
+        for seed, value in zip(cpu_study.SEEDS, values, strict=True):
+            folder = runs / cpu_study.Job(variant, seed, img_size=img_size).name
+            folder.mkdir(parents=True)
+            (folder / "results.json").write_text(json.dumps({"metrics": {"map50_subset": value}}))
+
+
+def test_the_pair_gain_is_the_difference_of_means_with_welchs_error(cpu_study, tmp_path):
+    assert cpu_study.pair_gain(256, tmp_path) is None
+    _write_pair(cpu_study, tmp_path, 256, [0.59, 0.60, 0.61], [0.70, 0.72, 0.74])
+    gain, error = cpu_study.pair_gain(256, tmp_path)
+    assert gain == pytest.approx(0.12)
+    assert error == pytest.approx((0.01**2 / 3 + 0.02**2 / 3) ** 0.5)
+
+
+@pytest.mark.parametrize(
+    ("yoloz_at_416", "size"),
+    [
+        ([0.66, 0.68, 0.70], 416),  # gain 0.08 against 0.12: z = 0.04 / 0.0168 = 2.4
+        ([0.67, 0.69, 0.71], 256),  # gain 0.09: z = 1.8, within two standard errors
+        ([0.72, 0.74, 0.76], 256),  # a larger gain at 416 px never makes 256 px the unfair one
+    ],
+)
+def test_the_ablation_moves_to_416_px_only_when_the_gain_shrinks_beyond_two_errors(
+    cpu_study, tmp_path, yoloz_at_416, size
+):
+    _write_pair(cpu_study, tmp_path, 256, [0.59, 0.60, 0.61], [0.70, 0.72, 0.74])
+    assert cpu_study.ablation_img_size(tmp_path) is None  # the 416 px pair has not finished
+    _write_pair(cpu_study, tmp_path, 416, [0.59, 0.60, 0.61], yoloz_at_416)
+    assert cpu_study.ablation_img_size(tmp_path) == size
+
+
+def test_the_ablation_jobs_follow_the_rules_size(cpu_study, monkeypatch):
+    monkeypatch.setattr(cpu_study, "ablation_img_size", lambda: 416)
+    # after the lr0 choice (the baseline at 0.002 and 0.004, 256 px)
+    ablation = [j for j in cpu_study.plan()[2:] if j.variant not in cpu_study.HEADLINE]
+    assert {j.img_size for j in ablation if j.scale == "n"} == {416}
+    assert "study_resnet50-416-seed2" in {j.name for j in ablation}

@@ -36,6 +36,7 @@ from yoloz.config import (
     is_multirun,
     normalise_overrides,
     override_values,
+    run_hydra,
 )
 from yoloz.errors import TRACEBACK_ENV, USER_ERRORS, CheckpointError, ConfigError, report_errors
 
@@ -50,6 +51,7 @@ __all__ = [
     "quiet_expected_warnings",
     "record_failed_job",
     "report_errors",
+    "run_command_line",
 ]
 
 log = logging.getLogger(__name__)
@@ -215,6 +217,23 @@ def check_command_line(config_name: str, arguments: Sequence[str]) -> None:
     overrides = command_line_overrides(arguments)
     report_errors(check_overrides)(config_name, overrides)
     report_errors(check_input_files)(override_values(overrides))
+
+
+def run_command_line(command: str, config_name: str, doc: str, task: Callable[[Any], None]) -> None:
+    """The steps of a Hydra command: help, the fast checks, then ``task`` as a Hydra job.
+
+    Args:
+        command: The console script's name (``yoloz-test``), for the help.
+        config_name: The command's primary config (``test`` for ``conf/test.yaml``).
+        doc: The command module's docstring, for the help.
+        task: The job; it receives the composed config.
+    """
+    arguments = normalise_overrides(sys.argv[1:])
+    if wants_help(arguments):
+        print_help(command, config_name, doc)
+    check_command_line(config_name, arguments)
+    quiet_expected_warnings()
+    run_hydra(config_name, task, arguments)
 
 
 def check_input_files(values: Mapping[str, Any]) -> None:

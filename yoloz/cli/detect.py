@@ -24,18 +24,10 @@ The work is `yoloz.tasks.detect.detect`'s (a `~yoloz.inference.Predictor` over t
 
 from __future__ import annotations
 
-import sys
 from typing import TYPE_CHECKING
 
-from yoloz.cli.common import (
-    check_command_line,
-    normalise_overrides,
-    print_help,
-    quiet_expected_warnings,
-    report_errors,
-    wants_help,
-)
-from yoloz.config import required, run_hydra
+from yoloz.cli.common import quiet_expected_warnings, report_errors, run_command_line
+from yoloz.config import required
 
 if TYPE_CHECKING:
     from omegaconf import DictConfig
@@ -56,12 +48,7 @@ def _detect_task(cfg: DictConfig) -> None:
 
 def main() -> None:
     """Console entry point of ``yoloz-detect``."""
-    arguments = normalise_overrides(sys.argv[1:])
-    if wants_help(arguments):
-        print_help("yoloz-detect", CONFIG_NAME, __doc__)
-    check_command_line(CONFIG_NAME, arguments)
-    quiet_expected_warnings()
-    run_hydra(CONFIG_NAME, _detect_task, arguments)
+    run_command_line("yoloz-detect", CONFIG_NAME, __doc__, _detect_task)
 
 
 if __name__ == "__main__":

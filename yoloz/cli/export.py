@@ -13,18 +13,9 @@ The work is `yoloz.export.export` (through `yoloz.tasks.export`); this module on
 
 from __future__ import annotations
 
-import sys
 from typing import TYPE_CHECKING
 
-from yoloz.cli.common import (
-    check_command_line,
-    normalise_overrides,
-    print_help,
-    quiet_expected_warnings,
-    report_errors,
-    wants_help,
-)
-from yoloz.config import run_hydra
+from yoloz.cli.common import quiet_expected_warnings, report_errors, run_command_line
 
 if TYPE_CHECKING:
     from omegaconf import DictConfig
@@ -42,12 +33,7 @@ def _export_task(cfg: DictConfig) -> None:
 
 def main() -> None:
     """Console entry point of ``yoloz-export``."""
-    arguments = normalise_overrides(sys.argv[1:])
-    if wants_help(arguments):
-        print_help("yoloz-export", CONFIG_NAME, __doc__)
-    check_command_line(CONFIG_NAME, arguments)
-    quiet_expected_warnings()
-    run_hydra(CONFIG_NAME, _export_task, arguments)
+    run_command_line("yoloz-export", CONFIG_NAME, __doc__, _export_task)
 
 
 if __name__ == "__main__":

@@ -26,18 +26,10 @@ this command chooses.
 
 from __future__ import annotations
 
-import sys
 from typing import TYPE_CHECKING
 
-from yoloz.cli.common import (
-    check_command_line,
-    normalise_overrides,
-    print_help,
-    quiet_expected_warnings,
-    report_errors,
-    wants_help,
-)
-from yoloz.config import required, run_hydra
+from yoloz.cli.common import quiet_expected_warnings, report_errors, run_command_line
+from yoloz.config import required
 
 if TYPE_CHECKING:
     from omegaconf import DictConfig
@@ -61,12 +53,7 @@ def _test_task(cfg: DictConfig) -> None:
 
 def main() -> None:
     """Console entry point of ``yoloz-test``."""
-    arguments = normalise_overrides(sys.argv[1:])
-    if wants_help(arguments):
-        print_help("yoloz-test", CONFIG_NAME, __doc__)
-    check_command_line(CONFIG_NAME, arguments)
-    quiet_expected_warnings()
-    run_hydra(CONFIG_NAME, _test_task, arguments)
+    run_command_line("yoloz-test", CONFIG_NAME, __doc__, _test_task)
 
 
 if __name__ == "__main__":

@@ -182,7 +182,8 @@ def test_summary_csv(noisy):
     assert base["seed_mean"] == "1" and base["latency_inference_ms_std"] == "1"
     assert base["map50_small_input_mean"] == "" and records[1]["map50_std"] == ""
     assert list(base)[:6] == ["variant", "scale", "img_size", "n", "img_size_mean", "img_size_std"]
-    assert list(base)[-2:] == ["latency_total_ms_mean", "latency_total_ms_std"]
+    assert list(base)[-3:] == ["latency_total_ms_mean", "latency_total_ms_std", "latency_source"]
+    assert base["latency_source"] == "in-run"  # timed inside each run's test, labelled so
 
 
 def _yoloz_n(model_cfg) -> dict:

@@ -293,16 +293,21 @@ def results_csv(runs: Sequence[Run]) -> str:
 
 
 def summary_csv(rows: Sequence[Row]) -> str:
-    """The per-(variant, scale) CSV text: ``n`` and mean and std of every numeric column."""
+    """The per-(variant, scale) CSV text: ``n`` and mean and std of every numeric column.
+
+    ``latency_source`` ends each record: ``in-run`` latencies were timed inside each run's
+    test, on a machine shared with whatever else ran; ``retimed`` ones all together.
+    """
     header = ["variant", "scale", "img_size", "n"]
     for column in NUMERIC_COLUMNS:
         header += [f"{column}_mean", f"{column}_std"]
+    header.append("latency_source")
     records = []
     for row in rows:
         record: list = [row.variant, row.scale, row.img_size, row.n]
         for column in NUMERIC_COLUMNS:
             record += [row.mean[column], row.std[column]]
-        records.append(record)
+        records.append([*record, row.latency_source])
     return _csv_text(header, records)
 
 

@@ -326,3 +326,29 @@ def test_the_plain_test_refuses_slicing_and_names_the_sliced_one(trained_run):
     cfg = make_cfg(ckpt=trained_run / "best.ckpt", **{"slice.enabled": True}, **FAST)
     with pytest.raises(ConfigError, match="evaluate_sliced"):
         evaluate(cfg)
+
+
+def test_a_standalone_test_shows_the_trainings_kind_of_bar(trained_run, tmp_path, monkeypatch):
+    import lightning as L
+
+    from yoloz.callbacks import EpochProgressBar
+    from yoloz.tasks import test as test_task
+
+    bars = []
+
+    class RecordingTrainer(L.Trainer):
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            bars.append(self.progress_bar_callback)
+
+    monkeypatch.setattr(test_task.L, "Trainer", RecordingTrainer)
+    cfg = make_cfg(ckpt=trained_run / "best.ckpt", **{"paths.output_dir": tmp_path}, **FAST)
+    evaluate(cfg)
+    assert len(bars) == 1 and type(bars[0]) is EpochProgressBar  # not Lightning's rich default
+    cfg = make_cfg(
+        ckpt=trained_run / "best.ckpt",
+        **{"paths.output_dir": tmp_path / "quiet", "trainer.enable_progress_bar": False},
+        **FAST,
+    )
+    evaluate(cfg)
+    assert bars[1] is None

@@ -16,9 +16,11 @@ from typing import Any
 
 import lightning as L
 import yaml
+from lightning.pytorch.callbacks import ProgressBar
 from omegaconf import DictConfig, OmegaConf
 
 from yoloz.callbacks import (
+    EpochProgressBar,
     LatencyCallback,
     SizeBinnedMAPCallback,
     TestBatchPlot,
@@ -70,7 +72,8 @@ def run_test(
 
     ``yoloz-train`` calls it after fit with the best checkpoint, ``yoloz-test`` for a given
     checkpoint. The Trainer is built from ``trainer_cfg`` (checkpointing off, no loggers unless
-    given). ``callbacks`` are added to `default_test_callbacks`; a given
+    given, `~yoloz.callbacks.EpochProgressBar` unless the bar is off or another is given).
+    ``callbacks`` are added to `default_test_callbacks`; a given
     `~yoloz.callbacks.SizeBinnedMAPCallback` or `~yoloz.callbacks.LatencyCallback` replaces the
     default one of its type.
 
@@ -103,6 +106,10 @@ def run_test(
     kwargs = trainer_kwargs(trainer_cfg)
     for key in ("max_epochs", "sync_batchnorm", "fast_dev_run", "limit_train_batches"):
         kwargs.pop(key, None)
+    if kwargs.get("enable_progress_bar", True) and not any(
+        isinstance(c, ProgressBar) for c in chosen
+    ):  # the training's kind of bar, not Lightning's default (rich when installed)
+        chosen.append(EpochProgressBar())
     kwargs.update(
         callbacks=chosen,
         logger=list(loggers) if loggers else False,

@@ -228,11 +228,6 @@ def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -
     return callbacks
 
 
-def test_progress_bar(cfg: DictConfig) -> list[Any]:
-    """The after-fit test's bar: the fit's kind (`EpochProgressBar`; none when it is off)."""
-    return [EpochProgressBar()] if bool(cfg.trainer.get("enable_progress_bar", True)) else []
-
-
 def after_fit_test_settings(cfg: DictConfig) -> tuple[Any, int, int]:
     """The trainer config, latency images and warm-up of the test after fit.
 
@@ -275,7 +270,7 @@ def test_after_fit(
         test_trainer,
         out_dir,
         config=resolved,
-        callbacks=[latency, *test_progress_bar(cfg)],
+        callbacks=[latency],
         training_config=resolved,
     )
 

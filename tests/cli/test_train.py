@@ -238,6 +238,7 @@ def test_fast_dev_run_through_compose(tmp_path, tiny):
     assert "map50" in result["results"]["metrics"]
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["model"] == "yolov5_n" and saved["config"]["img_size"] == 64
+    assert saved["class_subset"] == ["yellow", "blue"]  # what the *_subset figures average
     assert (tmp_path / "config.yaml").is_file() and (tmp_path / "anchors.yaml").is_file()
     # fast_dev_run shrinks the test after fit too (2 timed latency images; tests/tasks)
     assert saved["latency"]["num_images"] == 2

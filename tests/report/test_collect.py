@@ -88,3 +88,19 @@ def test_a_retimed_latency_beside_the_results_replaces_the_inference_figure(
     (path.parent / "latency.json").write_text("{not json")
     with pytest.raises(ReportError, match="latency.json"):
         read_run(path)
+
+
+def test_the_subset_is_named_by_the_file_or_else_by_the_tests_default(
+    tmp_path, write_run, model_cfg
+):
+    path = write_run(tmp_path / "a", model_cfg("n"), 0.5, 0.4, 30.0)
+    results = json.loads(path.read_text())
+    results["class_names"] = ["yellow_cone", "blue_cone", "orange_cone"]
+    path.write_text(json.dumps(results))
+    # written before results.json named its subset: the test's default (yellow and blue)
+    assert read_run(path).subset_names == ("yellow_cone", "blue_cone")
+    results["class_subset"] = ["blue_cone"]
+    path.write_text(json.dumps(results))
+    assert read_run(path).subset_names == ("blue_cone",)
+    without = write_run(tmp_path / "b", model_cfg("n"), 0.5, 0.4, 30.0, subset=False)
+    assert read_run(without).subset_names == ()

@@ -239,6 +239,8 @@ def test_the_curve_follows_the_gain_over_image_sizes(tmp_path, write_run, model_
     # se = sqrt(s_b² / 2 + s_z² / 2); seeds 0.04 apart at 256 (s 0.0283), 0.02 at 416 (0.0141)
     assert "| N | 256 | 2 / 2 | +0.100 ± 0.028 (+3.5) |" in text
     assert "| N | 416 | 2 / 2 | +0.040 ± 0.014 (+2.8) |" in text
+    # the paper's gain beside it, on its metric only (Table 2: .955 - .926, .925 - .869)
+    assert "| the paper, S (its data and protocol) |  |  | +0.029 | +0.056 |  |  |" in text
     assert text in report_markdown(rows)
     assert plot_curve(rows, tmp_path / "curve.png").read_bytes()[:4] == b"\x89PNG"
 

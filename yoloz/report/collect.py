@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from yoloz.checkpoint import read_anchors_yaml
+from yoloz.classes import default_class_subset
 from yoloz.errors import ConfigError, YolozError
 from yoloz.metrics.keys import (
     MAP,
@@ -299,6 +300,9 @@ def read_run(path: Path, root: Path | None = None) -> Run:
     lr0 = _number(_lookup(config, "hyp", "lr0"))
     origin = results.get("provenance") if isinstance(results.get("provenance"), dict) else {}
     subset = results.get("class_subset")
+    if subset is None and not math.isnan(values[MAP50_SUBSET]):
+        # written before results.json named it: the test's default, yellow and blue
+        subset = default_class_subset([str(n) for n in results.get("class_names") or []])
     return Run(
         path=path,
         name=run_name(root if root is not None else path.parent, path),

@@ -34,6 +34,8 @@ from yoloz.report.collect import LATENCY_INFERENCE
 from yoloz.report.table import (
     CURVE_KEYS,
     NOISE_FACTOR,
+    PAPER_GAINS,
+    PAPER_LABEL,
     Row,
     as_mapping,
     baselines,
@@ -345,13 +347,21 @@ def plot_curve(rows: Sequence[Row], path: Path) -> Path | None:
             ys = [difference(o, b, key) for b, o in members]
             errs = [_err(standard_error(o, b, key)) for b, o in members]
             ax.errorbar(
-                xs, ys, yerr=errs, marker="o", capsize=4, color=f"C{j % 10}", label=scale.upper()
+                xs,
+                ys,
+                yerr=errs,
+                marker="o",
+                capsize=4,
+                color=f"C{j % 10}",
+                label=f"{scale.upper()}, this study",
             )
         ax.axhline(0.0, color="black", lw=1)
+        if key in PAPER_GAINS:
+            ax.axhline(PAPER_GAINS[key], color="grey", ls="--", lw=1, label=PAPER_LABEL)
         ax.set_xlabel("training image size (px)")
         ax.set_ylabel(f"Δ {label.replace('subset', name)}")
         ax.set_title(f"{RECIPE_FAMILY} − {BASELINE}, ± standard error")
         ax.grid(alpha=0.3)
         ax.set_xticks(sorted({b.img_size for b, _ in pairs}))
-    axes[0, -1].legend(title="scale", fontsize=8)
+    axes[0, -1].legend(fontsize=8)
     return _save(fig, path)

@@ -401,6 +401,11 @@ CURVE_KEYS = (
     (MAP50_SMALL, "small mAP@0.5"),
 )
 
+#: YOLO-Z S's gain over YOLOv5 S in the paper's Table 2 (its dataset and protocol; yellow and
+#: blue averaged): mAP@0.5 .955 - .926, small-object mAP@0.5 .925 - .869.
+PAPER_GAINS = {MAP50_SUBSET: 0.029, MAP50_SMALL_SUBSET: 0.056}
+PAPER_LABEL = "the paper, S (its data and protocol)"
+
 
 def subset_label(rows: Sequence[Row]) -> str:
     """The class subset's names joined by ``+`` (``subset`` when no run names it)."""
@@ -516,6 +521,8 @@ def curve_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
             else:
                 cells.append(f"{diff:+.3f} ± {error:.3f} ({diff / error:+.1f})")
         body.append(cells)
+    paper = [f"{PAPER_GAINS[key]:+.3f}" if key in PAPER_GAINS else "" for key, _ in keys]
+    body.append([PAPER_LABEL, "", "", *paper])
     return (
         f"## {recipe} − {BASELINE} against the training image size\n\nThe difference of the "
         "means with its standard error (Welch) and t; test images are letterboxed to the same "

@@ -138,6 +138,7 @@ def run_test(
         "device": str(trainer.strategy.root_device),
         "precision": str(trainer.precision),
         "class_names": list(module.hparams.class_names),
+        "class_subset": _subset_names(map_cb.class_subset, module.hparams.class_names),
         "metrics": metrics,
         "latency": latency,
         "latency_ms": latency.get("latency_ms"),
@@ -156,6 +157,15 @@ def run_test(
         out.mkdir(parents=True, exist_ok=True)
         (out / RESULTS_FILE).write_text(json.dumps(results, indent=2))
     return results
+
+
+def _subset_names(
+    subset: Sequence[str | int] | None, class_names: Sequence[str]
+) -> list[str] | None:
+    """The names of the classes averaged into the ``*_subset`` figures (None: no subset)."""
+    if not subset:
+        return None
+    return [class_names[c] if isinstance(c, int) else str(c) for c in subset]
 
 
 def run_config_of(ckpt: Path) -> dict[str, Any] | None:

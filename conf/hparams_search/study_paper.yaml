@@ -1,7 +1,8 @@
 # @package _global_
-# The paper's full protocol for a machine with 4 GPUs: the 16 ablation variants (baseline,
-# one change at a time, YOLO-Z) at the S, M, L and X scales, 640 px, 300 epochs (the study_*
-# overlays), each job on 4 GPUs with DDP (batch 16 in all, as the overlays set): 64 jobs.
+# The paper's variants at YOLOv5's default training, for a machine with 4 GPUs: the 16
+# ablation variants (baseline, one change at a time, YOLO-Z) at the S, M, L and X scales,
+# 640 px, 300 epochs (YOLOv5's defaults; the paper states no epochs, image size or batch
+# size), each job on 4 GPUs with DDP (batch 16 in all, as the overlays set): 64 jobs.
 #   yoloz-train hparams_search=study_paper data=path/to/cones/data.yaml
 #   yoloz-report runs/train/multirun/<date>_<time>
 defaults:

@@ -375,7 +375,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    jobs = [j for j in plan() if args.only is None or j.name in args.only]
+    wanted = (lambda j: True) if args.only is None else (lambda j: j.name in args.only)
     if args.action == "latency":
         for name, row in time_finished_runs(args.rounds, args.warmup, args.threads).items():
             print(f"{name:32s} {row['inference_ms']:8.2f} ms (p90 {row['inference_ms_p90']:.2f})")
@@ -388,13 +388,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(adopt_run(job, args.source, args.work, args.work / "compose"))
         return 0
     if args.action == "list":
-        for job in jobs:
+        for job in filter(wanted, plan()):
             state = "done" if is_done(job) else "todo"
             print(f"{state}  {job.name}  {' '.join(job.overrides())}")
         return 0
     start = time.monotonic()
     # planned again after each job: the ablation's input size is decided by finished runs
-    wanted = (lambda j: True) if args.only is None else (lambda j: j.name in args.only)
     while job := next((j for j in plan() if not is_done(j) and wanted(j)), None):
         minutes = (time.monotonic() - start) / 60
         if args.max_minutes is not None and minutes > args.max_minutes:

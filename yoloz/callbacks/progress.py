@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from typing import Any, TextIO
 
 import lightning as L
-from lightning.pytorch.callbacks import TQDMProgressBar
+from lightning.pytorch.callbacks import ProgressBar, TQDMProgressBar
 from lightning.pytorch.callbacks.progress.tqdm_progress import Tqdm
 from lightning.pytorch.trainer.states import TrainerFn
 
@@ -177,3 +177,12 @@ def _number(value: Any) -> str:
         return f"{float(value):.4g}"
     except (TypeError, ValueError):
         return str(value)
+
+
+def add_default_progress_bar(callbacks: list[Any], enabled: bool) -> None:
+    """Appends an `EpochProgressBar` to ``callbacks`` when the bar is on and none is given.
+
+    Fits and tests get the same bar this way, not Lightning's default (rich when installed).
+    """
+    if enabled and not any(isinstance(c, ProgressBar) for c in callbacks):
+        callbacks.append(EpochProgressBar())

@@ -16,16 +16,15 @@ from typing import Any
 
 import lightning as L
 import yaml
-from lightning.pytorch.callbacks import ProgressBar
 from omegaconf import DictConfig, OmegaConf
 
 from yoloz.callbacks import (
-    EpochProgressBar,
     LatencyCallback,
     SizeBinnedMAPCallback,
     TestBatchPlot,
     TestOutputsCallback,
 )
+from yoloz.callbacks.progress import add_default_progress_bar
 from yoloz.checkpoint import to_plain
 from yoloz.classes import CONE_CLASSES, default_class_subset, resolve_class_subset
 from yoloz.config import required
@@ -106,10 +105,7 @@ def run_test(
     kwargs = trainer_kwargs(trainer_cfg)
     for key in ("max_epochs", "sync_batchnorm", "fast_dev_run", "limit_train_batches"):
         kwargs.pop(key, None)
-    if kwargs.get("enable_progress_bar", True) and not any(
-        isinstance(c, ProgressBar) for c in chosen
-    ):  # the training's kind of bar, not Lightning's default (rich when installed)
-        chosen.append(EpochProgressBar())
+    add_default_progress_bar(chosen, kwargs.get("enable_progress_bar", True))
     kwargs.update(
         callbacks=chosen,
         logger=list(loggers) if loggers else False,
@@ -357,7 +353,7 @@ def finish_test(
     )
     results.update(extra or {})
     names = [p.name for p in batch_plot.paths]
-    results = add_test_details(results, outputs, setup.ckpt, setup.subset, out_dir, names)
+    results = add_test_details(results, outputs, setup.ckpt, out_dir, names)
     print(summary_line(results, out_dir))
     return results
 
@@ -413,11 +409,10 @@ def add_test_details(
     results: dict[str, Any],
     outputs: TestOutputsCallback,
     ckpt: Path,
-    subset: Sequence[str] | None,
     out_dir: Path,
     extra_files: Sequence[str] = (),
 ) -> dict[str, Any]:
-    """Adds the checkpoint, class subset, image count and file list to ``results.json``.
+    """Adds the checkpoint, image count and file list to ``results.json``.
 
     The file list: ``results.json``, ``predictions.json``, ``metrics.csv``, the mAP
     callback's plots (PR, F1/P/R-confidence curves, mAP by size, confusion matrix) and
@@ -425,7 +420,6 @@ def add_test_details(
     """
     callback = outputs.map_callback
     results["checkpoint"] = str(ckpt)
-    results["class_subset"] = list(subset) if subset else None
     if "test" in callback.details:
         results["num_images"] = int(callback.details["test"]["num_images"])
     files = [RESULTS_FILE, PREDICTIONS_FILE, METRICS_FILE]

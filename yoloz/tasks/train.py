@@ -17,14 +17,14 @@ from typing import Any
 import lightning as L
 import yaml
 from lightning.fabric.utilities.rank_zero import rank_zero_only
-from lightning.pytorch.callbacks import Callback, ModelSummary, ProgressBar
+from lightning.pytorch.callbacks import Callback, ModelSummary
 from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from yoloz.callbacks import AutoAnchor, LatencyCallback, RunCheckpoint
 from yoloz.callbacks.csv_history import CSVHistory
 from yoloz.callbacks.interrupt import InterruptCheckpoint
-from yoloz.callbacks.progress import EpochProgressBar
+from yoloz.callbacks.progress import add_default_progress_bar
 from yoloz.callbacks.summary import DetectorSummary
 from yoloz.checkpoint import load_checkpoint_file, to_plain
 from yoloz.config import hydra_job
@@ -207,8 +207,8 @@ def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -
     """The configured callbacks plus the run's own.
 
     The run's own: the ``save_period`` checkpoints (`period_checkpoint`), config and anchors
-    files, the CSV history, the interrupt checkpoint and,
-    with the progress bar enabled and none configured, `EpochProgressBar`; with the model
+    files, the CSV history, the interrupt checkpoint and, with the progress bar enabled and none
+    configured, `~yoloz.callbacks.EpochProgressBar` (`add_default_progress_bar`); with the model
     summary enabled and none configured, `DetectorSummary` (Lightning rejects a summary
     callback under ``trainer.enable_model_summary=false``).
     """
@@ -219,9 +219,7 @@ def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -
     callbacks.append(AutoAnchor(dirpath=out_dir))
     callbacks.append(CSVHistory())
     callbacks.append(InterruptCheckpoint(dirpath=out_dir))
-    wants_bar = bool(cfg.trainer.get("enable_progress_bar", True))
-    if wants_bar and not any(isinstance(c, ProgressBar) for c in callbacks):
-        callbacks.append(EpochProgressBar())
+    add_default_progress_bar(callbacks, bool(cfg.trainer.get("enable_progress_bar", True)))
     wants_summary = bool(cfg.trainer.get("enable_model_summary", True))
     if wants_summary and not any(isinstance(c, ModelSummary) for c in callbacks):
         callbacks.append(DetectorSummary())

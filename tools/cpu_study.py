@@ -178,6 +178,8 @@ def pair_gain(img_size: int, runs: Path = REPORT_RUNS) -> tuple[float, float] | 
     import json
     import statistics
 
+    from yoloz.report.table import welch_error
+
     sides = []
     for variant in HEADLINE:
         files = [runs / Job(variant, s, img_size=img_size).name / "results.json" for s in SEEDS]
@@ -185,7 +187,7 @@ def pair_gain(img_size: int, runs: Path = REPORT_RUNS) -> tuple[float, float] | 
             return None
         sides.append([json.loads(f.read_text())["metrics"][RULE_METRIC] for f in files])
     base, yoloz = sides
-    error = (statistics.variance(base) / len(base) + statistics.variance(yoloz) / len(yoloz)) ** 0.5
+    error = welch_error(statistics.stdev(base), len(base), statistics.stdev(yoloz), len(yoloz))
     return statistics.fmean(yoloz) - statistics.fmean(base), error
 
 

@@ -25,6 +25,7 @@ from yoloz.report.table import (
     standard_error,
     summary_csv,
     verdict,
+    welch_error,
     welch_t,
 )
 
@@ -271,3 +272,8 @@ def test_the_report_columns_are_the_metrics_published_keys():
     ]
     labels = [label for key, label, _ in HEADLINE_COLUMNS if key in keys.MAP50_BY_SIZE]
     assert labels == list(keys.SIZE_BINS)
+
+
+def test_welch_error_weighs_each_side_by_its_own_count():
+    assert welch_error(0.03, 3, 0.04, 2) == pytest.approx(math.sqrt(0.0009 / 3 + 0.0016 / 2))
+    assert welch_error(0.0, 5, 0.0, 5) == 0.0

@@ -221,7 +221,19 @@ def standard_error(row: Row, base: Row, key: str) -> float:
         return math.nan
     s_base = base.std[key]
     s_row = row.std[key] if n_row > 1 else s_base
-    return math.sqrt(s_base**2 / n_base + s_row**2 / n_row)
+    return welch_error(s_base, n_base, s_row, n_row)
+
+
+def welch_error(std_a: float, n_a: int, std_b: float, n_b: int) -> float:
+    """The standard error of a difference of two means: ``sqrt(s_a² / n_a + s_b² / n_b)``.
+
+    Args:
+        std_a: sample std (n - 1) of side a.
+        n_a: number of values of side a.
+        std_b: sample std of side b.
+        n_b: number of values of side b.
+    """
+    return math.sqrt(std_a**2 / n_a + std_b**2 / n_b)
 
 
 def welch_t(row: Row, base: Row | None, key: str) -> float:

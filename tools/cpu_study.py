@@ -13,7 +13,9 @@ session.
 
 ``latency`` re-times every finished run's model in ONE round-robin run (fused, fp32, batch 1, the
 runs' test input shape, 2 threads; one forward pass of each model per round), so the machine's
-load hits every variant alike, and writes ``latency.json`` beside each run's ``results.json``;
+load hits every variant alike, and writes ``latency.json`` beside each run's ``results.json``
+with the CPU model, threads and the host's load while timing (`yoloz.host.HostLoad`: a shape
+timed while other processes used the cores is marked ``under_load`` and flagged by the report);
 `yoloz-report` takes the inference figure from there when present.
 
 Usage::
@@ -328,7 +330,7 @@ def time_finished_runs(rounds: int, warmup: int, threads: int) -> dict[str, dict
     import yaml
     from bench_latency import time_round_robin
 
-    from yoloz.host import cpu_model
+    from yoloz.host import HostLoad
     from yoloz.models.builder import build_model_from_config
 
     torch.set_num_threads(threads)
@@ -342,18 +344,24 @@ def time_finished_runs(rounds: int, warmup: int, threads: int) -> dict[str, dict
     out: dict[str, dict[str, float]] = {}
     for (height, width), models in sorted(by_shape.items()):
         image = torch.rand(1, 3, height, width)
-        with torch.inference_mode():
+        with torch.inference_mode(), HostLoad() as load:
             times = time_round_robin(models, image, warmup, rounds)
+        if load.under_load:
+            print(
+                f"warning: {height}x{width}: other processes used "
+                f"{100 * (load.other_share or 0.0):.0f} % of the cores while timing; these "
+                "figures are marked under load",
+                file=sys.stderr,
+            )
         for name, values in times.items():
             out[name] = {
                 "inference_ms": statistics.median(values),
                 "inference_ms_p90": float(np.percentile(values, 90)),
                 "rounds": rounds,
                 "warmup": warmup,
-                "threads": threads,
                 "img_size": [height, width],
                 "models_in_round": len(models),
-                "cpu_model": cpu_model(),
+                **load.describe(threads),
             }
             text = json.dumps(out[name], indent=2) + "\n"
             (REPORT_RUNS / name / "latency.json").write_text(text)

@@ -85,6 +85,10 @@ def test_a_retimed_latency_beside_the_results_replaces_the_inference_figure(
     run = read_run(path)
     assert run.values["latency_inference_ms"] == 12.5
     assert run.values["latency_total_ms"] == 41.0  # the run's own total stays
+    assert run.latency_source == "retimed" and not run.latency_under_load
+    retimed_under_load = {"inference_ms": 90.0, "under_load": True, "host_other_share": 0.4}
+    (path.parent / "latency.json").write_text(json.dumps(retimed_under_load))
+    assert read_run(path).latency_under_load  # a re-time under load is flagged like a run's
     (path.parent / "latency.json").write_text("{not json")
     with pytest.raises(ReportError, match="latency.json"):
         read_run(path)

@@ -91,6 +91,8 @@ def test_latency_round_robin_writes_one_file_per_finished_run(cpu_study, tmp_pat
         assert saved["inference_ms"] > 0 and saved["rounds"] == 3
         assert saved["img_size"] == shapes[name] and saved["cpu_model"]
         assert saved["models_in_round"] == (1 if name == "c" else 2)  # one round per shape
+        assert saved["threads"] == 1 and isinstance(saved["under_load"], bool)
+        assert "host_other_share" in saved and "load_average_1m" in saved
 
 
 def test_every_job_name_parses_back_to_its_job(cpu_study):

@@ -4,9 +4,10 @@ import math
 from pathlib import Path
 
 import pytest
+from matplotlib.container import BarContainer
 
 from yoloz.metrics import keys
-from yoloz.report import collect_runs
+from yoloz.report import collect_runs, plots
 from yoloz.report.collect import METRIC_KEYS, VALUE_KEYS
 from yoloz.report.plots import plot_curve
 from yoloz.report.table import (
@@ -277,3 +278,16 @@ def test_the_report_columns_are_the_metrics_published_keys():
 def test_welch_error_weighs_each_side_by_its_own_count():
     assert welch_error(0.03, 3, 0.04, 2) == pytest.approx(math.sqrt(0.0009 / 3 + 0.0016 / 2))
     assert welch_error(0.0, 5, 0.0, 5) == 0.0
+
+
+def test_single_seed_bars_are_hatched_and_carry_no_error_bar(noisy, tmp_path, monkeypatch):
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path, rect=None: figures.append(fig) or path)
+    rows = [row for row in aggregate(noisy) if row.scale == "n"]  # 3-seed baseline, 1-run rest
+    plots.plot_bars(rows, tmp_path / "bars.png")
+    map_panel = figures[0].axes[0]
+    seeded, single = [c for c in map_panel.containers if isinstance(c, BarContainer)]
+    assert len(seeded) == 1 and seeded.errorbar is not None  # the baseline, ± its seed σ
+    assert len(single) == 3 and single.errorbar is None  # fpn, bifpn, lr×2: no zero-width bar
+    assert all(bar.get_hatch() == "//" for bar in single)
+    assert all(not bar.get_hatch() for bar in seeded)

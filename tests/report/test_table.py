@@ -291,3 +291,25 @@ def test_single_seed_bars_are_hatched_and_carry_no_error_bar(noisy, tmp_path, mo
     assert len(single) == 3 and single.errorbar is None  # fpn, bifpn, lr×2: no zero-width bar
     assert all(bar.get_hatch() == "//" for bar in single)
     assert all(not bar.get_hatch() for bar in seeded)
+
+
+def test_a_one_seed_size_on_the_curve_is_an_open_point_without_error_bar(
+    tmp_path, write_run, model_cfg, monkeypatch
+):
+    root = tmp_path / "runs"
+    for seed, (m, z) in enumerate([(0.50, 0.60), (0.54, 0.64)]):
+        write_run(root / f"b256-{seed}", model_cfg("n"), m, m, 30.0, seed=seed, img_size=256)
+        write_run(root / f"z256-{seed}", _yoloz_n(model_cfg), z, z, 33.0, seed=seed, img_size=256)
+    write_run(root / "b640-0", model_cfg("n"), 0.90, 0.90, 30.0, seed=0, img_size=640)
+    write_run(root / "z640-0", _yoloz_n(model_cfg), 0.95, 0.95, 33.0, seed=0, img_size=640)
+    figures = []
+    monkeypatch.setattr(plots, "_save", lambda fig, path, rect=None: figures.append(fig) or path)
+    plot_curve(aggregate(collect_runs([root])), tmp_path / "curve.png")
+    ax = figures[0].axes[0]
+    line = next(line for line in ax.lines if len(line.get_xdata()) == 2)  # 256 -> 640
+    assert list(line.get_ydata()) == pytest.approx([0.10, 0.05])
+    (bars,) = [c for c in ax.containers if c.has_yerr]
+    assert list(bars.lines[0].get_xdata()) == [256]  # only the seeded size has an error bar
+    (open_point,) = [line for line in ax.lines if line.get_markerfacecolor() == "white"]
+    assert list(open_point.get_xdata()) == [640]
+    assert "one seed a side" in open_point.get_label()

@@ -330,8 +330,9 @@ def plot_curve(rows: Sequence[Row], path: Path) -> Path | None:
     """The recipe's gain over the baseline against the training image size, ± standard error.
 
     One panel per figure (the class-subset mAP@0.5 and small-object mAP@0.5 when the runs have
-    them, else all classes), one line per scale. Writes nothing and returns None when no scale
-    was trained at several image sizes.
+    them, else all classes), one line per scale. A size with a single run on either side has no
+    standard error: its point is drawn open and without an error bar. Writes nothing and
+    returns None when no scale was trained at several image sizes.
     """
     pairs = curve_rows(rows)
     if not pairs:
@@ -343,18 +344,33 @@ def plot_curve(rows: Sequence[Row], path: Path) -> Path | None:
     for ax, (key, label) in zip(axes[0], keys, strict=True):
         for j, scale in enumerate(scales):
             members = [(b, o) for b, o in pairs if b.scale == scale]
+            colour = f"C{j % 10}"
             xs = [b.img_size for b, _ in members]
             ys = [difference(o, b, key) for b, o in members]
-            errs = [_err(standard_error(o, b, key)) for b, o in members]
+            errors = [standard_error(o, b, key) for b, o in members]
+            seeded = [k for k, error in enumerate(errors) if not math.isnan(error)]
+            single = [k for k, error in enumerate(errors) if math.isnan(error)]
+            ax.plot(xs, ys, color=colour, lw=1.5)
             ax.errorbar(
-                xs,
-                ys,
-                yerr=errs,
+                [xs[k] for k in seeded],
+                [ys[k] for k in seeded],
+                yerr=[errors[k] for k in seeded],
                 marker="o",
+                ls="none",
                 capsize=4,
-                color=f"C{j % 10}",
+                color=colour,
                 label=f"{scale.upper()}, this study",
             )
+            if single:
+                ax.plot(
+                    [xs[k] for k in single],
+                    [ys[k] for k in single],
+                    marker="o",
+                    ls="none",
+                    markerfacecolor="white",
+                    color=colour,
+                    label=f"{scale.upper()}, one seed a side (no error bar)",
+                )
         ax.axhline(0.0, color="black", lw=1)
         if key in PAPER_GAINS:
             ax.axhline(PAPER_GAINS[key], color="grey", ls="--", lw=1, label=PAPER_LABEL)

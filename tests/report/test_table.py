@@ -21,6 +21,7 @@ from yoloz.report.table import (
     as_mapping,
     curve_markdown,
     headline_markdown,
+    miss_removed,
     report_markdown,
     results_csv,
     standard_error,
@@ -243,6 +244,11 @@ def test_the_curve_follows_the_gain_over_image_sizes(tmp_path, write_run, model_
     assert "| N | 416 | 2 / 2 | +0.040 ± 0.014 (+2.8) |" in text
     # the paper's gain beside it, on its metric only (Table 2: .955 - .926, .925 - .869)
     assert "| the paper, S (its data and protocol) |  |  | +0.029 | +0.056 |  |  |" in text
+    # the share of the baseline's miss removed: 0.10 / (1 - 0.52), 0.04 / (1 - 0.71)
+    lines = text.splitlines()
+    assert next(ln for ln in lines if ln.startswith("| N | 256 |")).endswith("| 21 % | 21 % |")
+    assert next(ln for ln in lines if ln.startswith("| N | 416 |")).endswith("| 14 % | 14 % |")
+    assert lines[-1].endswith("| 39 % | 43 % |")  # the paper: .029 / .074, .056 / .131
     assert text in report_markdown(rows)
     assert plot_curve(rows, tmp_path / "curve.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -313,3 +319,9 @@ def test_a_one_seed_size_on_the_curve_is_an_open_point_without_error_bar(
     (open_point,) = [line for line in ax.lines if line.get_markerfacecolor() == "white"]
     assert list(open_point.get_xdata()) == [640]
     assert "one seed a side" in open_point.get_label()
+
+
+def test_miss_removed_is_the_share_of_the_baselines_gap_to_one():
+    assert miss_removed(0.955, 0.926) == pytest.approx(0.029 / 0.074)
+    assert miss_removed(0.90, 0.90) == 0.0
+    assert math.isnan(miss_removed(0.9, 1.0)) and math.isnan(miss_removed(math.nan, 0.5))

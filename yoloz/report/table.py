@@ -413,9 +413,11 @@ CURVE_KEYS = (
     (MAP50_SMALL, "small mAP@0.5"),
 )
 
-#: YOLO-Z S's gain over YOLOv5 S in the paper's Table 2 (its dataset and protocol; yellow and
-#: blue averaged): mAP@0.5 .955 - .926, small-object mAP@0.5 .925 - .869.
-PAPER_GAINS = {MAP50_SUBSET: 0.029, MAP50_SMALL_SUBSET: 0.056}
+#: YOLOv5 S and YOLO-Z S in the paper's Table 2 (its dataset and protocol; yellow and blue
+#: averaged): ``(YOLOv5 S, YOLO-Z S)`` for mAP@0.5 and small-object mAP@0.5.
+PAPER_TABLE2 = {MAP50_SUBSET: (0.926, 0.955), MAP50_SMALL_SUBSET: (0.869, 0.925)}
+#: YOLO-Z S's gain over YOLOv5 S in the paper's Table 2: .955 - .926 and .925 - .869.
+PAPER_GAINS = {key: round(ours - base, 3) for key, (base, ours) in PAPER_TABLE2.items()}
 PAPER_LABEL = "the paper, S (its data and protocol)"
 
 
@@ -519,8 +521,10 @@ def curve_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
         return ""
     name = subset_label(rows)
     keys = [(k, label.replace("subset", name)) for k, label in CURVE_KEYS]
+    share_keys = [(k, label) for k, label in keys if k in PAPER_TABLE2]
     header = ["scale", "image size", f"runs ({BASELINE} / {recipe})"]
     header += [f"Δ {label} ± se (t)" for _, label in keys]
+    header += [f"{label}: miss removed" for _, label in share_keys]
     body = []
     for base, ours in pairs:
         cells = [base.scale.upper(), str(base.img_size), f"{base.n} / {ours.n}"]
@@ -532,15 +536,36 @@ def curve_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
                 cells.append(f"{diff:+.3f}")
             else:
                 cells.append(f"{diff:+.3f} ± {error:.3f} ({diff / error:+.1f})")
+        cells += [_share_cell(miss_removed(ours.mean[k], base.mean[k])) for k, _ in share_keys]
         body.append(cells)
     paper = [f"{PAPER_GAINS[key]:+.3f}" if key in PAPER_GAINS else "" for key, _ in keys]
+    paper += [
+        _share_cell(miss_removed(PAPER_TABLE2[k][1], PAPER_TABLE2[k][0])) for k, _ in share_keys
+    ]
     body.append([PAPER_LABEL, "", "", *paper])
     return (
         f"## {recipe} − {BASELINE} against the training image size\n\nThe difference of the "
         "means with its standard error (Welch) and t; test images are letterboxed to the same "
-        "input scale as training, so the objects grow in input pixels with the image size.\n\n"
+        "input scale as training, so the objects grow in input pixels with the image size. "
+        f"*Miss removed* is the share of {BASELINE}'s missing mAP that {recipe} recovers, "
+        f"`Δ / (1 − {BASELINE})`: a gain can be no larger than what the baseline misses, so "
+        "near the ceiling this share compares sizes (and the paper) where Δ cannot.\n\n"
         + _markdown(header, body)
     )
+
+
+def miss_removed(ours: float, base: float) -> float:
+    """The share of the baseline's missing score that ours recovers: ``(ours - base) / (1 - base)``.
+
+    NaN when either is NaN or the baseline is perfect.
+    """
+    if math.isnan(ours) or math.isnan(base) or base >= 1.0:
+        return math.nan
+    return (ours - base) / (1.0 - base)
+
+
+def _share_cell(share: float) -> str:
+    return "-" if math.isnan(share) else f"{100 * share:.0f} %"
 
 
 def report_markdown(

@@ -145,13 +145,19 @@ def plan() -> list[Job]:
     curve (all seeds at 256, then 416, then 640), every ablation variant with three seeds (at
     `ablation_img_size`, 256 px until the 416 px pair has decided), the pair at S. A variant
     whose composed training equals a headline or S-pair job (``deep`` and ``wide`` at N) is not
-    planned: see `duplicates`.
+    planned: see `duplicates`. A variant whose seed-0 run trained what the baseline's did (the
+    fitted ``anchors3`` when the baseline's auto-anchor check fires) is run at seed 0 only: its
+    other seeds would repeat the baseline's (`trains_the_baseline`).
     """
     jobs = [Job("lr005", 0), Job("yolov5", 0)]
     for size, seeds in CURVE.items():
         jobs += [Job(v, s, img_size=size) for s in seeds for v in HEADLINE]
     size = ablation_img_size() or IMG_SIZE
-    jobs += [Job(v, s, img_size=size) for s in SEEDS for v in VARIANTS if v not in HEADLINE]
+    ablation = [v for v in VARIANTS if v not in HEADLINE]
+    repeats = {v for v in ablation if trains_the_baseline(v, size)}
+    jobs += [
+        Job(v, s, img_size=size) for s in SEEDS for v in ablation if s == 0 or v not in repeats
+    ]
     jobs += [Job(v, s, SECOND_SCALE) for s in SEEDS for v in HEADLINE]
     skipped = set(duplicates(jobs))
     unique: list[Job] = []
@@ -209,6 +215,26 @@ def ablation_img_size(runs: Path = REPORT_RUNS) -> int | None:
     (gain_small, se_small), (gain_large, se_large) = small, large
     z = (gain_small - gain_large) / (se_small**2 + se_large**2) ** 0.5
     return ALTERNATIVE_ABLATION_SIZE if z > 2 else IMG_SIZE
+
+
+def trains_the_baseline(variant: str, img_size: int, runs: Path = REPORT_RUNS) -> bool:
+    """Whether the variant's finished seed-0 run trained what the baseline's seed 0 did.
+
+    Both runs' pool keys (`yoloz.report.collect.pool_key`: the training fingerprint with the
+    anchors each trained with) must be equal; False while either run is missing.
+    """
+    import yaml
+
+    from yoloz.report.collect import ANCHORS_FILE, pool_key
+
+    keys = set()
+    for name in (variant, HEADLINE[0]):
+        folder = runs / Job(name, 0, img_size=img_size).name
+        if not (folder / "results.json").is_file() or not (folder / "config.yaml").is_file():
+            return False
+        config = yaml.safe_load((folder / "config.yaml").read_text())
+        keys.add(pool_key(config, folder / ANCHORS_FILE))
+    return len(keys) == 1 and "" not in keys
 
 
 def duplicates(jobs: Sequence[Job]) -> dict[str, str]:

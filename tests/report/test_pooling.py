@@ -26,21 +26,40 @@ def test_a_variant_that_trained_the_baselines_anchors_is_pooled_into_it(
         root / "anchors3-1", model_cfg("n", anchor_mode="auto"), 0.6, 0.5, 30.0, seed=1
     )
     _anchors(other.parent, OTHER)
+    new_seed = write_run(
+        root / "anchors3-2", model_cfg("n", anchor_mode="auto"), 0.53, 0.4, 30.0, seed=2
+    )
+    _anchors(new_seed.parent, FITTED)
     runs, notes = pool_runs(collect_runs([root]))
     names = {run.name: run.variant for run in runs}
-    assert names == {
+    assert names == {  # anchors3-0 repeats base-0 (same training, seed 0): counted once
         "base-0": "yolov5",
         "base-1": "yolov5",
-        "anchors3-0": "yolov5",
         "anchors3-1": "3a",
+        "anchors3-2": "yolov5",
     }
     assert notes == [
-        "`3a` at N (anchors3-0) trained what `yolov5` at N trained (the same training "
-        "fingerprint, with the anchors each run trained with): pooled into `yolov5`."
+        "`3a` at N (anchors3-0, anchors3-2) trained what `yolov5` at N trained (the same "
+        "training fingerprint, with the anchors each run trained with): pooled into `yolov5`.",
+        "anchors3-0 repeats base-0 (the same training and seed 0; the same figures): counted "
+        "once, as base-0.",
     ]
     report = build_report([root], tmp_path / "out")
     assert [(row.variant, row.n) for row in report.rows] == [("yolov5", 3), ("3a", 1)]
-    assert "## Pooled runs" in report.markdown and notes[0] in report.markdown
+    assert "## Pooled runs" in report.markdown and all(n in report.markdown for n in notes)
+
+
+def test_a_repeat_under_the_pools_own_name_is_counted_once_too(tmp_path, write_run, model_cfg):
+    root = tmp_path / "runs"
+    write_run(root / "base-a", model_cfg("n"), 0.50, 0.4, 30.0, seed=0)
+    write_run(root / "base-b", model_cfg("n"), 0.51, 0.4, 30.0, seed=0)  # not bit-reproducible
+    write_run(root / "base-c", model_cfg("n"), 0.54, 0.4, 30.0, seed=1)
+    runs, notes = pool_runs(collect_runs([root]))
+    assert sorted(run.name for run in runs) == ["base-a", "base-c"]
+    assert notes == [
+        "base-b repeats base-a (the same training and seed 0; other figures: not "
+        "bit-reproducible): counted once, as base-a."
+    ]
 
 
 def test_wide_at_n_is_yolov5_s(tmp_path, write_run, model_cfg):

@@ -143,17 +143,27 @@ def test_preset_family_names_unchanged_presets(tmp_path, write_run, model_cfg):
 def test_lr_variants_in_the_report(tmp_path, write_run, model_cfg):
     # The CPU study's protocol: lr0 0.002 for the baseline, x2 and x0.5 for the lr variants.
     for seed in (0, 1):
-        write_run(tmp_path / f"study_yolov5-seed{seed}", model_cfg("n"), 0.3, 0.2, 30.0, lr0=0.002)
+        write_run(
+            tmp_path / f"study_yolov5-seed{seed}", model_cfg("n"), 0.3, 0.2, 30.0, lr0=0.002,
+            seed=seed,
+        )  # fmt: skip
     write_run(tmp_path / "study_lr02-seed0", model_cfg("n"), 0.3, 0.2, 30.0, lr0=0.004)
     write_run(tmp_path / "study_lr005-seed0", model_cfg("n"), 0.3, 0.2, 30.0, lr0=0.001)
+    # deep at N is the baseline (N and S share depth 0.33): seed 0 repeats the baseline's seed 0
     write_run(tmp_path / "study_deep-seed0", model_cfg("n", depth=0.33), 0.3, 0.2, 30.0, lr0=0.002)
+    write_run(tmp_path / "study_deep-seed2", model_cfg("n", depth=0.33), 0.3, 0.2, 30.0, lr0=0.002,
+              seed=2)  # fmt: skip
     report = build_report([tmp_path], tmp_path / "out")
     assert [(r.variant, r.n) for r in report.rows] == [("yolov5", 3), ("lr×0.5", 1), ("lr×2", 1)]
+    assert (  # the first folder by name is kept
+        "study_yolov5-seed0 repeats study_deep-seed0 (the same training and seed 0; the same "
+        "figures): counted once, as study_deep-seed0." in report.pooled
+    )
     lines = (tmp_path / "out" / "results.csv").read_text().splitlines()
     assert [line.split(",")[-1] for line in lines[1:]] == [
         "study_deep-seed0",
-        "study_yolov5-seed0",
         "study_yolov5-seed1",
+        "study_deep-seed2",
         "study_lr005-seed0",
         "study_lr02-seed0",
     ]

@@ -7,7 +7,8 @@ from omegaconf import OmegaConf
 from yoloz.tasks.api import compose_config
 
 
-def test_plan_picks_lr0_then_draws_the_input_size_curve_then_the_ablation(cpu_study):
+def test_plan_picks_lr0_then_draws_the_input_size_curve_then_the_ablation(cpu_study, monkeypatch):
+    monkeypatch.setattr(cpu_study, "trains_the_baseline", lambda variant, size: False)
     jobs = cpu_study.plan()
     names = [job.name for job in jobs]
     assert len(names) == len(set(names))
@@ -158,3 +159,40 @@ def test_the_ablation_jobs_follow_the_rules_size(cpu_study, monkeypatch):
     ablation = [j for j in cpu_study.plan()[2:] if j.variant not in cpu_study.HEADLINE]
     assert {j.img_size for j in ablation if j.scale == "n"} == {416}
     assert "study_resnet50-416-seed2" in {j.name for j in ablation}
+
+
+def _write_finished(cpu_study, runs, job, tmp_path, anchors):
+    folder = runs / job.name
+    folder.mkdir(parents=True)
+    cfg = OmegaConf.to_container(compose_config(job.overrides(), tmp_path), resolve=True)
+    (folder / "config.yaml").write_text(yaml.safe_dump(cfg))
+    (folder / "anchors.yaml").write_text(yaml.safe_dump({"anchors": anchors}))
+    (folder / "results.json").write_text(json.dumps({"metrics": {}}))
+
+
+FITTED = [[[2.5, 3.5], [3.7, 5.2], [5.0, 7.2]], [[6.8, 9.7], [9.1, 13.1], [11.9, 17.6]]]
+FITTED += [[[16.0, 22.1], [20.5, 29.6], [34.2, 44.7]]]
+
+
+def test_a_variant_trains_the_baseline_when_its_seed_0_had_the_same_training(cpu_study, tmp_path):
+    runs = tmp_path / "runs"
+    anchors3 = cpu_study.Job("anchors3", 0)
+    assert not cpu_study.trains_the_baseline("anchors3", 256, runs)  # nothing finished yet
+    _write_finished(cpu_study, runs, cpu_study.Job("yolov5", 0), tmp_path, FITTED)
+    _write_finished(cpu_study, runs, anchors3, tmp_path, FITTED)  # auto-anchor fired: the same
+    assert cpu_study.trains_the_baseline("anchors3", 256, runs)
+    assert not cpu_study.trains_the_baseline("anchors3", 416, runs)
+    other = [[[w + 0.1, h] for w, h in level] for level in FITTED]
+    (runs / anchors3.name / "anchors.yaml").write_text(yaml.safe_dump({"anchors": other}))
+    assert not cpu_study.trains_the_baseline("anchors3", 256, runs)
+    _write_finished(cpu_study, runs, cpu_study.Job("fpn", 0), tmp_path, FITTED)
+    assert not cpu_study.trains_the_baseline("fpn", 256, runs)  # another model
+
+
+def test_a_variant_that_trains_the_baseline_runs_at_seed_0_only(cpu_study, monkeypatch):
+    monkeypatch.setattr(
+        cpu_study, "trains_the_baseline", lambda variant, size: variant == "anchors3"
+    )
+    jobs = cpu_study.plan()
+    assert {j.seed for j in jobs if j.variant == "anchors3"} == {0}
+    assert {j.seed for j in jobs if j.variant == "anchors5"} == {0, 1, 2}

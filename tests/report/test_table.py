@@ -21,7 +21,11 @@ from yoloz.report.table import (
     as_mapping,
     curve_markdown,
     headline_markdown,
+    kept_counterpart,
+    layout_markdown,
+    layout_pairs,
     miss_removed,
+    pair_error,
     report_markdown,
     results_csv,
     standard_error,
@@ -325,3 +329,50 @@ def test_miss_removed_is_the_share_of_the_baselines_gap_to_one():
     assert miss_removed(0.955, 0.926) == pytest.approx(0.029 / 0.074)
     assert miss_removed(0.90, 0.90) == 0.0
     assert math.isnan(miss_removed(0.9, 1.0)) and math.isnan(miss_removed(math.nan, 0.5))
+
+
+def test_kept_counterpart_swaps_the_dropped_p5_for_the_kept_one():
+    assert kept_counterpart("xs_excl", "n") == "xs_excl_keepP5"
+    assert kept_counterpart("bifpn+xs_excl+5a", "n") == "bifpn+xs_excl_keepP5+5a"
+    # the recipe is read as its preset's components (DenseNet + FPN + P2-P4 at N)
+    assert kept_counterpart("yoloz", "n") == "densenet+fpn+xs_excl_keepP5"
+    assert kept_counterpart("yoloz+lr×2", "n") == "densenet+fpn+xs_excl_keepP5+lr×2"
+    for variant in ("yolov5", "xs_incl", "xs_excl_keepP5", "fpn"):
+        assert kept_counterpart(variant, "n") is None
+
+
+def test_the_layout_table_sets_p5_dropped_against_kept(tmp_path, write_run, model_cfg):
+    root = tmp_path / "runs"
+    write_run(root / "base", model_cfg("n"), 0.50, 0.40, 30.0)
+    for seed, m in enumerate([0.70, 0.74]):  # dropped: mean 0.72, s 0.0283
+        write_run(root / f"drop-{seed}", model_cfg("n", levels=(2, 3, 4)), m, m, 20.0, seed=seed)
+    for seed, m in enumerate([0.60, 0.62, 0.64]):  # kept: mean 0.62, s 0.02
+        cfg = model_cfg("n", levels=(2, 3, 4), unused_levels="keep")
+        write_run(root / f"keep-{seed}", cfg, m, m, 25.0, seed=seed)
+    write_run(root / "yoloz", _yoloz_n(model_cfg), 0.66, 0.66, 20.0)
+    keep = model_cfg(
+        "n", backbone="densenet", neck="fpn", levels=(2, 3, 4), anchor_mode="auto",
+        unused_levels="keep",
+    )  # fmt: skip
+    write_run(root / "yoloz-keep", keep, 0.65, 0.65, 22.0)
+    write_run(root / "incl", model_cfg("n", levels=(2, 3, 4, 5)), 0.80, 0.80, 30.0)
+    rows = aggregate(collect_runs([root]))
+    pairs = [(a.variant, b.variant) for a, b in layout_pairs(rows)]
+    assert pairs == [("xs_excl", "xs_excl_keepP5"), ("yoloz", "densenet+fpn+xs_excl_keepP5")]
+    (drop, kept), (ours, ours_kept) = layout_pairs(rows)
+    error = math.sqrt(0.02**2 * 2 / 2 + 0.02**2 / 3)
+    assert pair_error(drop, kept, "map50_subset") == pytest.approx(error)
+    assert math.isnan(pair_error(ours, ours_kept, "map50_subset"))  # one run a side
+    text = layout_markdown(rows)
+    assert text.startswith("## The exclusive layout: P5 dropped against P5 kept")
+    lines = text.splitlines()
+    assert lines[-2].startswith(
+        f"| N 256 | xs_excl | xs_excl_keepP5 | 2 / 3 | +0.100 ± {error:.3f} (+{0.1 / error:.1f}) |"
+    )
+    assert "| dropped better |" in lines[-2]
+    assert lines[-1].startswith(
+        "| N 256 | yoloz | densenet+fpn+xs_excl_keepP5 | 1 / 1 | +0.010 | +0.010 | "
+        "n/a (1 seed a side) |"
+    )
+    assert text in report_markdown(rows)
+    assert layout_markdown(aggregate(collect_runs([root / "base"]))) == ""

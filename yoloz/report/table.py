@@ -10,6 +10,8 @@
   (the ``yoloz`` family's preset), the class-subset figures first (the paper's metric), then
   every size bin in both frames, with the difference; then, where a scale was trained at
   several image sizes, the recipe's gain against the image size.
+- ``report.md`` then sets every layout that drops P5 (``xs_excl``, the YOLO-Z presets) against
+  the same model with P5 kept (``xs_excl_keepP5``), where both were trained, with Welch's t.
 - ``ablation.md`` / ``ablation.csv``: the study's table: mAP@0.5, small-object mAP@0.5 and
   inference latency per variant and scale with the ratio to the baseline at the same scale.
 
@@ -41,7 +43,15 @@ from yoloz.metrics.keys import (
     size_bins_text,
 )
 from yoloz.report.collect import LATENCY_INFERENCE, LATENCY_TOTAL, Run
-from yoloz.report.variants import BASELINE, RECIPE_FAMILY, recipe_membership, scale_order
+from yoloz.report.variants import (
+    BASELINE,
+    LEVEL_NAMES,
+    RECIPE_FAMILY,
+    describe_changes,
+    preset_signature,
+    recipe_membership,
+    scale_order,
+)
 
 # The per-run CSV: figures (metrics named by `yoloz.metrics.keys`), then the extra total
 # latency, then the run folder.
@@ -568,10 +578,113 @@ def _share_cell(share: float) -> str:
     return "-" if math.isnan(share) else f"{100 * share:.0f} %"
 
 
+#: The variant parts of P2-P4 with P5 dropped (the paper's exclusive layout) and with it kept.
+P5_DROPPED = LEVEL_NAMES[((2, 3, 4), "drop")]
+P5_KEPT = LEVEL_NAMES[((2, 3, 4), "keep")]
+
+
+def kept_counterpart(variant: str, scale: str, recipe: str = RECIPE_FAMILY) -> str | None:
+    """The variant that is ``variant`` with P5 kept, or None when it does not drop P5.
+
+    A recipe run (``yoloz``) is read as its preset's components (``densenet+fpn+xs_excl`` at
+    N), so its counterpart is ``densenet+fpn+xs_excl_keepP5``.
+    """
+    parts = variant.split("+")
+    if parts[0] == recipe:
+        signature = preset_signature(recipe, scale)
+        if signature is None:
+            return None
+        parts = describe_changes(signature) + parts[1:]
+    if P5_DROPPED not in parts:
+        return None
+    return "+".join(P5_KEPT if part == P5_DROPPED else part for part in parts)
+
+
+def pair_error(a: Row, b: Row, key: str) -> float:
+    """The Welch standard error of ``a.mean[key] - b.mean[key]``, NaN with under two seeds.
+
+    A side with a single run takes the other side's seed std as its own; NaN when neither
+    side has two runs with the figure.
+    """
+    n_a, n_b = a.count(key), b.count(key)
+    if n_a < 1 or n_b < 1 or max(n_a, n_b) < 2:
+        return math.nan
+    s_a = a.std[key] if n_a > 1 else b.std[key]
+    s_b = b.std[key] if n_b > 1 else a.std[key]
+    return welch_error(s_a, n_a, s_b, n_b)
+
+
+def layout_pairs(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> list[tuple[Row, Row]]:
+    """``(P5 dropped, P5 kept)`` rows of the same setting, in the report's row order."""
+    table = as_mapping(rows)
+    pairs = []
+    for row in rows:
+        kept = kept_counterpart(row.variant, row.scale, recipe)
+        other = None if kept is None else table.get((kept, row.scale, row.img_size))
+        if other is not None:
+            pairs.append((row, other))
+    return pairs
+
+
+def _pair_difference(dropped: Row, kept: Row, key: str) -> str:
+    diff = dropped.mean[key] - kept.mean[key]
+    if math.isnan(diff):
+        return "-"
+    error = pair_error(dropped, kept, key)
+    if math.isnan(error) or error == 0:
+        return f"{diff:+.3f}"
+    return f"{diff:+.3f} ± {error:.3f} ({diff / error:+.1f})"
+
+
+def _pair_verdict(dropped: Row, kept: Row, key: str, factor: float = NOISE_FACTOR) -> str:
+    error = pair_error(dropped, kept, key)
+    diff = dropped.mean[key] - kept.mean[key]
+    if math.isnan(error) or math.isnan(diff) or error == 0:
+        return "n/a (1 seed a side)"
+    if abs(diff / error) <= factor:
+        return "within noise"
+    return "dropped better" if diff > 0 else "kept better"
+
+
+def layout_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
+    """P5 dropped against P5 kept for every model trained both ways (empty when none is)."""
+    pairs = layout_pairs(rows, recipe)
+    if not pairs:
+        return ""
+    key = MAP50_SUBSET if has_subset(rows) else MAP50
+    small = MAP50_SMALL_SUBSET if has_subset(rows) else MAP50_SMALL
+    name = subset_label(rows) + " " if has_subset(rows) else ""
+    header = ["setting", "P5 dropped", "P5 kept", "runs", f"Δ {name}mAP@0.5 ± se (t)"]
+    header += [f"Δ {name}small mAP@0.5 ± se (t)", f"{name}mAP@0.5 vs noise"]
+    header += ["params M", "GFLOPs"]
+    body = []
+    for dropped, kept in pairs:
+        body.append(
+            [
+                setting_label(dropped.setting),
+                dropped.variant,
+                kept.variant,
+                f"{dropped.n} / {kept.n}",
+                _pair_difference(dropped, kept, key),
+                _pair_difference(dropped, kept, small),
+                _pair_verdict(dropped, kept, key),
+                f"{_fmt_params(dropped)} / {_fmt_params(kept)}",
+                f"{_fmt_gflops(dropped)} / {_fmt_gflops(kept)}",
+            ]
+        )
+    return (
+        "## The exclusive layout: P5 dropped against P5 kept\n\nThe same model on P2-P4 with "
+        "P5 computed nowhere (the paper's layout, the YOLO-Z presets') and with P5 computed "
+        "in the backbone and the neck's top-down path but given no head. Δ is dropped − kept, "
+        "with its Welch standard error (a single-run side takes the other's seed std) and t; "
+        "params and GFLOPs are dropped / kept.\n\n" + _markdown(header, body)
+    )
+
+
 def report_markdown(
     rows: Sequence[Row], compared: Sequence[str] = COMPARED, notes: Sequence[str] = ()
 ) -> str:
-    """The report: the headline, the size curve, one table per setting, pooled-run notes."""
+    """The report: the headline, the size curve, one table per setting, the P5 layouts, notes."""
     runs = sum(row.n for row in rows)
     parts = [
         f"# Study report: {runs} run{'' if runs == 1 else 's'}\n",
@@ -586,6 +699,7 @@ def report_markdown(
     for section in (headline_markdown(rows), curve_markdown(rows)):
         if section:
             parts.append(section)
+    layout = layout_markdown(rows)
     for setting in ordered_settings(rows):
         members = [row for row in rows if row.setting == setting]
         size = f", {setting[1]} px" if setting[1] else ""
@@ -594,6 +708,8 @@ def report_markdown(
             f"{_distinct(members, 'epochs')} epochs, seeds {_distinct(members, 'seed')}.\n\n"
             + scale_table(members, compared)
         )
+    if layout:
+        parts.append(layout)
     if any(row.in_run_latency for row in rows):
         parts.append(IN_RUN_NOTE + "\n")
     if notes:

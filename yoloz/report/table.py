@@ -515,6 +515,15 @@ def headline_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
     )
 
 
+def _difference_cell(diff: float, error: float) -> str:
+    """``Δ ± se (t)``; ``Δ`` alone without a usable error, ``-`` without a difference."""
+    if math.isnan(diff):
+        return "-"
+    if math.isnan(error) or error == 0:
+        return f"{diff:+.3f}"
+    return f"{diff:+.3f} ± {error:.3f} ({diff / error:+.1f})"
+
+
 def curve_rows(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> list[tuple[Row, Row]]:
     """The headline pairs of the scales trained at more than one image size."""
     pairs = headline_pairs(rows, recipe)
@@ -539,13 +548,9 @@ def curve_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
     for base, ours in pairs:
         cells = [base.scale.upper(), str(base.img_size), f"{base.n} / {ours.n}"]
         for key, _ in keys:
-            diff, error = difference(ours, base, key), standard_error(ours, base, key)
-            if math.isnan(diff):
-                cells.append("-")
-            elif math.isnan(error) or error == 0:
-                cells.append(f"{diff:+.3f}")
-            else:
-                cells.append(f"{diff:+.3f} ± {error:.3f} ({diff / error:+.1f})")
+            cells.append(
+                _difference_cell(difference(ours, base, key), standard_error(ours, base, key))
+            )
         cells += [_share_cell(miss_removed(ours.mean[k], base.mean[k])) for k, _ in share_keys]
         body.append(cells)
     paper = [f"{PAPER_GAINS[key]:+.3f}" if key in PAPER_GAINS else "" for key, _ in keys]
@@ -627,13 +632,7 @@ def layout_pairs(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> list[tuple
 
 
 def _pair_difference(dropped: Row, kept: Row, key: str) -> str:
-    diff = dropped.mean[key] - kept.mean[key]
-    if math.isnan(diff):
-        return "-"
-    error = pair_error(dropped, kept, key)
-    if math.isnan(error) or error == 0:
-        return f"{diff:+.3f}"
-    return f"{diff:+.3f} ± {error:.3f} ({diff / error:+.1f})"
+    return _difference_cell(dropped.mean[key] - kept.mean[key], pair_error(dropped, kept, key))
 
 
 def _pair_verdict(dropped: Row, kept: Row, key: str, factor: float = NOISE_FACTOR) -> str:
@@ -651,9 +650,9 @@ def layout_markdown(rows: Sequence[Row], recipe: str = RECIPE_FAMILY) -> str:
     pairs = layout_pairs(rows, recipe)
     if not pairs:
         return ""
-    key = MAP50_SUBSET if has_subset(rows) else MAP50
-    small = MAP50_SMALL_SUBSET if has_subset(rows) else MAP50_SMALL
-    name = subset_label(rows) + " " if has_subset(rows) else ""
+    subset = has_subset(rows)
+    key, small = (MAP50_SUBSET, MAP50_SMALL_SUBSET) if subset else (MAP50, MAP50_SMALL)
+    name = subset_label(rows) + " " if subset else ""
     header = ["setting", "P5 dropped", "P5 kept", "runs", f"Δ {name}mAP@0.5 ± se (t)"]
     header += [f"Δ {name}small mAP@0.5 ± se (t)", f"{name}mAP@0.5 vs noise"]
     header += ["params M", "GFLOPs"]
@@ -699,7 +698,6 @@ def report_markdown(
     for section in (headline_markdown(rows), curve_markdown(rows)):
         if section:
             parts.append(section)
-    layout = layout_markdown(rows)
     for setting in ordered_settings(rows):
         members = [row for row in rows if row.setting == setting]
         size = f", {setting[1]} px" if setting[1] else ""
@@ -708,6 +706,7 @@ def report_markdown(
             f"{_distinct(members, 'epochs')} epochs, seeds {_distinct(members, 'seed')}.\n\n"
             + scale_table(members, compared)
         )
+    layout = layout_markdown(rows)
     if layout:
         parts.append(layout)
     if any(row.in_run_latency for row in rows):

@@ -35,7 +35,7 @@ def test_read_run_takes_inference_latency_and_config_fields(tmp_path, write_run,
     assert run.lr0 == 0.002
     assert set(run.values) == set(VALUE_KEYS)
     assert run.values["latency_inference_ms"] == 30.0
-    assert run.values["latency_total_ms"] == 41.0
+    assert run.values["latency_total_in_run_ms"] == 41.0
     assert run.values["seed"] == 3 and run.values["epochs"] == 12 and run.values["img_size"] == 320
     assert run.values["map50"] == pytest.approx(0.49)  # all classes
     assert run.values["map50_subset"] == 0.5
@@ -56,7 +56,7 @@ def test_old_files_without_new_figures(tmp_path, write_run, model_cfg):
     run = read_run(path)
     assert math.isnan(run.values["map50_small_input"])
     assert math.isnan(run.values["latency_inference_ms"])
-    assert run.values["latency_total_ms"] == 120.0
+    assert run.values["latency_total_in_run_ms"] == 120.0
     assert not run.has_subset
 
 
@@ -84,7 +84,7 @@ def test_a_retimed_latency_beside_the_results_replaces_the_inference_figure(
     (path.parent / "latency.json").write_text(json.dumps({"inference_ms": 12.5, "rounds": 100}))
     run = read_run(path)
     assert run.values["latency_inference_ms"] == 12.5
-    assert run.values["latency_total_ms"] == 41.0  # the run's own total stays
+    assert run.values["latency_total_in_run_ms"] == 41.0  # the run's own total stays
     assert run.latency_source == "retimed" and not run.latency_under_load
     retimed_under_load = {"inference_ms": 90.0, "under_load": True, "host_other_share": 0.4}
     (path.parent / "latency.json").write_text(json.dumps(retimed_under_load))

@@ -62,7 +62,7 @@ def test_report_averages_seeds_and_ratios_to_baseline(multirun, tmp_path):
     assert len(records) == 6
     record = next(r for r in records if r["variant"] == "xs_excl")
     assert float(record["map50_small_ratio"]) == pytest.approx(0.924 / 0.82)
-    assert float(record["latency_total_ms"]) == 131.0
+    assert float(record["latency_total_in_run_ms"]) == 131.0
     assert record["folders"] == "2026-01-01/10-00-00/3"
     assert record["map50_std"] == ""  # one run
     markdown = (out / "ablation.md").read_text()

@@ -38,7 +38,7 @@ from yoloz.report.table import (
 EXPECTED_COLUMNS = [
     "variant", "scale", "img_size", "epochs", "seed", "map50", "map50_small", "map50_medium",
     "map50_large", "map50_small_input", "map50_subset", "map", "latency_inference_ms", "params",
-    "gflops", "latency_total_ms", "latency_source", "fingerprint", "commit", "run",
+    "gflops", "latency_total_in_run_ms", "latency_source", "fingerprint", "commit", "run",
 ]  # fmt: skip
 
 
@@ -70,7 +70,7 @@ def test_aggregate_means_and_seed_std(noisy):
     assert base.mean["map50"] == pytest.approx(0.51)
     assert base.std["map50"] == pytest.approx(0.02)
     assert base.mean["latency_inference_ms"] == pytest.approx(31.0)
-    assert base.mean["latency_total_ms"] == pytest.approx(36.0)
+    assert base.mean["latency_total_in_run_ms"] == pytest.approx(36.0)
     assert math.isnan(as_mapping(rows)[("fpn", "n", 256)].std["map50"])  # one run: no std
     assert math.isnan(base.mean["map50_small_input"])  # no run has it
 
@@ -163,7 +163,7 @@ def test_results_csv_columns_and_cells(noisy):
     assert fpn["map50_small_input"] == "0.5"
     assert by_run["bifpn-seed0"]["map50_small_input"] == ""  # not in older results files
     assert fpn["map50_large"] == ""  # COCO's -1
-    assert fpn["latency_inference_ms"] == "28" and fpn["latency_total_ms"] == "33"
+    assert fpn["latency_inference_ms"] == "28" and fpn["latency_total_in_run_ms"] == "33"
     assert fpn["params"] == "1769329" and fpn["gflops"] == "0.66"
     assert by_run["lr2-seed0"]["variant"] == "lr×2"
     # no provenance in these files: the fingerprint is computed from the stored config, so
@@ -189,7 +189,7 @@ def test_summary_csv(noisy):
     assert base["seed_mean"] == "1" and base["latency_inference_ms_std"] == "1"
     assert base["map50_small_input_mean"] == "" and records[1]["map50_std"] == ""
     assert list(base)[:6] == ["variant", "scale", "img_size", "n", "img_size_mean", "img_size_std"]
-    assert list(base)[-3:] == ["latency_total_ms_mean", "latency_total_ms_std", "latency_source"]
+    assert list(base)[-3:] == ["latency_total_in_run_ms_mean", "latency_total_in_run_ms_std", "latency_source"]
     assert base["latency_source"] == "in-run"  # timed inside each run's test, labelled so
 
 

@@ -48,9 +48,11 @@ METRIC_KEYS = (
     MAP,
 )
 REQUIRED_METRICS = (MAP50, MAP50_SMALL)
-#: Median batch-1 latency (ms) of the forward pass alone, and of decode, forward and NMS.
+#: Median batch-1 latency (ms) of the forward pass alone (re-timed when ``latency.json`` is
+#: there), and of decode, forward and NMS: the latter always the run's own test-step figure,
+#: measured under whatever else shared the machine, and named so in every CSV.
 LATENCY_INFERENCE = "latency_inference_ms"
-LATENCY_TOTAL = "latency_total_ms"
+LATENCY_TOTAL = "latency_total_in_run_ms"
 # Every numeric figure of a run, in the order of the per-run CSV.
 VALUE_KEYS = (
     "img_size",

@@ -146,7 +146,10 @@ def test_foreach_equals_the_loop_and_fast_mode_stays_within_float_tolerance(
 ):
     """foreach: the same bits. Channels-last and fused kernels: float rounding only.
 
-    With SGD the weights stay within 1e-5 of the eager loop's after four steps. Adam's first
+    With SGD the weights stay within 0.5 % of the eager loop's largest weight change after four
+    steps: the kernels sum in another order, and batch norm on four images carries the rounding
+    to 0.03-0.06 % of it, more with one thread than with two and more with AVX-512 than AVX2,
+    so the bound is relative to the update; a wrong kernel would differ by the update. Adam's first
     steps move every weight by about ``lr * sign(gradient)``, so a gradient within rounding of
     zero that changes sign moves its weight by ``2 * lr``: there only a few weights may differ
     after the first step, and whole runs are compared by their metrics (README).
@@ -166,7 +169,9 @@ def test_foreach_equals_the_loop_and_fast_mode_stays_within_float_tolerance(
     )  # the defaults: channels-last, fused kernels
     diffs = torch.cat([(a - b).abs().flatten() for a, b in zip(loop, fast, strict=True)])
     if optimizer == "SGD":
-        assert float(diffs.max()) < 1e-5
+        start = train_steps(make_tiny_module, 0, hyp=hyp, channels_last=False)
+        update = torch.cat([(a - b).abs().flatten() for a, b in zip(loop, start, strict=True)])
+        assert float(diffs.max()) < 5e-3 * float(update.max())
     else:
         moved = diffs > 0.1 * HYP["lr0"]
         assert int(moved.sum()) < 1e-3 * diffs.numel()  # sign flips of near-zero gradients

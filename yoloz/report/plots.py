@@ -154,7 +154,7 @@ def plot_bars(
                 yerr=seeded["err"],
                 capsize=3,
                 color=colour,
-                label=label,
+                label=label if seeded["x"] else None,
             )
             ax.bar(
                 single["x"],
@@ -181,7 +181,9 @@ def plot_bars(
                 ax.set_ylim(low, min(1.0, max(finite_tops) + 0.1 * spread + 0.01))
     handles, labels = axes[0, 0].get_legend_handles_labels()
     if len(settings) > 1 or any("1 run" in label for label in labels):
-        axes[0, 0].legend(handles, labels, title="setting", fontsize=8)
+        axes[0, 0].legend(
+            handles, labels, title="setting", fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1)
+        )
     return _save(fig, path)
 
 

@@ -189,7 +189,11 @@ def test_summary_csv(noisy):
     assert base["seed_mean"] == "1" and base["latency_inference_ms_std"] == "1"
     assert base["map50_small_input_mean"] == "" and records[1]["map50_std"] == ""
     assert list(base)[:6] == ["variant", "scale", "img_size", "n", "img_size_mean", "img_size_std"]
-    assert list(base)[-3:] == ["latency_total_in_run_ms_mean", "latency_total_in_run_ms_std", "latency_source"]
+    assert list(base)[-3:] == [
+        "latency_total_in_run_ms_mean",
+        "latency_total_in_run_ms_std",
+        "latency_source",
+    ]
     assert base["latency_source"] == "in-run"  # timed inside each run's test, labelled so
 
 

@@ -17,6 +17,9 @@ from yoloz.errors import ConfigError
 from yoloz.module import YoloZModule
 from yoloz.optim import ModelEMA
 
+#: Floating-point results: `.ci/run` repeats these under a second CPU instruction set.
+pytestmark = pytest.mark.numerics
+
 CPU = torch.device("cpu")
 CUDA = torch.device("cuda")
 HYP = {"lr0": 0.01, "warmup_epochs": 1.0, "optimizer": "AdamW"}

@@ -20,6 +20,9 @@ from yoloz.loss import (
     scaled_loss_gains,
 )
 
+#: Floating-point results: `.ci/run` repeats these under a second CPU instruction set.
+pytestmark = pytest.mark.numerics
+
 
 def _load_loss_case() -> ModuleType:
     """The seeded reference cases of ``tests/reference/loss_case.py`` (not a package)."""

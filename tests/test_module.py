@@ -264,11 +264,12 @@ def test_optimizer_groups_warmup_and_accumulation_via_the_module(tmp_path, make_
     assert int(module.ema.updates) == trainer.global_step
 
 
+@pytest.mark.numerics
 def test_tiny_training_run_lowers_the_loss(tmp_path, make_tiny_module):
     import lightning as L
 
     L.seed_everything(0)
-    hyp = {**HYP, "warmup_epochs": 0.0}
+    hyp = {**HYP, "warmup_epochs": 0.0, "lr0": 0.02}
     module = make_tiny_module(
         hyp=hyp, batch_size=4, nominal_batch_size=4, ema_decay=0.0, autoanchor=False
     )
@@ -284,10 +285,11 @@ def test_tiny_training_run_lowers_the_loss(tmp_path, make_tiny_module):
 
     before = loss_now()
     trainer = tiny_trainer(tmp_path, max_epochs=1)
-    same_batch = torch.utils.data.DataLoader([batch] * 12, batch_size=None, collate_fn=lambda b: b)
+    same_batch = torch.utils.data.DataLoader([batch] * 30, batch_size=None, collate_fn=lambda b: b)
     trainer.fit(module, train_dataloaders=same_batch)
-    assert trainer.global_step == 12
-    assert loss_now() < 0.97 * before
+    assert trainer.global_step == 30
+    # ~0.76x on AVX2 and AVX-512 CPUs alike: a margin far outside the CPUs' numerical spread
+    assert loss_now() < 0.9 * before
 
 
 def test_nonfinite_loss_stops_training_with_a_clear_error(tmp_path, make_tiny_module):

@@ -13,6 +13,9 @@ from yoloz.ops import (
     xyxy_to_xywh,
 )
 
+#: Floating-point results: `.ci/run` repeats these under a second CPU instruction set.
+pytestmark = pytest.mark.numerics
+
 
 def _iou(a: list[float], b: list[float]) -> float:
     """IoU of two xyxy boxes, written out by hand."""

@@ -24,6 +24,9 @@ from yoloz.optim import (
     warmup_values,
 )
 
+#: Floating-point results: `.ci/run` repeats these under a second CPU instruction set.
+pytestmark = pytest.mark.numerics
+
 HYP = {
     "lr0": 0.01,
     "lrf": 0.01,

@@ -217,7 +217,7 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
             continue
         key = override.key_or_group
         if override.package is None and override.type in (OverrideType.CHANGE, OverrideType.DEL):
-            _check_tree_key(name, key)
+            _check_tree_key(name, key, text.partition("=")[2] if "=" in text else None)
         if not override.is_delete():
             _check_choice(key, override.get_key_element(), _chosen_options(override))
         if override.package is not None or key.partition(".")[0] not in nodes or "." not in key:
@@ -233,6 +233,106 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
         if not (isinstance(value, str) and "${" in value):
             check_value(key, value, text)
 
+
+
+#: Keys users bring from YOLOv5 and other trainers, and the key that means it here.
+KEY_ALIASES = {
+    "epochs": "trainer.max_epochs",
+    "max_epochs": "trainer.max_epochs",
+    "img": "img_size",
+    "imgsz": "img_size",
+    "batch": "batch_size",
+    "weights": "init_from",
+    "device": "trainer.devices",
+    "devices": "trainer.devices",
+}
+
+
+def alias_error(name: str, key: str, value: str | None = None) -> ConfigError | None:
+    """``epochs=2``: the one-line error naming the key meant (`KEY_ALIASES`), if ``name`` has it.
+
+    Args:
+        name: The primary config (the alias must name one of its keys).
+        key: The key as written (``epochs``).
+        value: Its value, for the suggested override (``trainer.max_epochs=2``).
+    """
+    meant = KEY_ALIASES.get(key)
+    known = _tree_keys(name)
+    if meant is None or not known or meant.partition(".")[0] not in known[""]:
+        return None
+    shown = f"{meant}={value}" if value is not None else meant
+    return ConfigError(f"unknown key {key}; did you mean {shown}?")
+
+
+def check_group_keys(name: str, overrides: Sequence[str]) -> None:
+    """Raises a one-line `ConfigError` for a misspelled key inside a config group's node.
+
+    The keys below a group (``model.levels``, ``data.path``, ``latency.num_images``) depend on
+    the options chosen, so the config is composed (the first job of a sweep: its sweeps left
+    out) and an override Hydra cannot apply becomes ``unknown key model.levls; did you mean
+    model.levels?``. Composition fails only here when the key is unknown; any other failure is
+    left to the run, which reports it.
+
+    Args:
+        name: The primary config.
+        overrides: Hydra overrides, as on a command line.
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.core.override_parser.types import OverrideType
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    nodes = {*_schema_nodes(name), *TREE_NODES, "hydra"}
+    plain: list[str] = []
+    suspects = False
+    for text in overrides:
+        try:
+            override = parser.parse_override(text)
+        except HydraException:
+            return  # Hydra reports it
+        if override.is_sweep_override():
+            continue
+        key = override.key_or_group
+        if (
+            override.type == OverrideType.CHANGE
+            and override.package is None
+            and "." in key
+            and key.partition(".")[0] not in nodes
+        ):
+            suspects = True
+        plain.append(text)
+    if suspects:
+        _compose_for_unknown_keys(name, plain)
+
+
+def _compose_for_unknown_keys(name: str, overrides: list[str]) -> None:
+    import re
+
+    from hydra import compose as hydra_compose
+    from omegaconf import OmegaConf
+
+    register_resolvers()
+    with _config_module():
+        try:
+            hydra_compose(config_name=name, overrides=overrides)
+            return
+        except Exception as exc:  # noqa: BLE001 - only "could not override" is ours
+            found = re.match(r"Could not override '([^']+)'", str(exc))
+        if found is None:
+            return
+        dotted = found.group(1)
+        others = [o for o in overrides if o.partition("=")[0] != dotted]
+        try:
+            cfg = hydra_compose(config_name=name, overrides=others)
+        except Exception:  # noqa: BLE001
+            return
+    parent, _, child = dotted.rpartition(".")
+    while parent and OmegaConf.select(cfg, parent) is None:
+        parent, _, child = parent.rpartition(".")
+    node = OmegaConf.select(cfg, parent) if parent else cfg
+    if not OmegaConf.is_dict(node) or child in node:
+        return
+    raise unknown_key_error(parent, child, sorted(str(k) for k in node))
 
 def _chosen_options(override: Any) -> list[Any]:
     """The option names an override chooses: its value, a list's items or a choice sweep's."""
@@ -475,14 +575,18 @@ def _init_arguments(source: Path, class_name: str) -> list[str] | None:
     return None
 
 
-def _check_tree_key(name: str, key: str) -> None:
-    """Raises a one-line `ConfigError` for an unknown top-level or `TREE_NODES` key."""
+def _check_tree_key(name: str, key: str, value: str | None = None) -> None:
+    """Raises a one-line `ConfigError` for an unknown top-level or `TREE_NODES` key.
+
+    ``value`` (as written) completes the suggestion for a key of another trainer
+    (`alias_error`: ``epochs=2`` -> ``trainer.max_epochs=2``).
+    """
     known = _tree_keys(name)
     root, _, rest = key.partition(".")
     if not known or "/" in key or root == "hydra":
         return
     if root not in known[""]:
-        raise unknown_key_error("", root, sorted(known[""]))
+        raise alias_error(name, key, value) or unknown_key_error("", root, sorted(known[""]))
     if root not in known or not rest:
         return
     child = rest.split(".")[0]

@@ -393,26 +393,36 @@ def steps_in(path: Path) -> tuple[int, int, bool]:
     return int(ckpt["global_step"]), int(ckpt["epoch"]), bool(mid_epoch)
 
 
-def interrupt_mid_epoch(victims: dict[Path, tuple[subprocess.Popen, signal.Signals]]) -> None:
-    """Sends each victim its signal once its ``last.ckpt`` is a mid-epoch one of step 2 to 5.
+def interrupt_mid_epoch(
+    victims: dict[Path, tuple[subprocess.Popen, signal.Signals, bool, range]],
+) -> None:
+    """Signals each victim once its ``last.ckpt`` is a mid-epoch one of a step in a range.
 
-    The victims are watched together, so each one is stopped early in its first epoch.
+    ``(process, signal, group, steps)``: the victim is signalled when ``last.ckpt`` holds a
+    step in ``steps`` in the middle of an epoch. A group victim (its own
+    session, as a terminal's foreground job) gets the signal sent to its whole process group,
+    loader workers included, as a terminal's Ctrl-C does. The victims are watched together.
     """
     waiting = dict(victims)
+    seen: dict[Path, list[tuple[int, bool]]] = {last: [] for last in victims}
     deadline = time.time() + 400
     while waiting and time.time() < deadline:
-        for last, (victim, sig) in list(waiting.items()):
+        for last, (victim, sig, group, steps) in list(waiting.items()):
             if victim.poll() is not None:
-                del waiting[last]
-                continue
+                raise AssertionError(f"{last.parent.name} ended unsignalled; saw {seen[last]}")
             try:
                 step, _, mid_epoch = steps_in(last) if last.is_file() else (0, 0, False)
             except Exception:  # being written
                 continue
-            if 2 <= step <= 5 and mid_epoch:
-                victim.send_signal(sig)
+            if not seen[last] or seen[last][-1] != (step, mid_epoch):
+                seen[last].append((step, mid_epoch))
+            if step in steps and mid_epoch:
+                if group:
+                    os.killpg(victim.pid, sig)
+                else:
+                    victim.send_signal(sig)
                 del waiting[last]
-        time.sleep(0.05)
+        time.sleep(0.02)
 
 
 def same_weights(a: Path, b: Path) -> bool:
@@ -424,35 +434,72 @@ def same_weights(a: Path, b: Path) -> bool:
 def test_sigkill_or_sigint_mid_epoch_then_resume_is_bit_identical_to_no_interruption(
     tmp_path, tiny
 ):
+    """Also a terminal's Ctrl-C: SIGINT to the process group, loader workers included."""
     common = [
-        *tiny,
+        *(arg for arg in tiny if not arg.startswith("data.synthetic.num_images=")),
+        "data.synthetic.num_images=80",  # 13 steps an epoch: room to stop mid-epoch
         "trainer.max_epochs=2",
         "ckpt_every_n_steps=2",
         "test_after_fit=false",
         "trainer.limit_val_batches=1",
     ]
-    folders = {"ref": None, "killed": signal.SIGKILL, "stopped": signal.SIGINT}
-    procs = {f: run_cli([*common, f"hydra.run.dir={tmp_path / f}"], tmp_path) for f in folders}
-    interrupt_mid_epoch(
-        {tmp_path / f / "last.ckpt": (procs[f], sig) for f, sig in folders.items() if sig}
+    folders = {"ref": None, "killed": signal.SIGKILL, "stopped": signal.SIGINT, "ctrl_c": None}
+    procs = {
+        f: run_cli([*common, f"hydra.run.dir={tmp_path / f}"], tmp_path)
+        for f in folders
+        if f != "ctrl_c"
+    }
+    procs["ctrl_c"] = run_cli(
+        [*common, "workers=2", f"hydra.run.dir={tmp_path / 'ctrl_c'}"],
+        tmp_path,
+        start_new_session=True,
     )
+    victims = {
+        tmp_path / f / "last.ckpt": (procs[f], sig, False, range(2, 6))
+        for f, sig in folders.items()
+        if sig
+    }
+    # in the second epoch (13 steps an epoch), with its loader workers running
+    victims[tmp_path / "ctrl_c" / "last.ckpt"] = (
+        procs["ctrl_c"],
+        signal.SIGINT,
+        True,
+        range(15, 25),
+    )
+    interrupt_mid_epoch(victims)
     outputs = {folder: proc.communicate(timeout=400) for folder, proc in procs.items()}
     assert procs["ref"].returncode == 0, outputs["ref"][1][-2000:]
     assert procs["killed"].returncode == -signal.SIGKILL, "training ended before it was killed"
-    assert procs["stopped"].returncode == 128 + signal.SIGINT, outputs["stopped"][1][-2000:]
-    stopped_last = tmp_path / "stopped" / "last.ckpt"
-    assert f"interrupted: saved {stopped_last}" in outputs["stopped"][0]
-    assert f"yoloz-train resume={stopped_last}" in outputs["stopped"][0]
-    ref_step, ref_epoch, _ = steps_in(tmp_path / "ref" / "last.ckpt")
-    for folder in ("killed", "stopped"):
+    for folder in ("stopped", "ctrl_c"):
+        out, err = outputs[folder]
+        assert procs[folder].returncode == 128 + signal.SIGINT, err[-2000:]
         last = tmp_path / folder / "last.ckpt"
-        step_at_stop, _, mid_epoch = steps_in(last)
-        assert step_at_stop < ref_step and mid_epoch, folder
-        resumed = run_cli([f"resume={last}", f"hydra.run.dir={tmp_path / 'resume'}"], tmp_path)
+        assert f"interrupted: saved {last}" in out
+        assert f"yoloz-train resume={last}" in out
+        assert err.count("Ctrl-C: stopping after this training batch") == 1, err[-2000:]
+        assert "Traceback" not in err and "internal error" not in err, err[-2000:]
+    ref_step, ref_epoch, _ = steps_in(tmp_path / "ref" / "last.ckpt")
+    per_epoch = ref_step // 2
+    for folder in ("killed", "stopped", "ctrl_c"):
+        last = tmp_path / folder / "last.ckpt"
+        step_at_stop, epoch_at_stop, mid_epoch = steps_in(last)
+        if folder == "ctrl_c":  # stopped in the second epoch
+            assert per_epoch < step_at_stop < ref_step and epoch_at_stop == 1, steps_in(last)
+            assert mid_epoch, folder
+        else:
+            assert step_at_stop < ref_step and mid_epoch and epoch_at_stop == 0, folder
+        workers = ["workers=2"] if folder == "ctrl_c" else []
+        resumed = run_cli(
+            [f"resume={last}", *workers, f"hydra.run.dir={tmp_path / 'resume'}"], tmp_path
+        )
         out, err = resumed.communicate(timeout=400)
         assert resumed.returncode == 0, err[-2000:]
+        assert "not resumable" not in out + err, folder
         assert f"Results saved to {tmp_path / folder}" in out
-        assert steps_in(last)[:2] == (ref_step, ref_epoch), folder
+        step, epoch, _ = steps_in(last)
+        # Lightning's ModelCheckpoint also writes last.ckpt at the fit's end (epoch counted as
+        # done) when the process saved no best.ckpt; the weights and step are what must match
+        assert step == ref_step and epoch in (ref_epoch, ref_epoch + 1), (folder, step, epoch)
         assert same_weights(last, tmp_path / "ref" / "last.ckpt"), folder
     # nothing lost, nothing twice: the per-epoch rows of every run, and no stray run folder
     assert not (tmp_path / "resume").exists()

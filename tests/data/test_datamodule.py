@@ -7,10 +7,13 @@ from omegaconf import OmegaConf, open_dict
 from yoloz.config import compose
 from yoloz.data import DatasetError
 from yoloz.data.datamodule import (
+    ResumableTrainLoader,
     TrainSampler,
     UnpaddedDistributedSampler,
+    WorkerLoader,
     YoloDataModule,
     default_hyp,
+    training_position,
 )
 from yoloz.models import size_divisibility
 from yoloz.tasks.build import build_datamodule
@@ -251,6 +254,83 @@ def test_train_order_is_a_function_of_seed_and_epoch_and_resumes_mid_epoch():
     assert list(sampler) == second
     shares = [list(TrainSampler(range(10), epochs.append, 2, r, seed=3)) for r in range(2)]
     assert sorted(p for share in shares for _, p in share) == list(range(10))
+
+
+class _FitLoopAt:
+    """The parts of a Lightning trainer `training_position` reads."""
+
+    def __init__(self, epoch: int, epochs_started: int, batches_processed: int) -> None:
+        from types import SimpleNamespace as Node
+
+        self.current_epoch = epoch
+        self.fit_loop = Node(
+            epoch_progress=Node(current=Node(started=epochs_started)),
+            epoch_loop=Node(batch_progress=Node(current=Node(processed=batches_processed))),
+        )
+
+
+@pytest.mark.parametrize(
+    ("epoch", "started", "processed", "position"),
+    [
+        (0, 1, 5, (0, 5)),  # in the first epoch
+        (1, 2, 3, (1, 3)),  # in the second
+        (1, 1, 13, (1, 0)),  # between the two: the counter still holds the first epoch's 13
+        (0, 0, 0, (0, 0)),  # before the fit starts
+    ],
+)
+def test_training_position_is_zero_batches_between_epochs(epoch, started, processed, position):
+    assert training_position(_FitLoopAt(epoch, started, processed)) == position
+    assert training_position(None) == (0, 0)
+
+
+def test_the_training_loader_state_resumes_its_own_epoch_only():
+    sampler = TrainSampler(range(10), lambda epoch: None, seed=3)
+    sampler.set_epoch(1)
+    whole = list(sampler)
+    loader = ResumableTrainLoader(list(range(10)), batch_size=2, sampler=sampler)
+    loader.position = lambda: (1, 2)
+    state = loader.state_dict()
+    assert state == {"epoch": 1, "batches_done": 2, "batch_size": 2}
+    loader.load_state_dict(state)
+    assert list(sampler) == whole[4:]
+    loader.load_state_dict({**state, "epoch": 0})  # another epoch's state: the whole epoch
+    assert list(sampler) == whole
+    with pytest.raises(DatasetError, match="TrainSampler"):
+        ResumableTrainLoader(list(range(4)), batch_size=2).load_state_dict(state)
+
+
+def _sigint_disposition(_: int) -> int:
+    import signal
+
+    return int(signal.getsignal(signal.SIGINT) == signal.SIG_IGN)
+
+
+def test_loader_workers_ignore_ctrl_c_and_the_main_process_keeps_its_handler():
+    import signal
+
+    def handler(signum, frame):
+        raise AssertionError("not called")
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        loader = WorkerLoader(_IgnoredSigint(4), batch_size=None, num_workers=2)
+        assert sorted(int(x) for x in loader) == [1, 1, 1, 1]
+        assert signal.getsignal(signal.SIGINT) is handler
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+class _IgnoredSigint(torch.utils.data.Dataset):
+    """Item ``k``: 1 where the process producing it ignores SIGINT."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, k: int) -> int:
+        return _sigint_disposition(k)
 
 
 @pytest.mark.parametrize("group", [1, 3, 4])

@@ -23,7 +23,9 @@ class InterruptCheckpoint(L.Callback):
     the run would have gone on, and the resumed run equals one never interrupted (bit-identical
     on the CPU). A Ctrl-C before training starts, or a second one, stops at once; the checkpoint
     saved inside a batch makes the resumed run repeat that batch. A Ctrl-C in the last batch
-    lets the fit end (`stop_requested` tells the caller).
+    lets the fit end (`stop_requested` tells the caller). A terminal's Ctrl-C reaches the whole
+    process group: loader workers ignore it (`yoloz.data.datamodule.WorkerLoader`), and a
+    process forked from the fit leaves it to the fit.
 
     ``<dirpath>/<filename>.ckpt`` is saved on the exception. Unlike Lightning's
     `OnExceptionCheckpoint`, other errors save nothing (a checkpoint taken after, e.g., a
@@ -44,6 +46,7 @@ class InterruptCheckpoint(L.Callback):
         self.stop_requested = False
         self._training = False
         self._previous_handler: Any = None
+        self._owner_pid = os.getpid()
 
     # ------------------------------------------------------------------ the Ctrl-C handler
 
@@ -54,6 +57,7 @@ class InterruptCheckpoint(L.Callback):
         if os.name == "nt":  # no SIGTERM to hand on: Ctrl-C stops at once
             return
         self.stop_requested = False
+        self._owner_pid = os.getpid()
         self._previous_handler = signal.signal(signal.SIGINT, self._on_sigint)
 
     def teardown(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
@@ -64,6 +68,8 @@ class InterruptCheckpoint(L.Callback):
             self._previous_handler = None
 
     def _on_sigint(self, signum: int, frame: FrameType | None) -> None:
+        if os.getpid() != self._owner_pid:  # a process forked from the fit: the fit decides
+            return
         if self.stop_requested or not self._training:
             raise KeyboardInterrupt
         self.stop_requested = True

@@ -29,6 +29,7 @@ from typing import Any
 
 from yoloz.config import (
     check_overrides,
+    check_group_keys,
     command_groups,
     command_keys,
     command_line_overrides,
@@ -207,7 +208,7 @@ def check_command_line(config_name: str, arguments: Sequence[str]) -> None:
     """Checks keys, group options and input files of a command line, before any heavy import.
 
     One line and exit status 2 for the first mistake (`yoloz.config.check_overrides`,
-    `check_input_files`).
+    `yoloz.config.check_group_keys`, `check_input_files`).
 
     Args:
         config_name: The command's primary config.
@@ -216,6 +217,7 @@ def check_command_line(config_name: str, arguments: Sequence[str]) -> None:
     """
     overrides = command_line_overrides(arguments)
     report_errors(check_overrides)(config_name, overrides)
+    report_errors(check_group_keys)(config_name, overrides)
     report_errors(check_input_files)(override_values(overrides))
 
 

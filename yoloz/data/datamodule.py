@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import math
 import os
+import signal
+import threading
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -107,21 +110,89 @@ def single_class_index(index: SplitIndex) -> SplitIndex:
     return dataclasses.replace(index, labels=labels)
 
 
-def resume_position(trainer: L.Trainer | None) -> tuple[int, int]:
-    """(epoch, training batches of it already done) where a fit (re)starts.
+def training_position(trainer: L.Trainer | None) -> tuple[int, int]:
+    """(epoch, training batches of it done so far) of a running fit; ``(0, 0)`` without one.
 
-    A fresh fit gives ``(0, 0)``; one restored from a checkpoint taken in the middle of an epoch
-    gives that epoch and the batches whose training step had finished (Lightning's progress
-    counter ``processed``: a checkpoint written at ``on_train_batch_end`` counts its batch).
+    The batches are Lightning's progress counter ``processed``: a checkpoint written at
+    ``on_train_batch_end`` counts its batch, and so does Lightning's stop after a SIGTERM. A
+    stop between two epochs (the next one not started) is at batch 0 of the next epoch.
     """
     if trainer is None:
         return 0, 0
     fit_loop = trainer.fit_loop
     epoch = int(trainer.current_epoch)
-    if not fit_loop.restarting:
-        return epoch, 0
-    done = int(fit_loop.epoch_loop.batch_progress.current.processed)
-    return epoch, done
+    if int(fit_loop.epoch_progress.current.started) <= epoch:  # between epochs: the counter
+        return epoch, 0  # still holds the finished epoch's batches
+    return epoch, int(fit_loop.epoch_loop.batch_progress.current.processed)
+
+
+@contextlib.contextmanager
+def sigint_ignored_in_new_processes(enabled: bool) -> Iterator[None]:
+    """Processes started inside the block ignore SIGINT (Ctrl-C); the caller's handler returns.
+
+    A terminal sends Ctrl-C to its whole foreground process group, loader workers included:
+    they must leave the decision to the main process (`yoloz.callbacks.InterruptCheckpoint`
+    stops the run after the current batch and saves where a resumed run continues). An ignored
+    signal stays ignored across fork and exec, so this holds for every start method.
+    """
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+class WorkerLoader(DataLoader):
+    """A DataLoader whose worker processes leave Ctrl-C to the main process."""
+
+    def __iter__(self) -> Iterator[Any]:
+        starts_workers = self.num_workers > 0 and (
+            self._iterator is None or not self.persistent_workers
+        )
+        with sigint_ignored_in_new_processes(starts_workers):
+            return super().__iter__()
+
+
+class ResumableTrainLoader(WorkerLoader):
+    """The training loader, resumable in the middle of an epoch (Lightning's stateful loader).
+
+    Lightning saves :meth:`state_dict` in every checkpoint and, when a fit restarts from one,
+    calls :meth:`load_state_dict` before it iterates: the epoch then continues after the
+    batches it had already trained on, so a resumed run equals one never interrupted. The
+    sampler must be a `TrainSampler` (its order is a function of seed and epoch, so the state
+    is two numbers).
+
+    Args:
+        *args: `torch.utils.data.DataLoader`'s.
+        position: ``() -> (epoch, batches trained in it)`` of the running fit
+            (`training_position` of the trainer).
+        **kwargs: `torch.utils.data.DataLoader`'s.
+    """
+
+    def __init__(
+        self, *args: Any, position: Callable[[], tuple[int, int]] = lambda: (0, 0), **kwargs: Any
+    ) -> None:
+        super().__init__(*args, **kwargs)
+        self.position = position
+
+    def state_dict(self) -> dict[str, int]:
+        """``{"epoch", "batches_done", "batch_size"}`` where the fit is now."""
+        epoch, done = self.position()
+        return {"epoch": epoch, "batches_done": done, "batch_size": int(self.batch_size or 1)}
+
+    def load_state_dict(self, state: Mapping[str, int]) -> None:
+        """The next iteration, if it is of the saved epoch, starts after its done batches."""
+        sampler = self.sampler
+        if not isinstance(sampler, TrainSampler):
+            raise DatasetError(f"a resumable training loader needs a TrainSampler, not {sampler}")
+        done = int(state.get("batches_done", 0))
+        if int(state.get("epoch", -1)) != int(sampler.epoch) or done <= 0:
+            return
+        sampler.skip_next(done * int(state.get("batch_size", self.batch_size or 1)))
+        log.info("resuming epoch %d after its first %d batches", sampler.epoch, done)
 
 
 class UnpaddedDistributedSampler(DistributedSampler):
@@ -383,10 +454,15 @@ class YoloDataModule(L.LightningDataModule):
         return ImageFolderDataset(index.image_files, self.img_size, self.stride)
 
     def _loader(
-        self, dataset: Dataset, batch_size: int, sampler: torch.utils.data.Sampler | None = None
+        self,
+        dataset: Dataset,
+        batch_size: int,
+        sampler: torch.utils.data.Sampler | None = None,
+        loader: type[WorkerLoader] = WorkerLoader,
+        **extra: Any,
     ) -> DataLoader:
         workers = self.num_workers
-        return DataLoader(
+        return loader(
             dataset,
             batch_size=batch_size,
             sampler=sampler,
@@ -394,24 +470,28 @@ class YoloDataModule(L.LightningDataModule):
             pin_memory=self.pin_memory and torch.cuda.is_available(),
             persistent_workers=self.persistent_workers and workers > 0,
             collate_fn=collate,
+            **extra,
         )
 
     def train_dataloader(self) -> DataLoader:
         """Shuffled, augmented training batches (a distributed sampler under DDP).
 
         The sampler forwards Lightning's per-epoch ``set_epoch`` to :meth:`set_epoch`, so the
-        mosaic switch changes before any batch of the epoch is produced.
+        mosaic switch changes before any batch of the epoch is produced. The loader is
+        resumable mid-epoch (`ResumableTrainLoader`).
         """
         dataset = self._dataset("train")
         trainer = self.trainer
         replicas, rank = (1, 0) if trainer is None else (trainer.world_size, trainer.global_rank)
         sampler = TrainSampler(dataset, self.set_epoch, replicas, rank, self.seed)
-        epoch, batches_done = resume_position(trainer)
-        sampler.set_epoch(epoch)
-        sampler.skip_next(batches_done * self.batch_size)
-        if batches_done:
-            log.info("resuming epoch %d after its first %d batches", epoch, batches_done)
-        return self._loader(dataset, self.batch_size, sampler)
+        sampler.set_epoch(0 if trainer is None else int(trainer.current_epoch))
+        return self._loader(
+            dataset,
+            self.batch_size,
+            sampler,
+            loader=ResumableTrainLoader,
+            position=lambda: training_position(self.trainer),
+        )
 
     def _eval_loader(self, split: str) -> DataLoader:
         dataset = self._dataset(split)

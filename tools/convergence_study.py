@@ -1,0 +1,289 @@
+#!/usr/bin/env python
+"""Runs the convergence study of ``reports/cpu_study/convergence/PROTOCOL.md``, resumably.
+
+Stages A (each arm's lr0 at 50 epochs, seed 0, on validation), B (the pair at 20, 50 and 125
+epochs, three seeds, extended while the validation gain still changes) and D (``xs_exclusive``
+at the longest budget) are planned here from the finished runs, by the protocol's rules; every
+choice reads validation keys only (`validation_curve` refuses any other). Each job is one
+``yoloz-train`` process with one torch thread, run from ``--code`` (a git worktree at the
+protocol's commit, so edits of this checkout do not reach a running job); ``--jobs 2`` runs two
+side by side. A finished job's small files go to ``reports/cpu_study/convergence/runs/<job>/``;
+a job whose copy exists is skipped, and an interrupted one resumes from its ``last.ckpt``.
+
+Usage::
+
+    git worktree add ../yoloz-protocol HEAD      # the code the runs train with
+    python tools/convergence_study.py list
+    python tools/convergence_study.py run --code ../yoloz-protocol --jobs 2 --max-minutes 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from cpu_study import IMG_SIZE, KEPT_FILES, PROTOCOL, SCALE
+
+ROOT = Path(__file__).resolve().parents[1]
+REPORT = ROOT / "reports" / "cpu_study" / "convergence"
+REPORT_RUNS = REPORT / "runs"
+WORK = ROOT / "runs" / "convergence"
+#: The arms and their study overlays.
+ARMS = {"yolov5": "study_yolov5", "yoloz": "study_yoloz", "xs_exclusive": "study_xs_exclusive"}
+PAIR = ("yolov5", "yoloz")
+LR_GRID = (0.002, 0.004, 0.008)
+MAX_WIDENINGS = 2
+GRID_BUDGET = 50
+GRID_SEED = 0
+BUDGETS = (20, 50, 125)
+#: A budget beyond the longest is this many times longer (the extension rule).
+BUDGET_STEP = 2.5
+SEEDS = (0, 1, 2)
+#: The selection metric: the mean of these validation keys, best epoch.
+SELECTION_KEYS = ("val/ap50_yellow", "val/ap50_blue")
+#: An arm has plateaued when its seed-mean plateau gain is below this.
+PLATEAU_THRESHOLD = 0.01
+PLATEAU_SHARE = 0.2
+
+
+@dataclass(frozen=True)
+class Job:
+    """One training run of the convergence study."""
+
+    arm: str
+    epochs: int
+    lr0: float
+    seed: int
+
+    @property
+    def name(self) -> str:
+        """``conv_<arm>-e<epochs>-lr<lr0>-seed<seed>``, e.g. ``conv_yoloz-e50-lr0.004-seed0``."""
+        return f"conv_{self.arm}-e{self.epochs}-lr{self.lr0:g}-seed{self.seed}"
+
+    def overrides(self) -> list[str]:
+        """The ``yoloz-train`` overrides: the 20-epoch study's protocol, this budget and lr0."""
+        protocol = [o for o in PROTOCOL if not o.startswith("trainer.max_epochs=")]
+        return [
+            f"experiment={ARMS[self.arm]}",
+            f"scale={SCALE}",
+            f"img_size={IMG_SIZE}",
+            *protocol,
+            f"trainer.max_epochs={self.epochs}",
+            f"hyp.lr0={self.lr0:g}",
+            f"seed={self.seed}",
+        ]
+
+
+# ------------------------------------------------------------------ reading runs (validation)
+
+
+def validation_curve(run: Path, keys: Sequence[str] = SELECTION_KEYS) -> list[float]:
+    """Per-epoch mean of validation ``keys`` from a run's ``metrics.csv`` (epoch order).
+
+    Raises:
+        ValueError: A key that is not a validation key (the protocol: no choice reads the test
+            split).
+    """
+    refused = [k for k in keys if not k.startswith("val/")]
+    if refused:
+        raise ValueError(f"choices read validation keys only, not {', '.join(refused)}")
+    by_epoch: dict[int, float] = {}
+    with (run / "metrics.csv").open() as handle:
+        for row in csv.DictReader(handle):
+            if all(row.get(k) not in (None, "") for k in keys):
+                by_epoch[int(row["epoch"])] = sum(float(row[k]) for k in keys) / len(keys)
+    return [by_epoch[e] for e in sorted(by_epoch)]
+
+
+def selection_metric(run: Path) -> float:
+    """The best epoch's validation yellow+blue mAP@0.5 of a finished run."""
+    return max(validation_curve(run))
+
+
+def plateau_gain(run: Path, share: float = PLATEAU_SHARE) -> float:
+    """Best of the last ``share`` of the epochs minus the best before them (validation)."""
+    curve = validation_curve(run)
+    cut = len(curve) - max(1, round(share * len(curve)))
+    return max(curve[cut:]) - max(curve[:cut])
+
+
+def finished(job: Job, runs: Path = REPORT_RUNS) -> Path | None:
+    run = runs / job.name
+    return run if (run / "results.json").is_file() else None
+
+
+# ------------------------------------------------------------------ the protocol's rules
+
+
+def lr_candidates(arm: str, runs: Path = REPORT_RUNS) -> list[float]:
+    """The grid of stage A for ``arm`` so far: `LR_GRID`, widened beyond a winning edge."""
+    grid = list(LR_GRID)
+    for _ in range(MAX_WIDENINGS):
+        best = chosen_from(arm, grid, runs)
+        if best is None or (best != min(grid) and best != max(grid)):
+            break
+        grid.append(min(grid) / 2 if best == min(grid) else max(grid) * 2)
+        grid.sort()
+    return grid
+
+
+def chosen_from(arm: str, grid: Sequence[float], runs: Path = REPORT_RUNS) -> float | None:
+    """The grid value with the best selection metric (ties: the lower); None until all ran."""
+    scores = {}
+    for lr0 in grid:
+        run = finished(Job(arm, GRID_BUDGET, lr0, GRID_SEED), runs)
+        if run is None:
+            return None
+        scores[lr0] = selection_metric(run)
+    return max(sorted(scores), key=lambda lr0: scores[lr0])
+
+
+def chosen_lr0(arm: str, runs: Path = REPORT_RUNS) -> float | None:
+    """An arm's lr0 by stage A's rule, once its (widened) grid has run; None before."""
+    grid = lr_candidates(arm, runs)
+    best = chosen_from(arm, grid, runs)
+    if best is None:
+        return None
+    at_edge = best in (min(grid), max(grid))
+    widened_fully = len(grid) == len(LR_GRID) + MAX_WIDENINGS
+    return best if not at_edge or widened_fully else None
+
+
+def gain_and_se(budget: int, lrs: dict[str, float], runs: Path = REPORT_RUNS):
+    """(seed-mean validation gain yoloz − yolov5, its standard error), or None if incomplete."""
+    values = {}
+    for arm in PAIR:
+        done = [finished(Job(arm, budget, lrs[arm], s), runs) for s in SEEDS]
+        if any(d is None for d in done):
+            return None
+        values[arm] = [selection_metric(d) for d in done]
+    mean = {a: sum(v) / len(v) for a, v in values.items()}
+    var = {a: sum((x - mean[a]) ** 2 for x in v) / (len(v) - 1) for a, v in values.items()}
+    return mean["yoloz"] - mean["yolov5"], math.sqrt(sum(var[a] / len(SEEDS) for a in PAIR))
+
+
+def budgets(lrs: dict[str, float], runs: Path = REPORT_RUNS) -> list[int]:
+    """Stage B's budgets so far: `BUDGETS`, extended while the gain still changes."""
+    out = list(BUDGETS)
+    while True:
+        last, before = gain_and_se(out[-1], lrs, runs), gain_and_se(out[-2], lrs, runs)
+        if last is None or before is None:
+            return out
+        if abs(last[0] - before[0]) <= math.hypot(last[1], before[1]):
+            return out
+        out.append(round(out[-1] * BUDGET_STEP))
+
+
+def plan(runs: Path = REPORT_RUNS) -> list[Job]:
+    """Every job the protocol calls for, given the runs finished so far, in running order."""
+    middle_first = sorted(LR_GRID, key=lambda lr0: abs(math.log(lr0 / LR_GRID[1])))
+    jobs = [Job(arm, GRID_BUDGET, lr0, GRID_SEED) for lr0 in middle_first for arm in PAIR]
+    for arm in PAIR:
+        jobs += [Job(arm, GRID_BUDGET, lr0, GRID_SEED) for lr0 in lr_candidates(arm, runs)]
+    lrs = {arm: chosen_lr0(arm, runs) for arm in PAIR}
+    if None not in lrs.values():
+        order = [BUDGETS[0], GRID_BUDGET, *budgets(lrs, runs)[2:]]
+        for budget in dict.fromkeys(order):
+            jobs += [Job(arm, budget, lrs[arm], s) for s in SEEDS for arm in PAIR]
+        longest = budgets(lrs, runs)[-1]
+        jobs += [Job("xs_exclusive", longest, lrs["yolov5"], s) for s in SEEDS]
+    return list(dict.fromkeys(jobs))
+
+
+# ------------------------------------------------------------------ running
+
+
+def job_command(job: Job, work: Path) -> list[str]:
+    run_dir = work / job.name
+    last = run_dir / "last.ckpt"
+    if last.is_file():
+        return ["-m", "yoloz.cli.train", f"resume={last}", f"hydra.run.dir={run_dir}"]
+    return ["-m", "yoloz.cli.train", *job.overrides(), f"hydra.run.dir={run_dir}"]
+
+
+def start_job(job: Job, work: Path, code: Path) -> subprocess.Popen:
+    """Starts one job (one torch thread) with the code of ``code``; its console goes to a log."""
+    run_dir = work / job.name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    command = job_command(job, work)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(code), env.get("PYTHONPATH")]))
+    log = (run_dir / "console.log").open("a")
+    log.write(f"\n$ (cd {code} && python {' '.join(command)})\n")
+    log.flush()
+    return subprocess.Popen([sys.executable, *command], stdout=log, stderr=log, cwd=code, env=env)
+
+
+def keep_small_files(run_dir: Path, job: Job, runs: Path = REPORT_RUNS) -> Path:
+    target = runs / job.name
+    target.mkdir(parents=True, exist_ok=True)
+    for name in KEPT_FILES:
+        if (run_dir / name).is_file():
+            shutil.copy2(run_dir / name, target / name)
+    return target
+
+
+def run_jobs(
+    wanted: Callable[[Job], bool], work: Path, code: Path, slots: int, max_minutes: float | None
+) -> int:
+    """Runs the planned jobs ``slots`` at a time, replanning as each finishes."""
+    start = time.monotonic()
+    running: dict[Job, subprocess.Popen] = {}
+    failed = 0
+    while True:
+        for job, proc in list(running.items()):
+            if proc.poll() is None:
+                continue
+            del running[job]
+            run_dir = work / job.name
+            ok = proc.returncode == 0 and (run_dir / "results.json").is_file()
+            if ok:
+                keep_small_files(run_dir, job)
+            failed += not ok
+            print(
+                f"{time.strftime('%H:%M:%S')} end {job.name} (exit {proc.returncode})", flush=True
+            )
+        late = max_minutes is not None and (time.monotonic() - start) / 60 > max_minutes
+        todo = [j for j in plan() if finished(j) is None and wanted(j) and j not in running]
+        while todo and len(running) < slots and not late:
+            job = todo.pop(0)
+            print(f"{time.strftime('%H:%M:%S')} start {job.name}", flush=True)
+            running[job] = start_job(job, work, code)
+        if not running:
+            return 1 if failed else 0
+        time.sleep(5)
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("action", choices=("list", "run"))
+    parser.add_argument("--only", nargs="*", default=None, help="job names to run")
+    parser.add_argument("--jobs", type=int, default=2, help="jobs side by side")
+    parser.add_argument("--max-minutes", type=float, default=None, help="start no job after")
+    parser.add_argument("--work", type=Path, default=WORK, help="folder of the run folders")
+    parser.add_argument("--code", type=Path, default=ROOT, help="checkout the jobs run from")
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    wanted = (lambda j: True) if args.only is None else (lambda j: j.name in args.only)
+    if args.action == "list":
+        for job in filter(wanted, plan()):
+            state = "done" if finished(job) else "todo"
+            print(f"{state}  {job.name}  {' '.join(job.overrides())}")
+        return 0
+    return run_jobs(wanted, args.work, args.code.resolve(), args.jobs, args.max_minutes)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -47,9 +47,11 @@ def test_the_command_picks_and_names_the_quickstart(on_gpu):
     assert f"experiment=quickstart_{machine}" in note
     expected = "about 9 minutes on a 2-core CPU" if machine == "cpu" else "not yet measured"
     assert f"expected duration {expected}" in note
-    assert quickstart_overrides(["model=yolov5_n"], on_gpu)[0] == [
-        f"experiment=quickstart_{machine}"
-    ]
+    # a chosen model keeps the quickstart's recipe, without the banner
+    assert quickstart_overrides(["model=yolov5_n"], on_gpu) == (
+        [f"experiment=quickstart_{machine}"],
+        None,
+    )
     for chosen in ("experiment=none", "hparams_search=study_ablation", "resume=last"):
         assert quickstart_overrides([chosen], on_gpu) == ([], None)
 

@@ -23,6 +23,7 @@ import contextlib
 import functools
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator, Sequence
 from importlib import resources
 from pathlib import Path
@@ -234,7 +235,6 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
             check_value(key, value, text)
 
 
-
 #: Keys users bring from YOLOv5 and other trainers, and the key that means it here.
 KEY_ALIASES = {
     "epochs": "trainer.max_epochs",
@@ -262,6 +262,74 @@ def alias_error(name: str, key: str, value: str | None = None) -> ConfigError | 
         return None
     shown = f"{meant}={value}" if value is not None else meant
     return ConfigError(f"unknown key {key}; did you mean {shown}?")
+
+
+#: YOLOv5's command-line flags and the override each stands for (per primary config where the
+#: commands differ); a flag whose key the command lacks is left to Hydra's parser.
+YOLOV5_FLAGS: dict[str, str | dict[str, str]] = {
+    "--epochs": "trainer.max_epochs",
+    "--img": "img_size",
+    "--img-size": "img_size",
+    "--imgsz": "img_size",
+    "--weights": {"train": "init_from", "": "ckpt"},
+    "--batch-size": {"export": "batch", "": "batch_size"},
+    "--batch": {"export": "batch", "": "batch_size"},
+    "--data": "data",
+    "--hyp": "hyp",
+    "--workers": "workers",
+    "--seed": "seed",
+    "--resume": "resume",
+    "--device": {"train": "trainer.devices", "": "device"},
+    "--freeze": "module.freeze",
+    "--single-cls": "data.single_cls",
+    "--source": "source",
+    "--conf-thres": "conf_thres",
+    "--iou-thres": "iou_thres",
+    "--max-det": "max_det",
+    "--half": "half",
+    "--include": "format",
+    "--save-txt": "save_txt",
+    "--save-conf": "save_conf",
+}
+#: Flags YOLOv5 gives without a value, and the value they stand for.
+SWITCHES = ("--half", "--single-cls", "--save-txt", "--save-conf", "--resume")
+
+
+def foreign_flag_key(name: str, flag: str) -> str | None:
+    """The key of command ``name`` that YOLOv5's ``flag`` stands for (None: not one of ours)."""
+    entry = YOLOV5_FLAGS.get(flag)
+    if isinstance(entry, dict):
+        entry = entry.get(name, entry.get(""))
+    known = _tree_keys(name)
+    if entry is None or not known or entry.partition(".")[0] not in known[""]:
+        return None
+    return entry
+
+
+def check_foreign_flags(name: str, arguments: Sequence[str]) -> None:
+    """Raises a one-line `ConfigError` for a YOLOv5 flag (``--epochs 2``), naming the override.
+
+    Hydra's parser would answer "unrecognized arguments" and its usage; users of YOLOv5 type its
+    flags first, so the error says which override this command takes instead.
+
+    Args:
+        name: The primary config.
+        arguments: The command line after the program name.
+    """
+    for k, arg in enumerate(arguments):
+        flag, sep, value = arg.partition("=")
+        key = foreign_flag_key(name, flag) if flag.startswith("--") else None
+        if key is None:
+            continue
+        if not sep:
+            following = arguments[k + 1] if k + 1 < len(arguments) else ""
+            if following and not following.startswith("-") and "=" not in following:
+                value = following
+            elif flag in SWITCHES:
+                value = "true"
+            else:
+                value = "..."
+        raise ConfigError(f"{flag} is YOLOv5's flag; here: {key}={value}")
 
 
 def check_group_keys(name: str, overrides: Sequence[str]) -> None:
@@ -333,6 +401,7 @@ def _compose_for_unknown_keys(name: str, overrides: list[str]) -> None:
     if not OmegaConf.is_dict(node) or child in node:
         return
     raise unknown_key_error(parent, child, sorted(str(k) for k in node))
+
 
 def _chosen_options(override: Any) -> list[Any]:
     """The option names an override chooses: its value, a list's items or a choice sweep's."""
@@ -630,9 +699,53 @@ def run_hydra(
     register_resolvers()
     arguments = list(sys.argv[1:] if arguments is None else arguments)
     report_errors(check_overrides)(name, command_line_overrides(arguments))
-    main = hydra.main(version_base=VERSION_BASE, config_path=CONFIG_PATH, config_name=name)(task)
+    main = hydra.main(version_base=VERSION_BASE, config_path=CONFIG_PATH, config_name=name)(
+        _discarding_an_unused_run_folder(task)
+    )
     with _command_line(arguments):
         main()
+
+
+#: When this process started (a run folder whose files are all newer is this process's own).
+PROCESS_START = time.time()
+
+
+def _discarding_an_unused_run_folder(task: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """``task``, removing the run folder Hydra made when the task fails before using it.
+
+    A failed command (a missing data folder, an unreadable ``resume=``) would otherwise leave a
+    folder holding only Hydra's ``.hydra/`` and the job's log. A folder with anything else in
+    it, or with a file older than this process (a folder the user pointed at), is kept.
+    """
+
+    @functools.wraps(task)
+    def job(cfg: Any) -> Any:
+        try:
+            return task(cfg)
+        except SystemExit as exc:
+            if exc.code not in (0, None):
+                remove_unused_run_folder()
+            raise
+
+    return job
+
+
+def remove_unused_run_folder() -> bool:
+    """Removes the running Hydra job's folder if it holds only Hydra's files of this process."""
+    import shutil
+
+    job = hydra_job()
+    if job is None or not job.runtime.output_dir:
+        return False
+    folder = Path(job.runtime.output_dir)
+    hydra_files = {job.output_subdir or ".hydra", f"{job.job.name}.log"}
+    if not folder.is_dir() or any(p.name not in hydra_files for p in folder.iterdir()):
+        return False
+    files = [p for p in folder.rglob("*") if p.is_file()]
+    if any(p.stat().st_mtime < PROCESS_START - 1 for p in files):
+        return False
+    shutil.rmtree(folder, ignore_errors=True)
+    return True
 
 
 def hydra_job() -> Any | None:

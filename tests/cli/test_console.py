@@ -111,6 +111,28 @@ def test_help_answers_without_torch_or_lightning(name, tmp_path):
         ("yoloz-detect", [], "error: ckpt is required: yoloz-detect ckpt=PATH"),
         ("yoloz-export", ["model=yoloz_q"], "error: unknown option model=yoloz_q"),
         ("yoloz-report", [], "the following arguments are required"),
+        # keys inside a config group's node
+        (
+            "yoloz-train",
+            ["model.levls=[2,3]"],
+            "unknown key model.levls; did you mean model.levels?",
+        ),
+        (
+            "yoloz-train",
+            ["data=yolo", "data.pth=x"],
+            "unknown key data.pth; did you mean data.path?",
+        ),
+        ("yoloz-train", ["-m", "model=yolov5_n,yoloz_n", "model.levls=[2]"], "model.levels?"),
+        ("yoloz-test", ["latency.images=10"], "did you mean latency.num_images?"),
+        ("yoloz-test", ["slice.sise=640"], "unknown key slice.sise; did you mean slice.size?"),
+        ("yoloz-detect", ["slice.sise=640"], "unknown key slice.sise; did you mean slice.size?"),
+        # other trainers' keys and YOLOv5's flags
+        ("yoloz-train", ["epochs=2"], "unknown key epochs; did you mean trainer.max_epochs=2?"),
+        ("yoloz-train", ["--epochs", "2"], "--epochs is YOLOv5's flag; here: trainer.max_epochs=2"),
+        ("yoloz-train", ["--img", "640"], "--img is YOLOv5's flag; here: img_size=640"),
+        ("yoloz-train", ["--weights", "a.pt"], "--weights is YOLOv5's flag; here: init_from=a.pt"),
+        ("yoloz-detect", ["--weights=a.pt"], "--weights is YOLOv5's flag; here: ckpt=a.pt"),
+        ("yoloz-export", ["--include", "onnx"], "--include is YOLOv5's flag; here: format=onnx"),
     ],
 )
 def test_command_line_mistakes_answer_without_torch_or_lightning(name, args, message, tmp_path):

@@ -566,3 +566,28 @@ def test_the_quickstart_overrides_keep_the_command_line_parseable(argv, multirun
     user = [a for a in argv if "=" in a and not a.startswith("-")]
     if user:
         assert args.overrides[-len(user) :] == user
+
+
+def test_a_failed_run_leaves_no_run_folder_and_keeps_a_users_folder(tmp_path, tiny):
+    tiny = [arg for arg in tiny if not arg.startswith("data.synthetic.")]
+    data = tmp_path / "data.yaml"
+    data.write_text(
+        f"path: {tmp_path / 'nowhere'}\ntrain: images/train\nval: images/val\nnames: [a]\n"
+    )
+    bad = tmp_path / "bad.ckpt"
+    bad.write_text("not a checkpoint")
+    for mistake, message in [
+        (f"data={data}", "train path does not exist"),
+        (f"resume={bad}", "bad.ckpt"),
+    ]:
+        done = run_cli([*tiny, mistake, "paths.runs_dir=runs"], tmp_path)
+        out, err = done.communicate(timeout=300)
+        assert done.returncode == 2 and message in err.strip().splitlines()[-1], err[-2000:]
+        assert not [p for p in (tmp_path / "runs").rglob("*") if p.is_file()], mistake
+    mine = tmp_path / "mine"
+    (mine / ".hydra").mkdir(parents=True)
+    (mine / "train.log").write_text("a log of mine\n")
+    os.utime(mine / "train.log", (time.time() - 3600, time.time() - 3600))
+    done = run_cli([*tiny, f"data={data}", f"hydra.run.dir={mine}"], tmp_path)
+    assert done.wait(timeout=300) == 2
+    assert "a log of mine" in (mine / "train.log").read_text()

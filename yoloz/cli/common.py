@@ -28,8 +28,9 @@ from pathlib import Path
 from typing import Any
 
 from yoloz.config import (
-    check_overrides,
+    check_foreign_flags,
     check_group_keys,
+    check_overrides,
     command_groups,
     command_keys,
     command_line_overrides,
@@ -207,7 +208,8 @@ NOT_A_FILE = re.compile(r"^(last|\d+|[a-z]+://.*|.*[*?\[].*)$")
 def check_command_line(config_name: str, arguments: Sequence[str]) -> None:
     """Checks keys, group options and input files of a command line, before any heavy import.
 
-    One line and exit status 2 for the first mistake (`yoloz.config.check_overrides`,
+    One line and exit status 2 for the first mistake (`yoloz.config.check_foreign_flags`,
+    `yoloz.config.check_overrides`,
     `yoloz.config.check_group_keys`, `check_input_files`).
 
     Args:
@@ -215,6 +217,7 @@ def check_command_line(config_name: str, arguments: Sequence[str]) -> None:
         arguments: The command line after the program name, normalised
             (`yoloz.config.normalise_overrides`); Hydra's flags are told apart as Hydra does.
     """
+    report_errors(check_foreign_flags)(config_name, arguments)
     overrides = command_line_overrides(arguments)
     report_errors(check_overrides)(config_name, overrides)
     report_errors(check_group_keys)(config_name, overrides)

@@ -73,7 +73,9 @@ def quickstart_overrides(overrides: Sequence[str], on_gpu: bool) -> tuple[list[s
 
     Returns:
         The overrides to add (before the user's) and a line telling the choice and the
-        quickstart's expected duration (None when the command line already chose).
+        quickstart's expected duration (None when the command line chose its model or
+        experiment: the quickstart's recipe still applies to a chosen model, and the run's
+        header line names the model, input size, batch and epochs).
     """
     keys = _keys(overrides)
     if keys & set(NOT_QUICKSTART):
@@ -82,10 +84,10 @@ def quickstart_overrides(overrides: Sequence[str], on_gpu: bool) -> tuple[list[s
     extra = [f"experiment=quickstart_{machine}"]
     if "model" not in keys:
         extra.append(f"model={model}")
+    if "model" in keys:  # the user chose the model: the recipe applies without the banner
+        return extra, None
     where = "a CUDA device" if on_gpu else "no CUDA device"
     duration = QUICKSTART_DURATION[machine]
-    if "model" in keys:
-        duration += f" (measured with {model})"
     return extra, (
         f"yoloz-train: {where}, so the quickstart: {' '.join(extra)}, expected duration "
         f"{duration} (give experiment=... or model=... to choose; experiment=none is the "

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 import os
 import shutil
@@ -199,6 +200,254 @@ def plan(runs: Path = REPORT_RUNS) -> list[Job]:
     return list(dict.fromkeys(jobs))
 
 
+# ------------------------------------------------------------------ the report (outcome: test)
+
+#: The outcome metrics of the report, from ``results.json`` (test split, ``best.ckpt``).
+OUTCOMES = {
+    "map50_subset": "yellow+blue mAP@0.5",
+    "map50_small_subset": "yellow+blue small mAP@0.5",
+    "map50": "all-class mAP@0.5",
+    "map": "all-class mAP@.5:.95",
+}
+#: The paper's gain (yellow+blue mAP@0.5, YOLO-Z S against YOLOv5 S, its Table 2).
+PAPER_GAIN = 0.029
+SETTLED_P = 0.05
+MIN_SEEDS = 3
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Welch's comparison of two sets of seeds: b − a."""
+
+    n_a: int
+    n_b: int
+    diff: float
+    se: float
+    t: float
+    df: float
+    p: float
+
+    @property
+    def verdict(self) -> str:
+        """``settled`` (both sides ``MIN_SEEDS`` or more, p below ``SETTLED_P``) or not."""
+        enough = min(self.n_a, self.n_b) >= MIN_SEEDS
+        return "settled" if enough and self.p < SETTLED_P else "not settled"
+
+
+def welch(a: Sequence[float], b: Sequence[float]) -> Comparison | None:
+    """Welch's t of mean(b) − mean(a), Welch–Satterthwaite df, two-sided p (None below 2+2)."""
+    from scipy import stats
+
+    if len(a) < 2 or len(b) < 2:
+        return None
+    var_a, var_b = (sum((x - sum(v) / len(v)) ** 2 for x in v) / (len(v) - 1) for v in (a, b))
+    share_a, share_b = var_a / len(a), var_b / len(b)
+    se = math.sqrt(share_a + share_b)
+    diff = sum(b) / len(b) - sum(a) / len(a)
+    if se == 0:
+        return Comparison(len(a), len(b), diff, 0.0, math.nan, math.nan, math.nan)
+    df = (share_a + share_b) ** 2 / (share_a**2 / (len(a) - 1) + share_b**2 / (len(b) - 1))
+    t = diff / se
+    return Comparison(len(a), len(b), diff, se, t, df, float(2 * stats.t.sf(abs(t), df)))
+
+
+def outcome(run: Path, key: str) -> float:
+    """A test-split figure of a finished run (``results.json``): reported, never chosen on."""
+    return float(json.loads((run / "results.json").read_text())["metrics"][key])
+
+
+def provenance_commit(run: Path) -> str:
+    data = json.loads((run / "results.json").read_text())
+    code = data.get("provenance", {}).get("code", {})
+    return f"{code.get('commit') or '?'}{' (dirty)' if code.get('dirty') else ''}"
+
+
+def protocol_text(report: Path = REPORT) -> str | None:
+    path = report / "PROTOCOL.md"
+    return path.read_text() if path.is_file() else None
+
+
+def protocol_at(commit: str, report: Path = REPORT) -> str | None:
+    """``PROTOCOL.md`` as committed at ``commit`` (None when absent or not a commit)."""
+    relative = (report / "PROTOCOL.md").resolve().relative_to(ROOT)
+    done = subprocess.run(
+        ["git", "-C", str(ROOT), "show", f"{commit}:{relative.as_posix()}"],
+        capture_output=True,
+        text=True,
+    )
+    return done.stdout if done.returncode == 0 else None
+
+
+def _mean_sd(values: Sequence[float]) -> str:
+    if not values:
+        return "-"
+    mean = sum(values) / len(values)
+    if len(values) < 2:
+        return f"{mean:.3f} (1 seed)"
+    sd = math.sqrt(sum((x - mean) ** 2 for x in values) / (len(values) - 1))
+    return f"{mean:.3f} ± {sd:.3f}"
+
+
+def _comparison_cells(found: Comparison | None) -> str:
+    if found is None:
+        return "- | - | - | - | not settled (under 2 seeds a side)"
+    return (
+        f"{found.diff:+.3f} ± {found.se:.3f} | {found.t:.2f} | {found.df:.1f} | "
+        f"{found.p:.3g} | {found.verdict}"
+    )
+
+
+def stage_a_lines(runs: Path) -> list[str]:
+    lines = [
+        "| arm | lr0 | best val y+b mAP@0.5 | at epoch | chosen |",
+        "|---|---:|---:|---:|---|",
+    ]
+    for arm in PAIR:
+        chosen = chosen_lr0(arm, runs)
+        for lr0 in lr_candidates(arm, runs):
+            run = finished(Job(arm, GRID_BUDGET, lr0, GRID_SEED), runs)
+            if run is None:
+                lines.append(f"| {arm} | {lr0:g} | (to run) | | |")
+                continue
+            curve = validation_curve(run)
+            mark = "**chosen**" if chosen == lr0 else ""
+            best = max(curve)
+            lines.append(f"| {arm} | {lr0:g} | {best:.3f} | {curve.index(best) + 1} | {mark} |")
+    return lines
+
+
+def budget_rows(runs: Path) -> list[dict[str, object]]:
+    """Per budget: each arm's seeds (validation, test, plateau) and the comparisons."""
+    lrs = {arm: chosen_lr0(arm, runs) for arm in PAIR}
+    if None in lrs.values():
+        return []
+    rows = []
+    for budget in budgets(lrs, runs):
+        done = {
+            arm: [r for s in SEEDS if (r := finished(Job(arm, budget, lrs[arm], s), runs))]
+            for arm in PAIR
+        }
+        rows.append({"budget": budget, "lrs": lrs, "runs": done})
+    return rows
+
+
+def stage_b_lines(runs: Path) -> list[str]:
+    rows = budget_rows(runs)
+    if not rows:
+        return ["Waits for stage A: each arm's lr0 is chosen first."]
+    lines = [
+        "Gain = yoloz − yolov5 (seed means ± Welch standard error); share = gain / (1 − "
+        "baseline). Plateau gain: best validation y+b mAP@0.5 of the last 20 % of the epochs "
+        f"minus the best before them (seed mean; plateaued below {PLATEAU_THRESHOLD}).",
+        "",
+        "| budget | figure | yolov5 | yoloz | gain | t | df | p | verdict | share |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---|---:|",
+    ]
+    for row in rows:
+        done = row["runs"]
+        figures = {"val y+b mAP@0.5 (best epoch)": selection_metric}
+        figures |= {f"test {label}": _reader(key) for key, label in OUTCOMES.items()}
+        for label, read in figures.items():
+            values = {arm: [read(r) for r in done[arm]] for arm in PAIR}
+            found = welch(values["yolov5"], values["yoloz"])
+            base = values["yolov5"]
+            share = f"{found.diff / (1 - sum(base) / len(base)):+.2f}" if found and base else "-"
+            lines.append(
+                f"| {row['budget']} | {label} | {_mean_sd(values['yolov5'])} | "
+                f"{_mean_sd(values['yoloz'])} | {_comparison_cells(found)} | {share} |"
+            )
+    lines += [
+        "",
+        "| budget | arm | lr0 | seeds | plateau gain | state |",
+        "|---:|---|---:|---:|---:|---|",
+    ]
+    for row in rows:
+        for arm in PAIR:
+            gains = [plateau_gain(r) for r in row["runs"][arm]]
+            if not gains:
+                lines.append(f"| {row['budget']} | {arm} | {row['lrs'][arm]:g} | 0 | - | - |")
+                continue
+            mean = sum(gains) / len(gains)
+            state = "plateaued" if mean < PLATEAU_THRESHOLD else "still learning"
+            lines.append(
+                f"| {row['budget']} | {arm} | {row['lrs'][arm]:g} | {len(gains)} | "
+                f"{mean:+.3f} | {state} |"
+            )
+    return lines
+
+
+def _reader(key: str) -> Callable[[Path], float]:
+    return lambda run: outcome(run, key)
+
+
+def plot_budget_curve(runs: Path, path: Path) -> bool:
+    """The test gain (y+b mAP@0.5) against the budget with Welch error bars; False if no data."""
+    points = []
+    for row in budget_rows(runs):
+        values = {arm: [outcome(r, "map50_subset") for r in row["runs"][arm]] for arm in PAIR}
+        found = welch(values["yolov5"], values["yoloz"])
+        if found is not None:
+            points.append((row["budget"], found.diff, found.se))
+    if not points:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+    xs, ys, errs = zip(*points, strict=True)
+    ax.errorbar(xs, ys, yerr=errs, marker="o", capsize=4, label="yoloz − yolov5 (N, 256 px)")
+    ax.axhline(PAPER_GAIN, color="grey", linestyle="--", label=f"paper (S): +{PAPER_GAIN}")
+    ax.axhline(0, color="black", linewidth=0.5)
+    ax.set_xscale("log")
+    ax.set_xticks(list(xs), [str(x) for x in xs])
+    ax.set_xlabel("training budget (epochs)")
+    ax.set_ylabel("test yellow+blue mAP@0.5 gain")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, metadata={"Software": None})
+    plt.close(fig)
+    return True
+
+
+def write_report(runs: Path = REPORT_RUNS, out: Path = REPORT) -> Path:
+    """Writes ``report.md`` (and ``budget_curve.png``) from the finished runs; returns it."""
+    lines = [
+        "# Convergence study: the report",
+        "",
+        "Generated by `python tools/convergence_study.py report` from `runs/` under the "
+        "pre-registered protocol (`PROTOCOL.md`). Choices read validation only; the test "
+        "split's figures are the outcome.",
+        "",
+        "## Stage A: each arm's lr0 (50 epochs, seed 0, validation)",
+        "",
+        *stage_a_lines(runs),
+        "",
+        "## Stage B: the pair against the budget",
+        "",
+        *stage_b_lines(runs),
+    ]
+    if plot_budget_curve(runs, out / "budget_curve.png"):
+        lines += ["", "![gain against budget](budget_curve.png)"]
+    lines += [
+        "",
+        "## Runs and their code",
+        "",
+        "Each run's provenance commit, and whether `PROTOCOL.md` at that commit is the one here.",
+        "",
+        "| run | commit | protocol unchanged |",
+        "|---|---|---|",
+    ]
+    for run in sorted(p for p in runs.iterdir() if (p / "results.json").is_file()):
+        commit = provenance_commit(run)
+        same = "yes" if protocol_at(commit.split()[0]) == protocol_text(out) else "**no**"
+        lines.append(f"| {run.name} | {commit} | {same} |")
+    path = out / "report.md"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 # ------------------------------------------------------------------ running
 
 
@@ -265,7 +514,7 @@ def run_jobs(
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("action", choices=("list", "run"))
+    parser.add_argument("action", choices=("list", "run", "report"))
     parser.add_argument("--only", nargs="*", default=None, help="job names to run")
     parser.add_argument("--jobs", type=int, default=2, help="jobs side by side")
     parser.add_argument("--max-minutes", type=float, default=None, help="start no job after")
@@ -277,6 +526,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     wanted = (lambda j: True) if args.only is None else (lambda j: j.name in args.only)
+    if args.action == "report":
+        print(write_report())
+        return 0
     if args.action == "list":
         for job in filter(wanted, plan()):
             state = "done" if finished(job) else "todo"

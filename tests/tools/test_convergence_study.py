@@ -1,0 +1,124 @@
+import csv
+import json
+import math
+
+import pytest
+
+
+@pytest.fixture(scope="module")
+def study(load_tool):
+    return load_tool("convergence_study")
+
+
+def write_run(runs, name, curve, test=None, commit="abc"):
+    """A finished run folder: per-epoch validation yellow/blue AP50 and a results.json."""
+    run = runs / name
+    run.mkdir(parents=True)
+    keys = ["epoch", "step", "val/ap50_yellow", "val/ap50_blue", "train/loss"]
+    with (run / "metrics.csv").open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, keys)
+        writer.writeheader()
+        for epoch, value in enumerate(curve):
+            writer.writerow({"epoch": epoch, "step": epoch, "train/loss": 1.0})  # a train row
+            writer.writerow(
+                {"epoch": epoch, "step": epoch, "val/ap50_yellow": value, "val/ap50_blue": value}
+            )
+    metrics = {key: test if test is not None else curve[-1] for key in ("map50_subset",)}
+    metrics |= {"map50_small_subset": 0.5, "map50": 0.6, "map": 0.3}
+    provenance = {"code": {"commit": commit, "dirty": False}}
+    (run / "results.json").write_text(json.dumps({"metrics": metrics, "provenance": provenance}))
+    return run
+
+
+def grid_runs(study, runs, scores):
+    for (arm, lr0), best in scores.items():
+        write_run(runs, study.Job(arm, 50, lr0, 0).name, [0.1, best, best - 0.01])
+
+
+def test_choices_read_validation_keys_only(study, tmp_path):
+    run = write_run(tmp_path, "r", [0.2, 0.5, 0.4])
+    assert study.validation_curve(run) == [0.2, 0.5, 0.4]
+    assert study.selection_metric(run) == 0.5
+    for key in ("test/map50", "map50_subset"):
+        with pytest.raises(ValueError, match="validation keys only"):
+            study.validation_curve(run, [key])
+
+
+def test_each_arm_takes_its_best_lr0_ties_to_the_lower_and_a_winning_edge_widens(study, tmp_path):
+    assert [j.name for j in study.plan(tmp_path)][:2] == [
+        "conv_yolov5-e50-lr0.004-seed0",
+        "conv_yoloz-e50-lr0.004-seed0",
+    ]
+    grid_runs(study, tmp_path, {("yolov5", 0.002): 0.5, ("yolov5", 0.004): 0.6})
+    grid_runs(study, tmp_path, {("yolov5", 0.008): 0.6})  # a tie: the lower lr0
+    grid_runs(study, tmp_path, {("yoloz", 0.002): 0.5, ("yoloz", 0.004): 0.6})
+    grid_runs(study, tmp_path, {("yoloz", 0.008): 0.7})  # the edge wins: 0.016 is run
+    assert study.chosen_lr0("yolov5", tmp_path) == 0.004
+    assert study.chosen_lr0("yoloz", tmp_path) is None
+    assert study.lr_candidates("yoloz", tmp_path) == [0.002, 0.004, 0.008, 0.016]
+    todo = [j.name for j in study.plan(tmp_path) if study.finished(j, tmp_path) is None]
+    assert todo == ["conv_yoloz-e50-lr0.016-seed0"]
+    grid_runs(study, tmp_path, {("yoloz", 0.016): 0.65})
+    assert study.chosen_lr0("yoloz", tmp_path) == 0.008
+    todo = [j.name for j in study.plan(tmp_path) if study.finished(j, tmp_path) is None]
+    assert todo[:6] == [
+        f"conv_{a}-e20-lr{lr}-seed{s}"
+        for s in (0, 1, 2)
+        for a, lr in (("yolov5", "0.004"), ("yoloz", "0.008"))
+    ]
+    assert "conv_yoloz-e50-lr0.008-seed0" not in todo  # stage A's run is seed 0 of stage B
+    assert todo[-3:] == [f"conv_xs_exclusive-e125-lr0.004-seed{s}" for s in (0, 1, 2)]
+
+
+def test_the_budget_grows_while_the_validation_gain_changes_by_more_than_its_error(study, tmp_path):
+    lrs = {"yolov5": 0.004, "yoloz": 0.004}
+    for budget, gain in ((50, 0.10), (125, 0.02)):
+        for seed, noise in enumerate((-0.005, 0.0, 0.005)):
+            base = 0.6 + noise
+            write_run(tmp_path, study.Job("yolov5", budget, 0.004, seed).name, [base])
+            write_run(tmp_path, study.Job("yoloz", budget, 0.004, seed).name, [base + gain])
+    assert study.budgets(lrs, tmp_path) == [20, 50, 125, 312]
+    write_run(tmp_path, study.Job("yolov5", 312, 0.004, 0).name, [0.6])
+    assert study.budgets(lrs, tmp_path) == [20, 50, 125, 312]  # 312 incomplete: no more
+
+
+def test_the_budget_stays_when_the_gain_is_within_its_error(study, tmp_path):
+    lrs = {"yolov5": 0.004, "yoloz": 0.004}
+    for budget, gain in ((50, 0.03), (125, 0.02)):
+        for seed, noise in enumerate((-0.02, 0.0, 0.02)):
+            write_run(tmp_path, study.Job("yolov5", budget, 0.004, seed).name, [0.6 + noise])
+            write_run(tmp_path, study.Job("yoloz", budget, 0.004, seed).name, [0.6 + gain - noise])
+    assert study.budgets(lrs, tmp_path) == [20, 50, 125]
+
+
+def test_welch_gives_scipys_t_and_p_and_the_satterthwaite_df(study):
+    from scipy import stats
+
+    a, b = [0.60, 0.62, 0.61, 0.65], [0.70, 0.69, 0.75]
+    found = study.welch(a, b)
+    reference = stats.ttest_ind(b, a, equal_var=False)
+    assert found.t == pytest.approx(reference.statistic, rel=1e-12)
+    assert found.p == pytest.approx(reference.pvalue, rel=1e-9)
+    va, vb = stats.tvar(a) / 4, stats.tvar(b) / 3
+    assert found.df == pytest.approx((va + vb) ** 2 / (va**2 / 3 + vb**2 / 2), rel=1e-12)
+    assert found.verdict == "settled"
+    assert study.welch([0.6, 0.61], [0.7, 0.72]).verdict == "not settled"  # two seeds a side
+    assert study.welch([0.6], [0.7]) is None
+
+
+def test_plateau_gain_is_the_last_fifth_against_the_rest(study, tmp_path):
+    run = write_run(tmp_path, "r", [0.1 * k for k in range(10)])
+    assert study.plateau_gain(run) == pytest.approx(0.9 - 0.7)
+    flat = write_run(tmp_path, "flat", [0.5, 0.8, 0.8, 0.8, 0.8])
+    assert study.plateau_gain(flat) == 0.0
+
+
+def test_the_report_lists_stage_a_and_the_runs_commit(study, tmp_path):
+    grid_runs(study, tmp_path / "runs", {("yolov5", 0.004): 0.6})
+    (tmp_path / "PROTOCOL.md").write_text("protocol\n")
+    report = study.write_report(tmp_path / "runs", tmp_path).read_text()
+    assert "| yolov5 | 0.004 | 0.600 | 2 |  |" in report
+    assert "| yoloz | 0.004 | (to run) | | |" in report
+    assert "Waits for stage A" in report
+    assert "| conv_yolov5-e50-lr0.004-seed0 | abc | **no** |" in report
+    assert not math.isnan(study.welch([1, 2, 3], [2, 3, 5]).p)

@@ -12,6 +12,10 @@ defaults:
   - _self_
 
 task_name: detect
+# Plugin modules to import before anything is built (a team's own backbones, necks, heads
+# registered with @NECKS.register(...)), e.g. plugins=[mylab.necks]; installed plugins with a
+# yoloz.plugins entry point need no entry here (docs/architecture.md, "Plugins").
+plugins: []
 # A yoloz-train checkpoint, or a yoloz-export folder/model file (then backend= picks its
 # runtime: onnxruntime | openvino | torchscript | tensorrt; auto: by the file).
 ckpt: ???

@@ -22,6 +22,10 @@ hydra:
   output_subdir: null
 
 task_name: export
+# Plugin modules to import before anything is built (a team's own backbones, necks, heads
+# registered with @NECKS.register(...)), e.g. plugins=[mylab.necks]; installed plugins with a
+# yoloz.plugins entry point need no entry here (docs/architecture.md, "Plugins").
+plugins: []
 ckpt: null
 # model=PRESET (conf/model) instead of ckpt: untrained weights, for benchmarking runtimes.
 num_classes: null  # of a preset (default 4, the cones')

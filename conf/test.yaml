@@ -15,6 +15,10 @@ defaults:
   - hydra: default
 
 task_name: test
+# Plugin modules to import before anything is built (a team's own backbones, necks, heads
+# registered with @NECKS.register(...)), e.g. plugins=[mylab.necks]; installed plugins with a
+# yoloz.plugins entry point need no entry here (docs/architecture.md, "Plugins").
+plugins: []
 # A yoloz-train checkpoint (backend=torch), or model_file= of yoloz-export with its runtime.
 ckpt: null
 # torch | onnxruntime | openvino | torchscript | tensorrt (CUDA). An export is tested on the

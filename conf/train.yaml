@@ -30,6 +30,10 @@ defaults:
   - hparams_search: null
 
 task_name: train
+# Plugin modules to import before anything is built (a team's own backbones, necks, heads
+# registered with @NECKS.register(...)), e.g. plugins=[mylab.necks]; installed plugins with a
+# yoloz.plugins entry point need no entry here (docs/architecture.md, "Plugins").
+plugins: []
 tags: []
 seed: 0
 # What each job returns to a sweeper (hparams_search=optuna_lr maximises it): a metric that

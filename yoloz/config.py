@@ -9,7 +9,9 @@ override, a misspelled top-level key (``img_sise=320``) or ``trainer.*`` key
 (``trainer.max_epoch=3``) into one line naming the close matches, and so does an unknown
 option of a config group (``model=yolov5_q``; in :func:`compose` and :func:`run_hydra`, before
 Hydra composes). :func:`command_groups` and :func:`command_keys` tell a command's help what it can
-be given. Checking a command line imports neither PyTorch nor Lightning.
+be given. Checking a command line imports neither PyTorch nor Lightning. The config packages of
+the installed plugins (`yoloz.plugins`) are on Hydra's search path (`PluginSearchPath`), and
+every composed job imports the modules its ``plugins`` key lists.
 
 The config tree ``conf/`` is installed as the package ``yoloz.conf`` (see pyproject.toml), so the
 same code finds it in editable and regular installs. Its files are read as plain YAML by
@@ -30,8 +32,12 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from hydra.core.config_search_path import ConfigSearchPath
+from hydra.plugins.search_path_plugin import SearchPathPlugin
 
 from yoloz.errors import ConfigError, report_errors
+from yoloz.plugins import CONFIG_KEY as PLUGINS_KEY
+from yoloz.plugins import import_plugins, searchpath
 from yoloz.schema import (
     CONFIG_MODULE,
     check_key,
@@ -75,6 +81,7 @@ def register_resolvers() -> None:
     if not OmegaConf.has_resolver(name):
         OmegaConf.register_new_resolver(name, _on_gpu)
     register_schemas()
+    register_plugin_searchpath()
 
 
 @contextlib.contextmanager
@@ -99,7 +106,9 @@ def _config_module() -> Iterator[None]:
 def compose(name: str, overrides: Sequence[str] = ()) -> Any:
     """Composes a config of the packaged tree with Hydra's compose API (no chdir, no logging).
 
-    Works inside a running Hydra application too (its state is restored afterwards).
+    Works inside a running Hydra application too (its state is restored afterwards). The
+    plugins' config packages are on the search path (`PluginSearchPath`), and the modules the
+    config lists under ``plugins`` are imported (`yoloz.plugins.import_plugins`).
 
     Args:
         name: Config name relative to ``conf/`` (``"train"``, ``"test"``, ``"model/yolov5_s"``).
@@ -115,12 +124,14 @@ def compose(name: str, overrides: Sequence[str] = ()) -> Any:
     check_overrides(name, overrides)
     with _config_module():
         try:
-            return hydra_compose(config_name=name, overrides=list(overrides))
+            cfg = hydra_compose(config_name=name, overrides=list(overrides))
         except ConfigCompositionException as exc:
             error = _schema_error(str(exc))
             if error is None:
                 raise
             raise error from None
+    import_plugins(cfg.get(PLUGINS_KEY))
+    return cfg
 
 
 def _schema_error(message: str) -> Exception | None:
@@ -192,8 +203,9 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
     changed (no ``+``) are checked against the config tree (`_tree_keys`): Hydra's own message
     is several lines and suggests ``+key=``, which adds a key nothing reads. The option chosen
     for a config group (``model=yolov5_q``, each value of a sweep ``model=a,b`` or a list
-    ``callbacks=[a,b]``) must be one of the group's (`group_options`); Hydra's message would be
-    twenty lines. Overrides Hydra cannot parse, other sweeps and interpolations are left to Hydra.
+    ``callbacks=[a,b]``) must be one of the group's (`group_options`, the plugins' config
+    packages and a given ``hydra.searchpath`` included); Hydra's message would be twenty lines.
+    Overrides Hydra cannot parse, other sweeps and interpolations are left to Hydra.
 
     Args:
         name: The primary config; only the nodes its defaults list types are checked.
@@ -211,6 +223,7 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
     from hydra.errors import HydraException
 
     parser = OverridesParser.create()
+    given = given_searchpath(overrides)
     for text in overrides:
         try:
             override = parser.parse_override(text)
@@ -220,7 +233,7 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
         if override.package is None and override.type in (OverrideType.CHANGE, OverrideType.DEL):
             _check_tree_key(name, key, text.partition("=")[2] if "=" in text else None)
         if not override.is_delete():
-            _check_choice(key, override.get_key_element(), _chosen_options(override))
+            _check_choice(key, override.get_key_element(), _chosen_options(override), given)
         if override.package is not None or key.partition(".")[0] not in nodes or "." not in key:
             continue
         check_key(key)
@@ -414,14 +427,17 @@ def _chosen_options(override: Any) -> list[Any]:
     return list(value) if isinstance(value, list) else [value]
 
 
-def _check_choice(group: str, key: str, chosen: Sequence[Any]) -> None:
+def _check_choice(
+    group: str, key: str, chosen: Sequence[Any], extra_searchpath: Sequence[str] = ()
+) -> None:
     """Raises a one-line `ConfigError` when ``group`` is a config group and an option is unknown.
 
     A key that is no group (``img_size``, ``model.levels``) has no options and passes; so do
     ``null`` (no option) and interpolations, which Hydra resolves. ``key`` is the override's
-    key as written (``model/multiples@model``).
+    key as written (``model/multiples@model``); ``extra_searchpath`` holds the command line's
+    own ``hydra.searchpath`` entries.
     """
-    options = group_options(group) if "." not in group else []
+    options = group_options(group, extra_searchpath) if "." not in group else []
     if not options:
         return
     for option in chosen:
@@ -448,25 +464,89 @@ def unknown_option_error(key: str, option: str, options: Sequence[str]) -> Confi
 
 
 @functools.cache
-def _repository() -> Any:
-    """Hydra's view of the config tree: yoloz's files, Hydra's own and its plugins' configs."""
+def _repository(extra: tuple[str, ...] = ()) -> Any:
+    """Hydra's view of the config tree: yoloz's files, Hydra's own and its plugins' configs.
+
+    The yoloz plugins' config packages are on it (`PluginSearchPath`); ``extra`` are more
+    entries (a command line's ``hydra.searchpath``), before the structured configs, where
+    Hydra puts them.
+    """
     from hydra._internal.config_repository import ConfigRepository
     from hydra._internal.utils import create_config_search_path
 
-    return ConfigRepository(create_config_search_path(CONFIG_PATH))
+    register_plugin_searchpath()
+    search_path = create_config_search_path(CONFIG_PATH)
+    if extra:
+        last = search_path.get_path().pop(-1)
+        for path in extra:
+            search_path.append(PLUGIN_PROVIDER, path)
+        search_path.append(last.provider, last.path)
+    return ConfigRepository(search_path)
 
 
-def group_options(group: str) -> list[str]:
+def group_options(group: str, extra_searchpath: Sequence[str] = ()) -> list[str]:
     """The options Hydra offers for a config group, sorted (none for a key that is no group).
 
     Unlike :func:`config_options` (the tree's own files), these include Hydra's and its plugins'
-    configs: ``hydra/launcher`` offers ``basic`` and ``joblib`` beside ``parallel``.
+    configs (``hydra/launcher`` offers ``basic`` and ``joblib`` beside ``parallel``), those of
+    the yoloz plugins' config packages (`yoloz.plugins.searchpath`) and of
+    ``extra_searchpath`` (a command line's ``hydra.searchpath``).
     """
     from hydra.core.object_type import ObjectType
 
-    if not _repository().group_exists(group):
+    repository = _repository(tuple(extra_searchpath))
+    if not repository.group_exists(group):
         return []
-    return sorted(_repository().get_group_options(group, results_filter=ObjectType.CONFIG))
+    return sorted(repository.get_group_options(group, results_filter=ObjectType.CONFIG))
+
+
+#: Hydra's extra config search path (``hydra.searchpath=[pkg://mylab.conf]``).
+SEARCHPATH_KEY = "hydra.searchpath"
+#: The provider name of the plugins' search path entries (``--info searchpath`` shows it).
+PLUGIN_PROVIDER = "yoloz-plugin"
+
+
+class PluginSearchPath(SearchPathPlugin):
+    """Puts the config packages of the installed yoloz plugins on Hydra's search path.
+
+    Each ``yoloz.searchpath`` entry point (`yoloz.plugins.searchpath`) follows yoloz's own tree,
+    so a plugin adds options (``model=mynet_n``) and never hides one of yoloz's. Registered
+    with Hydra's plugins by `register_plugin_searchpath`; a sweep's worker processes receive it
+    with Hydra's state.
+    """
+
+    def manipulate_search_path(self, search_path: ConfigSearchPath) -> None:
+        """Appends ``pkg://<package>`` for each plugin's config package."""
+        for path in searchpath():
+            search_path.append(provider=PLUGIN_PROVIDER, path=path)
+
+
+def register_plugin_searchpath() -> None:
+    """Registers `PluginSearchPath` with Hydra's plugins (idempotent; before any composition)."""
+    from hydra.core.plugins import Plugins
+
+    plugins = Plugins.instance()
+    if PluginSearchPath not in plugins.discover(SearchPathPlugin):
+        plugins.register(PluginSearchPath)
+
+
+def given_searchpath(overrides: Sequence[str]) -> list[str]:
+    """The entries of a ``hydra.searchpath=[...]`` override (none without one)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    parser = OverridesParser.create()
+    for text in overrides:
+        if SEARCHPATH_KEY not in text:
+            continue
+        try:
+            override = parser.parse_override(text)
+        except HydraException:
+            continue
+        value = override.value()
+        if override.key_or_group == SEARCHPATH_KEY and isinstance(value, list):
+            return [str(v) for v in value]
+    return []
 
 
 def _group_of(entry: str) -> str:
@@ -686,7 +766,9 @@ def run_hydra(
 ) -> None:
     """Runs ``task(cfg)`` as a Hydra application on config ``name``.
 
-    Hydra's command line works as usual: ``--multirun``, ``--cfg job``, sweeps, launchers.
+    Hydra's command line works as usual: ``--multirun``, ``--cfg job``, sweeps, launchers. The
+    plugins' config packages are on Hydra's search path (`PluginSearchPath`) and each job
+    imports the modules its config lists under ``plugins`` first (`_importing_plugins`).
 
     Args:
         name: The primary config (``"train"``, ``"test"``, ``"detect"``).
@@ -700,10 +782,25 @@ def run_hydra(
     arguments = list(sys.argv[1:] if arguments is None else arguments)
     report_errors(check_overrides)(name, command_line_overrides(arguments))
     main = hydra.main(version_base=VERSION_BASE, config_path=CONFIG_PATH, config_name=name)(
-        _discarding_an_unused_run_folder(task)
+        _discarding_an_unused_run_folder(_importing_plugins(task))
     )
     with _command_line(arguments):
         main()
+
+
+def _importing_plugins(task: Callable[[Any], Any]) -> Callable[[Any], Any]:
+    """``task``, after importing the modules its config lists under ``plugins``.
+
+    Every job imports them, in the process that runs it (a sweep's joblib or submitit worker
+    included), before anything is built; a module that fails is one line and exit status 2.
+    """
+
+    @functools.wraps(task)
+    def job(cfg: Any) -> Any:
+        report_errors(import_plugins)(cfg.get(PLUGINS_KEY))
+        return task(cfg)
+
+    return job
 
 
 #: When this process started (a run folder whose files are all newer is this process's own).

@@ -57,7 +57,7 @@ from yoloz.checkpoint import load_checkpoint_file, to_plain
 from yoloz.detections import predict_batch
 from yoloz.errors import CheckpointError, ConfigError, YolozError
 from yoloz.loss import YoloLoss
-from yoloz.models import build_model_from_config
+from yoloz.models import build_model_from_config, component_plugins, require_plugins
 from yoloz.ops import DEFAULT_IMG_SIZE, evaluation_outputs
 from yoloz.optim import (
     ModelEMA,
@@ -69,6 +69,7 @@ from yoloz.optim import (
     num_warmup_iters,
     optimizer_warmup_values,
 )
+from yoloz.plugins import PluginError
 from yoloz.schema import complete, complete_hyp, module_defaults
 
 log = logging.getLogger(__name__)
@@ -124,6 +125,10 @@ class YoloZModule(L.LightningModule):
         seed: Seed of auto-anchor.
         eval_cfg: NMS settings for validation/test (conf_thres, iou_thres, max_det,
             multi_label); missing keys take their defaults.
+        plugins: The plugin module of each component a plugin registered (``{"neck":
+            "mylab.necks"}``), as a checkpoint recorded it; those modules are imported when
+            their components are not registered yet (`yoloz.models.require_plugins`). The
+            stored value is what the model's components need (`yoloz.models.component_plugins`).
 
     The defaults from ``clip_grad_norm`` to ``eval_cfg`` are ``conf/train.yaml``'s ``module``
     node (`MODULE_DEFAULTS`, typed by `yoloz.schema.ModuleSchema`): one set of values for the
@@ -154,9 +159,11 @@ class YoloZModule(L.LightningModule):
         optimizer_impl: str = MODULE_DEFAULTS["optimizer_impl"],
         seed: int = 0,
         eval_cfg: Mapping[str, Any] | None = None,
+        plugins: Mapping[str, str] | None = None,
     ) -> None:
         super().__init__()
         model = to_plain(model)
+        require_plugins(model, plugins)
         hyp = complete_hyp(hyp)
         eval_cfg = complete("module.eval_cfg", eval_cfg)
         class_names = [str(n) for n in class_names]
@@ -186,6 +193,7 @@ class YoloZModule(L.LightningModule):
                 "optimizer_impl": check_optimizer_impl(optimizer_impl),
                 "seed": int(seed),
                 "eval_cfg": eval_cfg,
+                "plugins": component_plugins(model),
             }
         )
         self.automatic_optimization = False
@@ -580,7 +588,10 @@ class YoloZModule(L.LightningModule):
         """
         ckpt = load_checkpoint_file(checkpoint_path, map_location=map_location)
         hparams = {**ckpt["hyper_parameters"], **overrides}
-        module = cls(**hparams)
+        try:
+            module = cls(**hparams)
+        except PluginError as exc:
+            raise CheckpointError(f"{checkpoint_path}: {exc}") from None
         try:
             module.load_state_dict(ckpt["state_dict"], strict=strict)
         except RuntimeError as exc:

@@ -8,8 +8,11 @@ A registry is a small dict-backed mapping filled by a decorator::
 Duplicate names raise, and an unknown name raises with the closest matches and the full
 list of registered names, so a typo in a config never surfaces as a bare ``KeyError``.
 Each registry names the package whose import registers its components (`yoloz.models`) and
-imports it on its first use, so registration never depends on what a user happened to import,
-and ``import yoloz`` stays free of PyTorch until a model is needed.
+imports it on its first use, then the plugins of the ``yoloz.plugins`` entry points
+(`yoloz.plugins.load_entry_points`), so registration never depends on what a user happened to
+import, and ``import yoloz`` stays free of PyTorch until a model is needed. Each name keeps its
+owner (`Registry.owner`): the plugin module whose import registered it, or the module of the
+registered object; a name registered twice names both owners.
 """
 
 from __future__ import annotations
@@ -20,8 +23,13 @@ from collections.abc import Callable, Iterator
 from typing import Any, TypeVar
 
 from yoloz.errors import YolozError
+from yoloz.plugins import importing, is_builtin, load_entry_points
 
 T = TypeVar("T")
+
+#: Component packages being imported by a registry's first use (their registrations go in
+#: without importing them again, and the plugins wait until they are complete).
+_IMPORTING: set[str] = set()
 
 
 class RegistryError(YolozError, KeyError):
@@ -44,13 +52,20 @@ class Registry:
         self.kind = kind
         self.package = package
         self._items: dict[str, Callable[..., Any]] = {}
+        self._owners: dict[str, str] = {}
         self._filled = package is None
 
     def _registered(self) -> dict[str, Callable[..., Any]]:
-        """The registered items, once `package` has been imported (its modules register)."""
-        if not self._filled:
-            self._filled = True  # first: the package's own registrations come back here
+        """The registered items, once `package` and the entry points' plugins are imported."""
+        if self._filled or self.package in _IMPORTING:
+            return self._items  # the package's own registrations come back here
+        _IMPORTING.add(str(self.package))
+        try:
             importlib.import_module(str(self.package))
+        finally:
+            _IMPORTING.discard(str(self.package))
+        self._filled = True
+        load_entry_points()
         return self._items
 
     def register(self, name: str) -> Callable[[T], T]:
@@ -61,12 +76,15 @@ class Registry:
         """
 
         def decorator(obj: T) -> T:
+            owner = _owner_of(obj)
             if name in self._registered():
                 raise RegistryError(
-                    f"{self.kind} {name!r} is already registered "
-                    f"(by {self._items[name].__module__}.{self._items[name].__qualname__})"
+                    f"{self.kind} {name!r} is already registered by "
+                    f"{_described(self._owners[name], self._items[name])}; "
+                    f"{_described(owner, obj)} registers it again"
                 )
             self._items[name] = obj  # type: ignore[assignment]
+            self._owners[name] = owner
             return obj
 
         return decorator
@@ -81,6 +99,15 @@ class Registry:
             return self._registered()[name]
         except KeyError:
             raise RegistryError(self._unknown_message(name)) from None
+
+    def owner(self, name: str) -> str:
+        """The module that registered ``name``: a plugin module, or the object's own module.
+
+        Raises:
+            RegistryError: If ``name`` is unknown.
+        """
+        self.get(name)
+        return self._owners[name]
 
     def build(self, name: str, **kwargs: Any) -> Any:
         """Constructs the component registered under ``name`` with ``kwargs``."""
@@ -106,6 +133,18 @@ class Registry:
 
     def __repr__(self) -> str:
         return f"Registry({self.kind!r}, {self.names()})"
+
+
+def _owner_of(obj: object) -> str:
+    """Who registers ``obj``: yoloz for its own objects, else the plugin being imported, if any."""
+    module = str(getattr(obj, "__module__", None) or "?")
+    return module if is_builtin(module) else importing() or module
+
+
+def _described(owner: str, obj: object) -> str:
+    """``mylab.necks (mylab.blocks.MyNet)``; the class alone when it lives in its owner."""
+    qualified = f"{getattr(obj, '__module__', '?')}.{getattr(obj, '__qualname__', '?')}"
+    return qualified if qualified.rpartition(".")[0] == owner else f"{owner} ({qualified})"
 
 
 #: The component package: importing it registers every backbone, neck and head.

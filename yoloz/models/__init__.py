@@ -6,8 +6,10 @@ from yoloz.models.builder import (
     build_model_from_config,
     check_img_size,
     component_configs,
+    component_plugins,
     list_models,
     model_config,
+    require_plugins,
     size_divisibility,
 )
 from yoloz.models.detector import Detector
@@ -21,6 +23,7 @@ __all__ = [
     "build_model_from_config",
     "check_img_size",
     "component_configs",
+    "component_plugins",
     "import_yolov5",
     "init_from",
     "list_models",
@@ -28,5 +31,6 @@ __all__ = [
     "model_config",
     "model_summary",
     "read_yolov5",
+    "require_plugins",
     "size_divisibility",
 ]

@@ -28,11 +28,12 @@ from collections.abc import Mapping
 from typing import Any
 
 from yoloz.checkpoint import to_plain
-from yoloz.config import compose, config_options, read_option
+from yoloz.config import compose, config_options, group_options, read_option
 from yoloz.errors import ConfigError
 from yoloz.models.anchors import check_anchors_per_level, resolve_anchors
 from yoloz.models.detector import Detector, size_divisibility_of
 from yoloz.models.levels import check_levels, check_unused_levels, input_levels
+from yoloz.plugins import PluginError, import_plugin, is_builtin
 from yoloz.registry import BACKBONES, HEADS, NECKS, Registry
 
 MODEL_GROUP = "model"
@@ -252,13 +253,59 @@ def _read_scale(name: str) -> Scale:
 
 
 def list_models() -> list[str]:
-    """Returns the preset names in ``conf/model/`` (e.g. ``yolov5_s``, ``yoloz_s``)."""
-    return config_options(MODEL_GROUP)
+    """Returns the preset names in ``conf/model/`` (e.g. ``yolov5_s``, ``yoloz_s``).
+
+    The presets of the plugins' config packages (`yoloz.plugins.searchpath`) are included.
+    """
+    return group_options(MODEL_GROUP)
 
 
 def component_configs(part: str) -> list[str]:
     """Returns the config options of a component group (``conf/model/<part>/*.yaml``)."""
-    return config_options(f"{MODEL_GROUP}/{part}")
+    return group_options(f"{MODEL_GROUP}/{part}")
+
+
+def component_plugins(cfg: Mapping[str, Any]) -> dict[str, str]:
+    """The plugin module that registered each component of a model config, yoloz's own left out.
+
+    ``{"neck": "mylab.necks"}`` for a model whose neck a plugin registered; a checkpoint keeps
+    it, so loading it where the plugin is missing names the module (`require_plugins`).
+
+    Raises:
+        ConfigError: For a config without its components; RegistryError for an unknown name.
+    """
+    config = normalize_config(cfg)
+    owners = {part: COMPONENTS[part].owner(config[part]["name"]) for part in COMPONENTS}
+    return {part: owner for part, owner in owners.items() if not is_builtin(owner)}
+
+
+def require_plugins(cfg: Mapping[str, Any], plugins: Mapping[str, str] | None) -> None:
+    """Imports the plugin of each component that ``plugins`` records and no registry holds.
+
+    Args:
+        cfg: A model config (see the module docstring).
+        plugins: What `component_plugins` recorded when the model was trained (``{part:
+            module}``); None or empty for yoloz's own components.
+
+    Raises:
+        PluginError: ``neck 'mynet' is registered by the plugin mylab.necks, which is not
+            installed (...): install its package, or name it in plugins: [mylab.necks]``.
+    """
+    for part, module in (plugins or {}).items():
+        node = plain_mapping(cfg).get(part)
+        name = node.get("name") if isinstance(node, Mapping) else node
+        if part not in COMPONENTS or name is None or name in COMPONENTS[part]:
+            continue
+        try:
+            import_plugin(str(module), "recorded in the checkpoint")
+        except PluginError as exc:
+            raise PluginError(
+                f"{part} {name!r} is registered by the plugin {module}, which cannot be "
+                f"imported here ({exc.__cause__ or exc}): install its package, or put it on the "
+                f"path and name it in plugins: [{module}]"
+            ) from None
+        if name not in COMPONENTS[part]:
+            raise PluginError(f"the plugin {module} registers no {part} {name!r} any more")
 
 
 def model_config(preset: str, **overrides: Any) -> dict[str, Any]:

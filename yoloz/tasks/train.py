@@ -30,6 +30,8 @@ from yoloz.checkpoint import load_checkpoint_file, to_plain
 from yoloz.config import hydra_job
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.module import YoloZModule
+from yoloz.plugins import CONFIG_KEY as PLUGINS_KEY
+from yoloz.plugins import import_plugins
 from yoloz.tasks.build import (
     best_checkpoint,
     build_datamodule,
@@ -289,6 +291,7 @@ def train(cfg: DictConfig, cli_overrides: Sequence[str] = ()) -> dict[str, Any]:
     """
     if cfg.get("resume"):
         cfg = resolve_resume(cfg, cli_overrides)
+        import_plugins(cfg.get(PLUGINS_KEY))  # the resumed run's own, before its model is built
     resolved = to_plain(cfg)
     out_dir = Path(resolved["paths"]["output_dir"])
     if cfg.get("resume"):

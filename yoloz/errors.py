@@ -31,6 +31,36 @@ class CheckpointError(YolozError):
     """A checkpoint file is missing, unreadable, unsafe, or not a yoloz checkpoint."""
 
 
+class InstallError(YolozError):
+    """The installed packages do not work together (a torchvision built for another torch)."""
+
+
+#: What a torchvision built for another torch says on import.
+TORCHVISION_MISMATCH = "operator torchvision::nms does not exist"
+
+
+def installed_version(package: str) -> str:
+    """A distribution's installed version, read without importing it (``"not installed"``)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version(package)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def broken_install_error(exc: BaseException) -> InstallError | None:
+    """The one-line `InstallError` for an exception a broken torch/torchvision pair raises."""
+    if TORCHVISION_MISMATCH not in str(exc):
+        return None
+    torch, vision = installed_version("torch"), installed_version("torchvision")
+    return InstallError(
+        f"torchvision {vision} does not work with torch {torch} ({TORCHVISION_MISMATCH}): "
+        "install the torchvision release built for this torch, e.g. "
+        f"pip install torch=={torch.split('+')[0]} torchvision (or reinstall both together)"
+    )
+
+
 #: Errors a user can fix: ours, and the file-system errors of a bad path.
 USER_ERRORS: tuple[type[BaseException], ...] = (
     YolozError,
@@ -58,6 +88,7 @@ def report_errors(fn: F) -> F:
         except Exception as exc:  # noqa: BLE001 - the whole point is a clean last line
             if os.environ.get(TRACEBACK_ENV):
                 raise
+            exc = broken_install_error(exc) or exc
             user_error = isinstance(exc, USER_ERRORS)
             prefix = "error" if user_error else f"internal error ({type(exc).__name__})"
             hint = "" if user_error else f" (set {TRACEBACK_ENV}=1 for the traceback)"

@@ -105,3 +105,17 @@ def test_channels_last_times_a_channels_last_copy():
         ]
         == "contiguous"
     )
+
+
+@pytest.mark.parametrize("name", ["yolov5_n", "yoloz_n"])
+def test_gflops_scale_exactly_with_the_pixels_at_stride_multiples(name):
+    import yoloz
+    from yoloz.callbacks.latency import exported_shape, gflops_at_shape
+    from yoloz.models.summary import count_gflops
+
+    model = yoloz.build_model(name, num_classes=4).eval()
+    square = float(count_gflops(model, (256, 256)))
+    rect = float(count_gflops(model, (160, 256)))
+    assert gflops_at_shape(square, (256, 256), (160, 256)) == pytest.approx(rect, rel=1e-9)
+    assert exported_shape({"export_shape": [1, 3, 256, 320], "img_size": 320}) == (256, 320)
+    assert exported_shape({"img_size": 320}) == (320, 320)

@@ -143,7 +143,9 @@ def test_table_marks_missing_bins():
     lines = table.splitlines()
     assert lines[1].split()[:2] == ["class", "labels"]
     blue = next(line for line in lines if line.startswith("blue"))
-    assert blue.split()[1:] == ["0", "-", "-", "-", "-", "-"]
+    assert blue.split()[1:] == ["0", *["-"] * 7]  # P, R, mAP50, 3 sizes, mAP50-95
+    yellow = next(line for line in lines if line.startswith("yellow"))
+    assert yellow.split()[1:4] == ["1", "1.000", "1.000"]  # one hit: P and R of the class
 
 
 def test_rejects_unknown_frame():

@@ -23,8 +23,9 @@ import torch
 from torch.utils.data import DataLoader, TensorDataset
 
 from yoloz.callbacks import EpochProgressBar, ResultsCallback
-from yoloz.cli.common import EXPECTED_WARNINGS, LIGHTNING_INFO_LOGGERS, command_help
+from yoloz.cli.common import command_help
 from yoloz.config import command_groups, group_options
+from yoloz.quiet import EXPECTED_WARNINGS, LIGHTNING_INFO_LOGGERS
 
 #: The console scripts of the installed package: name -> "module:function".
 SCRIPTS = {
@@ -357,3 +358,49 @@ def test_plain_can_be_chosen_whatever_the_output(tmp_path, monkeypatch):
     monkeypatch.setattr(sys, "stdout", Terminal())
     assert bar.is_plain and not EpochProgressBar(plain=False).is_plain
     assert not EpochProgressBar().is_plain  # a terminal: bars
+
+
+def test_the_python_api_is_as_quiet_as_the_command_and_restores_the_filters(
+    tmp_path, tiny_overrides, capfd
+):
+    import warnings
+
+    from yoloz.tasks.api import train_from_overrides
+
+    filters = list(warnings.filters)
+    logger_filters = {n: list(logging.getLogger(n).filters) for n in LIGHTNING_INFO_LOGGERS}
+    seen: list[str] = []
+
+    class Seen(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            seen.append(record.getMessage())
+
+    handler = Seen()
+    for name in LIGHTNING_INFO_LOGGERS:
+        logging.getLogger(name).addHandler(handler)
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            train_from_overrides(
+                [
+                    *tiny_overrides,
+                    "data.synthetic.num_images=40",
+                    "+trainer.max_steps=2",
+                    "trainer.limit_val_batches=1",
+                    "test_after_fit=false",
+                ],
+                output_dir=tmp_path / "run",
+            )
+    finally:
+        for name in LIGHTNING_INFO_LOGGERS:
+            logging.getLogger(name).removeHandler(handler)
+    out, err = capfd.readouterr()
+    noisy = [m for m in seen if NOISE.search(m)]
+    noisy += [line for line in (out + err).splitlines() if NOISE.search(line)]
+    noisy += [str(w.message) for w in caught if NOISE.search(str(w.message))]
+    assert not noisy, noisy
+    assert any("`Trainer.fit` stopped" in message for message in seen)
+    assert warnings.filters[: len(filters)] == filters or warnings.filters == filters
+    assert {n: list(logging.getLogger(n).filters) for n in LIGHTNING_INFO_LOGGERS} == (
+        logger_filters
+    )

@@ -48,7 +48,7 @@ def plugin(name: str):
 
 
 def sweep(tmp_path: Path, tiny: Sequence[str], *args: str, timeout: int = 240) -> tuple[Path, str]:
-    """Runs ``yoloz-train --multirun`` in a subprocess; returns the sweep folder and stderr.
+    """Runs ``yoloz-train --multirun``; returns the sweep folder and its output (out + err).
 
     A key of ``args`` replaces its ``tiny`` override.
     """
@@ -67,7 +67,7 @@ def sweep(tmp_path: Path, tiny: Sequence[str], *args: str, timeout: int = 240) -
         check=False,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    return sweep_dir, proc.stderr
+    return sweep_dir, proc.stdout + proc.stderr
 
 
 def best_score(job_dir: Path) -> float:
@@ -158,6 +158,10 @@ def test_a_failing_job_is_recorded_and_the_parallel_sweep_goes_on(tmp_path, tiny
     assert (sweep_dir / "1" / "results.json").is_file()  # the other job ran
     assert yaml.safe_load((sweep_dir / "1" / "config.yaml").read_text())["workers"] == 2
     assert entry["error"] in err and "Traceback" not in err
+    # the parallel jobs' lines carry their number; Lightning's lines print once per job
+    assert f"[#1] Results saved to {sweep_dir / '1'}" in err
+    assert f"[#0] {entry['error']}" in err
+    assert err.count("`Trainer.fit` stopped") == 1  # job 0 failed before its fit
 
 
 def test_a_single_run_still_ends_with_one_line_and_status_2(run_command, monkeypatch, tiny):

@@ -8,6 +8,7 @@ import pytest
 from yoloz.metrics import precision_recall_at_best_f1 as exported
 from yoloz.metrics.best_f1 import (
     _chunks,
+    per_class_at_best_f1,
     precision_recall_at_best_f1,
     top_per_image_and_class,
     true_positives_at_50,
@@ -174,3 +175,25 @@ def test_best_f1_equals_a_brute_force_search():
     assert [out["precision"], out["recall"], out["f1"], out["conf_best_f1"]] == pytest.approx(
         list(best)
     )
+
+
+def test_per_class_rows_are_at_the_all_class_threshold_and_average_to_it():
+    rng = np.random.default_rng(5)
+    n, k = 150, 4
+    scores = rng.random(n).round(2)
+    labels = rng.integers(0, k, n)
+    tp = rng.random(n) < 0.5
+    gt = np.array([30, 0, 20, 25])  # class 1: no ground truth
+    precision, recall = per_class_at_best_f1(scores, tp, labels, gt)
+    overall = precision_recall_at_best_f1(scores, tp, labels, gt, np.arange(k))
+    assert precision[1] == recall[1] == -1.0
+    with_gt = [0, 2, 3]
+    assert precision[with_gt].mean() == pytest.approx(overall["precision"])
+    assert recall[with_gt].mean() == pytest.approx(overall["recall"])
+    t = overall["conf_best_f1"]
+    for c in with_gt:  # each class's row is counted at that one threshold
+        sel = (labels == c) & (scores >= t)
+        assert precision[c] == pytest.approx(tp[sel].sum() / sel.sum())
+        assert recall[c] == pytest.approx(tp[sel].sum() / gt[c])
+    empty = per_class_at_best_f1(scores[:0], tp[:0], labels[:0], gt)
+    assert empty[0].tolist() == [0.0, -1.0, 0.0, 0.0]

@@ -6,7 +6,7 @@ import copy
 import itertools
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any, Protocol, runtime_checkable
 
 import lightning as L
@@ -219,7 +219,9 @@ class LatencyCallback(L.Callback):
             params = sum(p.numel() for p in model.parameters())
         first = next(images)
         size = (int(first.shape[-2]), int(first.shape[-1]))
-        if not isinstance(model, RuntimeModel):
+        if isinstance(model, RuntimeModel):
+            gflops = gflops_at_shape(gflops, exported_shape(model.metadata), size)
+        else:
             gflops = _gflops(timed, size)
             if half:
                 timed.half()
@@ -333,6 +335,25 @@ class LatencyCallback(L.Callback):
 
 def _no_op() -> None:
     """Synchronisation on the CPU: nothing to wait for."""
+
+
+def exported_shape(metadata: Mapping[str, Any]) -> tuple[int, int]:
+    """``(H, W)`` an exported model's GFLOPs were counted at (its export input shape)."""
+    shape = metadata.get("export_shape")
+    if shape:
+        return int(shape[-2]), int(shape[-1])
+    side = int(metadata["img_size"])
+    return side, side
+
+
+def gflops_at_shape(gflops: float, counted_at: tuple[int, int], size: tuple[int, int]) -> float:
+    """GFLOPs counted at one input shape, at another: in proportion to the pixels.
+
+    Exact for these fully convolutional detectors at sizes that are multiples of their largest
+    stride (torch's counter counts convolutions and matrix products, whose work is per output
+    pixel), so an exported model's footer matches the torch model's at the same input.
+    """
+    return gflops * (size[0] * size[1]) / (counted_at[0] * counted_at[1])
 
 
 def _gflops(model: nn.Module, size: tuple[int, int]) -> float:

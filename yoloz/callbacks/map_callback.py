@@ -312,7 +312,8 @@ def results_rows(results: Mapping[str, Any], details: Mapping[str, Any]) -> list
         Rows with the keys ``class``, ``labels`` (ground-truth boxes), ``precision`` and
         ``recall`` (at the best-F1 confidence), ``map50``, ``map50_<bin>`` per size bin and
         ``map`` (IoU .50:.95), in that order. Values are floats as computed (COCO's -1: no
-        ground truth); precision and recall of single classes are None (not computed).
+        ground truth); a class's precision and recall are at the all-class best-F1
+        confidence, as YOLOv5's (None in details computed without them).
     """
     bins = list(details["bin_names"])
     names = list(details["class_names"])
@@ -333,14 +334,22 @@ def results_rows(results: Mapping[str, Any], details: Mapping[str, Any]) -> list
     ap50 = torch.as_tensor(results[AP50_PER_CLASS]).reshape(-1).tolist()
     ap = torch.as_tensor(results[AP_PER_CLASS]).reshape(-1).tolist()
     per_bin = torch.as_tensor(details["ap50_per_class_bin"]).tolist()
+    missing = [None] * len(names)
+    class_p = _listed(details.get("precision_per_class"), missing)
+    class_r = _listed(details.get("recall_per_class"), missing)
     for k, name in enumerate(names):
-        row = {"class": name, "labels": counts[k], PRECISION: None, RECALL: None}
+        row = {"class": name, "labels": counts[k], PRECISION: class_p[k], RECALL: class_r[k]}
         row[MAP50] = ap50[k]
         for b, bin_name in enumerate(bins):
             row[result_key(MAP50, bin_name)] = per_bin[k][b]
         row[MAP] = ap[k]
         rows.append(row)
     return rows
+
+
+def _listed(values: Any, default: list[Any]) -> list[Any]:
+    """A tensor or sequence as a list of floats, ``default`` when absent."""
+    return default if values is None else [float(v) for v in torch.as_tensor(values).tolist()]
 
 
 def _fmt(value: float | None) -> str:

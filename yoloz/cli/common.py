@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import datetime
 import functools
+import io
 import json
 import logging
 import multiprocessing
@@ -22,7 +23,6 @@ import os
 import re
 import sys
 import textwrap
-import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -41,6 +41,7 @@ from yoloz.config import (
     run_hydra,
 )
 from yoloz.errors import TRACEBACK_ENV, USER_ERRORS, CheckpointError, ConfigError, report_errors
+from yoloz.quiet import quiet_expected_warnings
 
 __all__ = [
     "FAILED_FILE",
@@ -57,59 +58,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-#: Lightning warnings that ask nothing of a yoloz user (regular expressions of their messages).
-EXPECTED_WARNINGS = (
-    # The EMA model stays in eval mode inside the training module, on purpose.
-    r"Found \d+ module\(s\) in eval mode",
-    # Manual optimisation (gradient accumulation that ramps during warm-up) with checkpointing.
-    r"Using ModelCheckpoint with manual optimization",
-    # The size-binned mAP is already gathered across ranks: no second sync of the logged value.
-    r"It is recommended to use `self\.log\('(val|test)/",
-    # Small datasets: the per-epoch results do not depend on the step logging interval.
-    r"The number of training batches \(\d+\) is smaller than the logging interval",
-    # The loader workers are the config's `workers` (machine-sized in the quickstart).
-    r"The '\w+' does not have many workers",
-    # Lightning's use of a PyTorch helper that PyTorch deprecated.
-    r"`isinstance\(treespec, LeafSpec\)` is deprecated",
-)
-
-#: Lightning's information lines that every Trainer prints and nobody acts on: the accelerators
-#: present (the run's first lines name the device used), advertisements, and the note that
-#: yoloz's own model summary replaces Lightning's.
-EXPECTED_INFO = re.compile(
-    r"(GPU|TPU) available: |.*Tip: |Trainer already configured with model summary callbacks"
-)
-#: The loggers of Lightning's rank-zero messages (Lightning points its helper at one of them).
-LIGHTNING_INFO_LOGGERS = (
-    "lightning.pytorch.utilities.rank_zero",
-    "lightning.fabric.utilities.rank_zero",
-    "lightning_utilities.core.rank_zero",
-)
-
-
-class _DropExpectedInfo(logging.Filter):
-    """Drops `EXPECTED_INFO` records."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return EXPECTED_INFO.match(record.getMessage()) is None
-
-
-def quiet_expected_warnings() -> None:
-    """Silences the Lightning warnings and information lines a yoloz run expects by design.
-
-    `EXPECTED_WARNINGS` become warning filters and `EXPECTED_INFO` a filter of Lightning's
-    rank-zero loggers. A command's ``main`` calls it, and so does each task function, which is
-    what a sweep's worker processes (joblib, submitit) run; calling it again changes nothing.
-    Importing the package changes no filter.
-    """
-    for message in EXPECTED_WARNINGS:
-        warnings.filterwarnings("ignore", message=message)
-    for name in LIGHTNING_INFO_LOGGERS:
-        logger = logging.getLogger(name)
-        if not any(isinstance(f, _DropExpectedInfo) for f in logger.filters):
-            logger.addFilter(_DropExpectedInfo())
-
 
 # ------------------------------------------------------------------------------ help
 
@@ -352,6 +300,50 @@ def _locked(path: Path) -> Iterator[None]:
         except ImportError:  # pragma: no cover - Windows
             pass
         yield
+
+
+class LabelledLines(io.TextIOBase):
+    """A text stream that starts each line it passes on with a label (``[#3] ``)."""
+
+    def __init__(self, stream: Any, label: str) -> None:
+        self.stream, self.label, self._at_line_start = stream, label, True
+
+    def write(self, text: str) -> int:
+        out = []
+        for piece in text.splitlines(keepends=True):
+            if self._at_line_start:
+                out.append(self.label)
+            out.append(piece)
+            self._at_line_start = piece.endswith("\n")
+        self.stream.write("".join(out))
+        return len(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def isatty(self) -> bool:
+        return False
+
+    @property
+    def encoding(self) -> str:  # type: ignore[override]
+        return getattr(self.stream, "encoding", "utf-8")
+
+
+def label_parallel_job_output() -> None:
+    """In a joblib sweep's job, starts every printed line with the job's number (``[#3] ``).
+
+    The jobs of a parallel sweep print their headers, epoch lines and tables at the same time;
+    the label ties each line to the job Hydra's launch list numbers. Other runs print as they
+    are.
+    """
+    job = hydra_job()
+    if job is None or not is_multirun() or "joblib" not in str(job.launcher.get("_target_")):
+        return
+    label = f"[#{job.job.num}] "
+    for name in ("stdout", "stderr"):
+        stream = getattr(sys, name)
+        if not isinstance(stream, LabelledLines):
+            setattr(sys, name, LabelledLines(stream, label))
 
 
 def fit_loader_workers_to_launcher() -> None:

@@ -41,6 +41,7 @@ from yoloz.cli.common import (
     check_command_line,
     fit_loader_workers_to_launcher,
     is_multirun,
+    label_parallel_job_output,
     normalise_overrides,
     print_help,
     quiet_expected_warnings,
@@ -102,6 +103,7 @@ def _train_task(cfg: DictConfig) -> float | None:
     quiet_expected_warnings()  # a sweep's worker process runs this function, not main
     job = hydra_job()
     overrides = list(job.overrides.task) if job is not None else []
+    label_parallel_job_output()
     fit_loader_workers_to_launcher()
     if is_multirun():
         return record_failed_job(_train_and_measure)(cfg, overrides)

@@ -173,6 +173,41 @@ def precision_recall_at_best_f1(
     return {f"{k}{suffix}": float(v) for k, v in zip(keys, values, strict=True)}
 
 
+def per_class_at_best_f1(
+    scores: np.ndarray,
+    tp: np.ndarray,
+    labels: np.ndarray,
+    gt_per_class: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each class's precision and recall at the confidence maximising the all-class mean F1.
+
+    The threshold is `precision_recall_at_best_f1`'s over all classes (as YOLOv5's per-class
+    rows), so the mean of the classes with ground truth is that function's precision and recall.
+
+    Args:
+        scores: ``[n]`` confidence of each detection.
+        tp: ``[n]`` whether each detection is a true positive (`true_positives_at_50`).
+        labels: ``[n]`` class of each detection.
+        gt_per_class: ``[num_classes]`` ground truth boxes per class.
+
+    Returns:
+        Precision and recall, each ``[num_classes]``; -1 for a class without ground truth.
+    """
+    num_classes = len(gt_per_class)
+    precision, recall = np.full(num_classes, -1.0), np.full(num_classes, -1.0)
+    classes = np.flatnonzero(gt_per_class > 0)
+    if classes.size == 0:
+        return precision, recall
+    thresholds = np.unique(scores[np.isin(labels, classes)])
+    if thresholds.size == 0:
+        precision[classes], recall[classes] = 0.0, 0.0
+        return precision, recall
+    p, r, f1 = confidence_curves(scores, tp, labels, gt_per_class, classes, thresholds)
+    best = int(np.argmax(f1.sum(0)))
+    precision[classes], recall[classes] = p[:, best], r[:, best]
+    return precision, recall
+
+
 def confidence_curves(
     scores: np.ndarray,
     tp: np.ndarray,

@@ -14,6 +14,7 @@ from torchmetrics.utilities.data import dim_zero_cat
 
 from yoloz.metrics.best_f1 import (
     confidence_curves,
+    per_class_at_best_f1,
     precision_recall_at_best_f1,
     top_per_image_and_class,
     true_positives_at_50,
@@ -249,6 +250,12 @@ class SizeBinnedMAP(Metric):
             out.update(self._summaries(precision, recall, subset, SUBSET_SUFFIX))
             out.update(precision_recall_at_best_f1(*matched, subset, SUBSET_SUFFIX))
         self.details = self._details(precision, scores, gt_per_class, num_images)
+        for key, values in zip(
+            ("precision_per_class", "recall_per_class"),
+            per_class_at_best_f1(*matched),
+            strict=True,
+        ):
+            self.details[key] = torch.from_numpy(values)
         grid = np.linspace(0.0, 1.0, 101)
         curves = confidence_curves(
             det_scores[kept], tp[kept], det_labels[kept], gt_per_class, all_classes, grid

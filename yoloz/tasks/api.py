@@ -25,6 +25,7 @@ from omegaconf import DictConfig, open_dict
 from yoloz.checkpoint import load_checkpoint_file
 from yoloz.config import compose, cuda_available, normalise_overrides
 from yoloz.errors import ConfigError
+from yoloz.quiet import expected_output_quieted
 from yoloz.tasks.train import train
 
 __all__ = [
@@ -152,8 +153,12 @@ def train_from_overrides(
 
     Returns:
         See `yoloz.tasks.train.train`.
+
+    Lightning's tips and the warnings a yoloz run expects are silenced during the call, as
+    the command silences them (`yoloz.quiet`).
     """
-    return train(compose_config(overrides, output_dir), normalise_overrides(list(overrides)))
+    with expected_output_quieted():
+        return train(compose_config(overrides, output_dir), normalise_overrides(list(overrides)))
 
 
 def optimized_metric(name: str | None, result: dict[str, Any]) -> float | None:

@@ -38,10 +38,16 @@ def tiny_overrides() -> tuple[str, ...]:
     return TINY_OVERRIDES
 
 
-@pytest.fixture(autouse=True)
-def _isolated_cache(tmp_path_factory, monkeypatch):
-    """Keeps every test's caches out of the user's home directory."""
-    monkeypatch.setenv("YOLOZ_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "yoloz-cache"))
+@pytest.fixture(autouse=True, scope="session")
+def _isolated_cache(tmp_path_factory) -> Iterator[None]:
+    """Keeps every test's caches out of the user's home directory.
+
+    Session-scoped, so it is in place before the session fixtures (a trained run, a generated
+    dataset) build anything; subprocesses inherit it.
+    """
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("YOLOZ_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "yoloz-cache"))
+        yield
 
 
 def _load_tool(name: str) -> ModuleType:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import re
+import sys
 import warnings
 from collections.abc import Iterator
 
@@ -75,10 +76,9 @@ def one_line_per_lightning_message() -> None:
     reach both that handler ("INFO: ...") and the root logger's, so each would print twice; the
     root logger's line (the job's log format) is kept.
     """
-    if not logging.getLogger().handlers:
-        return
-    import lightning  # adds its handler on import: imported here, so that it goes now
-
+    lightning = sys.modules.get("lightning")
+    if lightning is None or not logging.getLogger().handlers:
+        return  # called again once Lightning is imported (its import adds the handler)
     if not logging.getLogger("lightning.pytorch").propagate:
         return
     console = getattr(lightning, "_console", None)

@@ -92,8 +92,11 @@ def command_overrides(arguments: Sequence[str]) -> tuple[list[str], str | None]:
 
 
 def _train_and_measure(cfg: DictConfig, overrides: Sequence[str]) -> float | None:
+    from yoloz.quiet import one_line_per_lightning_message
     from yoloz.tasks.api import optimized_metric
     from yoloz.tasks.train import train
+
+    one_line_per_lightning_message()  # Lightning is imported now
 
     result = train(cfg, overrides)
     return optimized_metric(cfg.get("optimized_metric"), result)

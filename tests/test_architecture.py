@@ -27,9 +27,13 @@ def test_hydra_is_composed_in_one_module():
 
 
 def test_warning_filters_live_in_the_entry_points():
+    """Only `yoloz.quiet` sets filters; process-wide only from a command, the API scoped."""
     for path in python_files(PACKAGE):
-        if path.relative_to(PACKAGE).parts[0] != "cli":
-            assert "filterwarnings" not in path.read_text(), path
+        relative = path.relative_to(PACKAGE)
+        if relative.parts[0] == "cli" or relative == Path("quiet.py"):
+            continue
+        text = path.read_text()
+        assert "filterwarnings" not in text and "quiet_expected_warnings(" not in text, path
 
 
 def test_the_train_config_composes_the_same_on_every_machine():

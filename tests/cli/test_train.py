@@ -459,12 +459,13 @@ def test_sigkill_or_sigint_mid_epoch_then_resume_is_bit_identical_to_no_interrup
         for f, sig in folders.items()
         if sig
     }
-    # in the second epoch (13 steps an epoch), with its loader workers running
+    # in the second epoch (13 steps an epoch), with its loader workers running, and early
+    # enough that the batch the signal lands in is not the fit's last one
     victims[tmp_path / "ctrl_c" / "last.ckpt"] = (
         procs["ctrl_c"],
         signal.SIGINT,
         True,
-        range(15, 25),
+        range(15, 19),
     )
     interrupt_mid_epoch(victims)
     outputs = {folder: proc.communicate(timeout=400) for folder, proc in procs.items()}
@@ -562,7 +563,8 @@ def test_the_quickstart_overrides_keep_the_command_line_parseable(argv, multirun
     arguments, note = train_cli.command_overrides(argv)
     args = get_args_parser().parse_args(arguments)
     assert bool(args.multirun) == multirun
-    assert args.overrides[0] == "experiment=quickstart_cpu" and note is not None
+    assert args.overrides[0] == "experiment=quickstart_cpu"
+    assert (note is None) == any(a.startswith("model=") for a in argv)  # no banner: chosen
     user = [a for a in argv if "=" in a and not a.startswith("-")]
     if user:
         assert args.overrides[-len(user) :] == user

@@ -24,7 +24,6 @@ import csv
 import json
 import math
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -32,7 +31,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from cpu_study import IMG_SIZE, KEPT_FILES, PROTOCOL, SCALE
+from cpu_study import IMG_SIZE, PROTOCOL, SCALE, keep_small_files
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORT = ROOT / "reports" / "cpu_study" / "convergence"
@@ -472,15 +471,6 @@ def start_job(job: Job, work: Path, code: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, *command], stdout=log, stderr=log, cwd=code, env=env)
 
 
-def keep_small_files(run_dir: Path, job: Job, runs: Path = REPORT_RUNS) -> Path:
-    target = runs / job.name
-    target.mkdir(parents=True, exist_ok=True)
-    for name in KEPT_FILES:
-        if (run_dir / name).is_file():
-            shutil.copy2(run_dir / name, target / name)
-    return target
-
-
 def run_jobs(
     wanted: Callable[[Job], bool], work: Path, code: Path, slots: int, max_minutes: float | None
 ) -> int:
@@ -496,7 +486,7 @@ def run_jobs(
             run_dir = work / job.name
             ok = proc.returncode == 0 and (run_dir / "results.json").is_file()
             if ok:
-                keep_small_files(run_dir, job)
+                keep_small_files(run_dir, job, REPORT_RUNS)
             failed += not ok
             print(
                 f"{time.strftime('%H:%M:%S')} end {job.name} (exit {proc.returncode})", flush=True

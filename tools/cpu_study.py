@@ -284,9 +284,12 @@ def run_job(job: Job, work: Path) -> int:
     return code
 
 
-def keep_small_files(run_dir: Path, job: Job) -> Path:
-    """Copies a finished run's `KEPT_FILES` into the report folder; returns that folder."""
-    target = REPORT_RUNS / job.name
+def keep_small_files(run_dir: Path, job: Job, runs: Path = REPORT_RUNS) -> Path:
+    """Copies a finished run's `KEPT_FILES` into ``runs/<job>``; returns that folder.
+
+    ``job`` is any study's job with a ``name`` (the convergence study's too).
+    """
+    target = runs / job.name
     target.mkdir(parents=True, exist_ok=True)
     for name in KEPT_FILES:
         if (run_dir / name).is_file():

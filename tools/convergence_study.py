@@ -458,10 +458,23 @@ def job_command(job: Job, work: Path) -> list[str]:
     return ["-m", "yoloz.cli.train", *job.overrides(), f"hydra.run.dir={run_dir}"]
 
 
+def pin_config_tree(code: Path) -> None:
+    """Makes a run from ``code`` read the config tree of ``code``, not the installed checkout's.
+
+    The editable install maps the package ``yoloz.conf`` to its own checkout's ``conf/``; a link
+    ``yoloz/conf -> ../conf`` inside ``code`` (untracked, so the run's provenance stays clean)
+    is found first on the path.
+    """
+    link = code / "yoloz" / "conf"
+    if code.resolve() != ROOT.resolve() and not link.exists():
+        link.symlink_to(Path("..") / "conf", target_is_directory=True)
+
+
 def start_job(job: Job, work: Path, code: Path) -> subprocess.Popen:
     """Starts one job (one torch thread) with the code of ``code``; its console goes to a log."""
     run_dir = work / job.name
     run_dir.mkdir(parents=True, exist_ok=True)
+    pin_config_tree(code)
     command = job_command(job, work)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(code), env.get("PYTHONPATH")]))
@@ -472,12 +485,20 @@ def start_job(job: Job, work: Path, code: Path) -> subprocess.Popen:
 
 
 def run_jobs(
-    wanted: Callable[[Job], bool], work: Path, code: Path, slots: int, max_minutes: float | None
+    wanted: Callable[[Job], bool],
+    work: Path,
+    code: Path,
+    slots: int,
+    max_minutes: float | None,
+    runs: Path = REPORT_RUNS,
 ) -> int:
-    """Runs the planned jobs ``slots`` at a time, replanning as each finishes."""
+    """Runs the planned jobs ``slots`` at a time, replanning as each finishes.
+
+    A job that fails is not started again by this call (its console.log says why).
+    """
     start = time.monotonic()
     running: dict[Job, subprocess.Popen] = {}
-    failed = 0
+    failed: set[Job] = set()
     while True:
         for job, proc in list(running.items()):
             if proc.poll() is None:
@@ -486,13 +507,17 @@ def run_jobs(
             run_dir = work / job.name
             ok = proc.returncode == 0 and (run_dir / "results.json").is_file()
             if ok:
-                keep_small_files(run_dir, job, REPORT_RUNS)
-            failed += not ok
+                keep_small_files(run_dir, job, runs)
+            else:
+                failed.add(job)
             print(
                 f"{time.strftime('%H:%M:%S')} end {job.name} (exit {proc.returncode})", flush=True
             )
         late = max_minutes is not None and (time.monotonic() - start) / 60 > max_minutes
-        todo = [j for j in plan() if finished(j) is None and wanted(j) and j not in running]
+        todo = [
+            j for j in plan(runs) if finished(j, runs) is None and wanted(j) and j not in running
+        ]
+        todo = [j for j in todo if j not in failed]
         while todo and len(running) < slots and not late:
             job = todo.pop(0)
             print(f"{time.strftime('%H:%M:%S')} start {job.name}", flush=True)

@@ -122,3 +122,24 @@ def test_the_report_lists_stage_a_and_the_runs_commit(study, tmp_path):
     assert "Waits for stage A" in report
     assert "| conv_yolov5-e50-lr0.004-seed0 | abc | **no** |" in report
     assert not math.isnan(study.welch([1, 2, 3], [2, 3, 5]).p)
+
+
+def test_a_failing_job_is_started_once_and_the_driver_returns_1(study, tmp_path, monkeypatch):
+    import subprocess
+    import sys
+
+    started = []
+
+    def start_failing(job, work, code):
+        started.append(job.name)
+        return subprocess.Popen([sys.executable, "-c", "raise SystemExit(1)"])
+
+    monkeypatch.setattr(study, "start_job", start_failing)
+    monkeypatch.setattr(study.time, "sleep", lambda seconds: None)
+    report = tmp_path / "report"
+    only_first = {study.plan(report)[0]}
+    code = study.run_jobs(
+        lambda job: job in only_first, tmp_path / "work", tmp_path, 2, None, report
+    )
+    assert code == 1
+    assert started == [job.name for job in only_first]

@@ -19,6 +19,7 @@ from yoloz.loss import (
     last_write_mask,
     scaled_loss_gains,
 )
+from yoloz.schema import complete_hyp
 
 #: Floating-point results: `.ci/run` repeats these under a second CPU instruction set.
 pytestmark = pytest.mark.numerics
@@ -291,7 +292,9 @@ def test_default_balance_and_gain_scaling():
     assert gains["cls"] == pytest.approx(0.5 * 4 / 80 * 3 / 4)
     assert gains["obj"] == pytest.approx(0.25 * 3 / 4)
     loss = YoloLoss.from_hyp(
-        {"box": 0.05, "obj": 1.0, "cls": 0.5, "anchor_t": 3.0, "label_smoothing": 0.2},
+        complete_hyp(
+            {"box": 0.05, "obj": 1.0, "cls": 0.5, "anchor_t": 3.0, "label_smoothing": 0.2}
+        ),
         num_classes=4,
         anchors=torch.ones(4, 3, 2),
         strides=[4, 8, 16, 32],

@@ -11,6 +11,7 @@ from yoloz.checkpoint import read_anchors_yaml, to_plain, write_anchors_yaml
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.models import model_config
 from yoloz.module import NonFiniteLossError, YoloZModule
+from yoloz.schema import complete_hyp
 
 HYP = {
     "lr0": 0.01,
@@ -248,7 +249,7 @@ def test_optimizer_groups_warmup_and_accumulation_via_the_module(tmp_path, make_
     trainer.fit(module, datamodule=tiny_datamodule(tmp_path))
     records = recorder.records
     assert len(records) == 10
-    hyp = {**HYP}
+    hyp = complete_hyp(HYP)
     lf = hyp_lr_lambda(hyp, 2)
     nw = max(round(3.0 * 5), 4)  # warmup_epochs * batches per epoch
     last_step_iteration = -1

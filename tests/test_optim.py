@@ -23,19 +23,22 @@ from yoloz.optim import (
     scaled_weight_decay,
     warmup_values,
 )
+from yoloz.schema import complete_hyp
 
 #: Floating-point results: `.ci/run` repeats these under a second CPU instruction set.
 pytestmark = pytest.mark.numerics
 
-HYP = {
-    "lr0": 0.01,
-    "lrf": 0.01,
-    "momentum": 0.937,
-    "weight_decay": 0.0005,
-    "warmup_epochs": 3.0,
-    "warmup_momentum": 0.8,
-    "warmup_bias_lr": 0.1,
-}
+HYP = complete_hyp(
+    {
+        "lr0": 0.01,
+        "lrf": 0.01,
+        "momentum": 0.937,
+        "weight_decay": 0.0005,
+        "warmup_epochs": 3.0,
+        "warmup_momentum": 0.8,
+        "warmup_bias_lr": 0.1,
+    }
+)
 
 
 class Tiny(nn.Module):

@@ -247,3 +247,13 @@ def test_the_command_prints_every_hyp_key(run_command):
     assert status == 0, err[-2000:]
     hyp = yaml.safe_load(out)["hyp"]
     assert list(hyp) == keys("hyp") and hyp["balance"] is None and hyp["lrf"] == 0.2
+
+
+def test_a_hyp_is_completed_at_the_module_and_the_data_module_only():
+    package = Path(ops.__file__).parent
+    completing = sorted(
+        str(path.relative_to(package))
+        for path in package.rglob("*.py")
+        if path.name != "schema.py" and "complete_hyp(" in path.read_text()
+    )
+    assert completing == ["data/datamodule.py", "module.py"]

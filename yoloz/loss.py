@@ -29,7 +29,7 @@ import torch
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from yoloz.schema import complete_hyp, hyp_defaults
+from yoloz.schema import hyp_defaults
 
 #: YOLOv5's objectness balance for three levels.
 BALANCE_3_LEVELS: tuple[float, ...] = (4.0, 1.0, 0.4)
@@ -83,8 +83,7 @@ def scaled_loss_gains(
     ``box *= 3 / L``, ``cls *= nc / 80 * 3 / L``, ``obj *= (img_size / 640)^2 * 3 / L``.
 
     Args:
-        hyp: Hyperparameters holding ``box``, ``obj`` and ``cls`` gains (missing keys: the
-            defaults of `yoloz.schema.complete_hyp`).
+        hyp: Hyperparameters holding ``box``, ``obj`` and ``cls`` gains.
         num_levels: Number of detection levels ``L``.
         num_classes: Number of classes ``nc``.
         img_size: Training image size in pixels.
@@ -92,7 +91,6 @@ def scaled_loss_gains(
     Returns:
         ``{"box": ..., "obj": ..., "cls": ...}``, the gains to pass to `YoloLoss`.
     """
-    hyp = complete_hyp(hyp)
     level_scale = 3.0 / num_levels
     return {
         "box": float(hyp["box"]) * level_scale,
@@ -337,7 +335,7 @@ class YoloLoss(nn.Module):
 
         Args:
             hyp: ``box``, ``obj``, ``cls``, ``anchor_t``, ``label_smoothing`` and
-                ``balance``; missing keys take the defaults of `yoloz.schema.complete_hyp`.
+                ``balance`` of a complete hyp (`yoloz.schema.complete_hyp`).
             num_classes: Number of classes.
             anchors: ``[L, A, 2]`` anchors in pixels.
             strides: ``[L]`` strides.
@@ -347,7 +345,6 @@ class YoloLoss(nn.Module):
         Returns:
             The configured loss.
         """
-        hyp = complete_hyp(hyp)
         num_levels = len(strides)
         gains = scaled_loss_gains(hyp, num_levels, num_classes, img_size)
         if balance is None:

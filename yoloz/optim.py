@@ -32,7 +32,7 @@ import torch
 from torch import Tensor, nn
 
 from yoloz.errors import ConfigError
-from yoloz.schema import complete_hyp, module_defaults
+from yoloz.schema import module_defaults
 
 #: Batch size the gradients are accumulated to and the weight decay is scaled to.
 NOMINAL_BATCH = 64
@@ -114,8 +114,8 @@ def build_optimizer(
     Args:
         model: The model whose trainable parameters are optimised.
         hyp: ``optimizer`` (``"SGD"``, ``"Adam"``, ``"AdamW"``), ``lr0``, ``momentum``,
-            ``weight_decay`` and ``nesterov`` (SGD only); missing keys take the defaults of
-            `yoloz.schema.complete_hyp`. Adam's beta1 is ``momentum``, beta2 0.999.
+            ``weight_decay`` and ``nesterov`` (SGD only), of a complete hyp
+            (`yoloz.schema.complete_hyp`). Adam's beta1 is ``momentum``, beta2 0.999.
         batch_size: Batch size per optimiser micro-step (the global batch under DDP).
         nominal_batch: Batch the gradients are accumulated to.
         impl: torch's kernel choice, ``{"fused": True}`` or ``{"foreach": bool}``
@@ -125,7 +125,6 @@ def build_optimizer(
         The optimiser with groups ``bias`` (decay 0), ``weight`` (scaled decay), ``norm``
         (decay 0), each holding ``name``, ``lr`` = ``initial_lr`` = ``lr0``.
     """
-    hyp = complete_hyp(hyp)
     name = str(hyp["optimizer"])
     lr0, momentum = float(hyp["lr0"]), float(hyp["momentum"])
     decay = scaled_weight_decay(float(hyp["weight_decay"]), batch_size, nominal_batch)
@@ -171,8 +170,7 @@ def lr_lambda(epochs: int, lrf: float, schedule: str = "linear") -> Callable[[fl
 
 
 def hyp_lr_lambda(hyp: Mapping[str, Any], epochs: int) -> Callable[[float], float]:
-    """`lr_lambda` from ``hyp["lrf"]`` and ``hyp["lr_schedule"]`` (`complete_hyp` defaults)."""
-    hyp = complete_hyp(hyp)
+    """`lr_lambda` from ``hyp["lrf"]`` and ``hyp["lr_schedule"]`` of a complete hyp."""
     return lr_lambda(epochs, float(hyp["lrf"]), str(hyp["lr_schedule"]))
 
 
@@ -243,8 +241,8 @@ def warmup_values(
         iteration: Batches seen since the start of training (0-based).
         epoch: Current epoch (0-based).
         num_warmup: Warm-up length from `num_warmup_iters` (0: no warm-up).
-        hyp: ``lr0``, ``momentum``, ``warmup_momentum``, ``warmup_bias_lr`` (missing keys:
-            `complete_hyp` defaults).
+        hyp: ``lr0``, ``momentum``, ``warmup_momentum``, ``warmup_bias_lr`` of a complete
+            hyp (`yoloz.schema.complete_hyp`).
         lr_factor: Per-epoch factor from `lr_lambda`.
         batch_size: Batch size per micro-step.
         nominal_batch: Batch the gradients are accumulated to.
@@ -257,7 +255,6 @@ def warmup_values(
     Returns:
         The values of this iteration.
     """
-    hyp = complete_hyp(hyp)
     if initial_lrs is None:
         initial_lrs = [float(hyp["lr0"])] * len(group_names)
     targets = [float(lr) * lr_factor(epoch) for lr in initial_lrs]

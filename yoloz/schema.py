@@ -11,9 +11,10 @@ a default, so no value is written twice. Every reader of a default asks this mod
   keeps scratch_low's ``balance``), a value of the wrong type and a key the schema lacks are
   errors, and `check_key` turns a misspelled override into one line naming the close match.
 - Python: `complete_hyp` (and `complete` for ``module`` and ``module.eval_cfg``) fills a
-  partial mapping from the same values and rejects unknown keys; the module, the data module,
-  the dataset, the loss and the optimiser helpers call it wherever a hyp mapping enters, then
-  read ``hyp["key"]``.
+  partial mapping from the same values and rejects unknown keys. A hyp is completed once, at
+  the two doors it enters by: `YoloZModule` and `YoloDataModule`. What they hand it to (the
+  dataset, the box filter, the loss, the optimiser helpers) takes the complete hyp and reads
+  ``hyp["key"]``; a caller of those alone completes its hyp first.
 
 Adding a key: a field here and its value in the YAML (``tests/test_schema.py`` checks both).
 

@@ -7,6 +7,7 @@ import torch
 
 from yoloz.data.dataset import YoloDataset, collate, rect_batch_shapes
 from yoloz.data.formats.yolo import load_data_config, scan_split
+from yoloz.schema import complete_hyp
 
 NO_COLOUR = {"hsv_h": 0.0, "hsv_s": 0.0, "hsv_v": 0.0}
 
@@ -62,7 +63,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 def test_training_boxes_match_the_pixels(tmp_path, mosaic, red_rect_dataset):
     index = red_rect_dataset(tmp_path)
     hyp = {**NO_COLOUR, "mosaic": mosaic, "min_box_area_ratio": 0.0, "min_box_side": 3.0}
-    ds = YoloDataset(index, img_size=256, augment=True, hyp=hyp)
+    ds = YoloDataset(index, img_size=256, augment=True, hyp=complete_hyp(hyp))
     torch.manual_seed(0)
     matched = 0
     for k in range(12):
@@ -139,7 +140,7 @@ def test_augmentation_is_a_function_of_seed_epoch_and_image(tmp_path, red_rect_d
 
     def draw(seed: int, keys: list) -> list[dict]:
         torch.manual_seed(len(keys) * 7 + seed)  # any global state: it must not matter
-        ds = YoloDataset(index, img_size=128, augment=True, hyp={}, seed=seed)
+        ds = YoloDataset(index, img_size=128, augment=True, hyp=complete_hyp({}), seed=seed)
         return [ds[k] for k in keys]
 
     forward = draw(5, [(0, 0), (0, 1), (1, 0)])
@@ -149,14 +150,14 @@ def test_augmentation_is_a_function_of_seed_epoch_and_image(tmp_path, red_rect_d
         np.testing.assert_array_equal(s1["labels"], s2["labels"])
     assert not torch.equal(forward[0]["image"], forward[2]["image"])  # epoch 1 differs
     assert not torch.equal(draw(6, [(0, 0)])[0]["image"], forward[0]["image"])  # seed differs
-    ds = YoloDataset(index, img_size=128, augment=True, hyp={}, seed=5)
+    ds = YoloDataset(index, img_size=128, augment=True, hyp=complete_hyp({}), seed=5)
     ds.set_epoch(1)
     assert torch.equal(ds[0]["image"], forward[2]["image"])  # an integer key uses set_epoch's
 
 
 def test_mosaic_switch(tmp_path, red_rect_dataset):
     index = red_rect_dataset(tmp_path)
-    ds = YoloDataset(index, img_size=128, augment=True, hyp={"mosaic": 1.0})
+    ds = YoloDataset(index, img_size=128, augment=True, hyp=complete_hyp({"mosaic": 1.0}))
     assert ds[0]["meta"]["mosaic"] is True
     ds.set_mosaic(False)
     assert ds[0]["meta"]["mosaic"] is False
@@ -164,8 +165,8 @@ def test_mosaic_switch(tmp_path, red_rect_dataset):
 
 def test_mixup_sample_carries_boxes_of_two_mosaics(tmp_path, red_rect_dataset):
     index = red_rect_dataset(tmp_path)
-    plain = YoloDataset(index, img_size=128, augment=True, hyp={"mixup": 0.0}, seed=1)
-    mixed = YoloDataset(index, img_size=128, augment=True, hyp={"mixup": 1.0}, seed=1)
+    plain = YoloDataset(index, img_size=128, augment=True, hyp=complete_hyp({"mixup": 0.0}), seed=1)
+    mixed = YoloDataset(index, img_size=128, augment=True, hyp=complete_hyp({"mixup": 1.0}), seed=1)
     torch.manual_seed(0)
     n_plain = sum(len(plain[i % 4]["labels"]) for i in range(8))
     torch.manual_seed(0)

@@ -17,6 +17,7 @@ from yoloz.data.dataset import YoloDataset, jpeg_reduction
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import load_data_config, scan_split
 from yoloz.paths import cache_dir
+from yoloz.schema import complete_hyp
 
 SIZES = [(300, 500), (500, 300), (240, 320), (360, 640), (400, 400)]
 
@@ -67,14 +68,14 @@ ZOOM = {"scale": 0.9, "degrees": 10.0, "shear": 2.0, "mixup": 0.5, "flipud": 0.5
 @pytest.mark.parametrize("hyp", [{}, ZOOM, {**ZOOM, "perspective": 0.0005}])
 def test_unseen_mosaic_tiles_are_skipped_bit_identically(tmp_path, make_dataset, monkeypatch, hyp):
     index = _jpeg_split(make_dataset, tmp_path)
-    fast = _samples(YoloDataset(index, 256, augment=True, hyp=hyp, seed=2))
+    fast = _samples(YoloDataset(index, 256, augment=True, hyp=complete_hyp(hyp), seed=2))
     reads = []
     original = YoloDataset.load_resized
     monkeypatch.setattr(
         YoloDataset, "load_resized", lambda self, i: reads.append(i) or original(self, i)
     )
     monkeypatch.setattr(dataset_module, "source_window", lambda *a, **k: None)
-    plain_ds = YoloDataset(index, 256, augment=True, hyp=hyp, seed=2)
+    plain_ds = YoloDataset(index, 256, augment=True, hyp=complete_hyp(hyp), seed=2)
     plain = _samples(plain_ds)
     _assert_same(fast, plain)
     assert len(reads) >= 4 * 24
@@ -87,7 +88,7 @@ def test_unseen_tiles_are_not_decoded(tmp_path, make_dataset, monkeypatch):
     monkeypatch.setattr(
         YoloDataset, "load_resized", lambda self, i: reads.append(i) or original(self, i)
     )
-    ds = YoloDataset(index, 256, augment=True, hyp={"scale": 0.9}, seed=0)
+    ds = YoloDataset(index, 256, augment=True, hyp=complete_hyp({"scale": 0.9}), seed=0)
     _samples(ds, 60)
     assert len(reads) < 4 * 60  # a zoomed-in warp leaves whole tiles unseen
 

@@ -14,7 +14,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from yoloz.schema import complete_hyp, hyp_defaults
+from yoloz.schema import hyp_defaults
 
 PAD_VALUE = 114
 """Grey used for letterbox and mosaic padding."""
@@ -114,8 +114,8 @@ class BoxFilter:
 
     @classmethod
     def from_hyp(cls, hyp: Mapping[str, Any] | None = None) -> BoxFilter:
-        """The filter of a hyp mapping (missing keys: `yoloz.schema.complete_hyp` defaults)."""
-        hyp = complete_hyp(hyp)
+        """The filter of a complete hyp (`yoloz.schema.complete_hyp`); None: the defaults."""
+        hyp = hyp_defaults() if hyp is None else hyp
         return cls(
             min_side=float(hyp["min_box_side"]),
             min_area_ratio=float(hyp["min_box_area_ratio"]),

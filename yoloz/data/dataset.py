@@ -36,7 +36,7 @@ from yoloz.data.cache import DiskImageCache, build_ram_cache, cache_mode
 from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import IMAGE_SUFFIXES, SplitIndex, list_images
 from yoloz.ops import DEFAULT_IMG_SIZE
-from yoloz.schema import complete_hyp
+from yoloz.schema import hyp_defaults
 
 _COUNTER_SLOTS = 65
 """Rows of the shared drop counters: row 0 for the main process, 1.. for loader workers."""
@@ -157,8 +157,8 @@ class YoloDataset(Dataset):
         index: The validated split.
         img_size: Network input long side (multiple of ``stride``).
         augment: Training pipeline when True.
-        hyp: Augmentation values (``conf/hyp`` keys); missing keys, or all with None, take the
-            defaults of `yoloz.schema.complete_hyp`.
+        hyp: A complete hyp (`yoloz.schema.complete_hyp`, as the data module passes it);
+            None: the defaults.
         stride: Largest model stride.
         rect: Evaluation only: batch images of similar aspect ratio with per-batch shapes.
         batch_size: Batch size used to compute the rectangular shapes.
@@ -196,7 +196,7 @@ class YoloDataset(Dataset):
         self.index = index
         self.img_size = img_size
         self.augment = augment
-        self.hyp = complete_hyp(hyp)
+        self.hyp = hyp_defaults() if hyp is None else dict(hyp)
         self.stride = stride
         self.seed = seed
         self.reduced_decode = bool(reduced_decode)

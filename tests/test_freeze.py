@@ -6,12 +6,12 @@ import lightning as L
 import pytest
 import torch
 
-from yoloz.checkpoint import to_plain
 from yoloz.config import compose
 from yoloz.errors import ConfigError
 from yoloz.models import build_model_from_config, model_config
 from yoloz.module import YoloZModule
 from yoloz.optim import backbone_units, freeze_parameters, freeze_prefixes
+from yoloz.plain import to_plain
 from yoloz.provenance import training_fingerprint
 
 CSP_UNITS = [

@@ -7,10 +7,11 @@ import pytest
 import torch
 import yaml
 
-from yoloz.checkpoint import read_anchors_yaml, to_plain, write_anchors_yaml
+from yoloz.checkpoint import read_anchors_yaml, write_anchors_yaml
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.models import model_config
 from yoloz.module import NonFiniteLossError, YoloZModule
+from yoloz.plain import to_plain
 from yoloz.schema import complete_hyp
 
 HYP = {

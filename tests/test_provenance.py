@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from yoloz.checkpoint import to_plain
 from yoloz.config import compose
+from yoloz.plain import to_plain
 from yoloz.provenance import code_version, library_versions, provenance, training_fingerprint
 
 

@@ -4,7 +4,7 @@ Every checkpoint yoloz reads goes through `load_checkpoint_file`: a container ch
 (`check_checkpoint_container`), then ``torch.load(weights_only=True)`` (`safe_load`), which
 refuses any pickled object other than tensors and plain containers, then the check that the
 file is a yoloz training checkpoint (`validate_checkpoint`). Whatever yoloz writes into a
-checkpoint or a run file first goes through `to_plain`, so it loads back that way.
+checkpoint or a run file first goes through `yoloz.plain.to_plain`, so it loads back that way.
 
 ``anchors.yaml`` has one layout, written by `write_anchors_yaml` (training runs and
 ``tools/autoanchor.py``) and read by `read_anchors_yaml`::
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import pickle
 import zipfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +30,7 @@ import torch
 import yaml
 
 from yoloz.errors import CheckpointError, ConfigError
+from yoloz.plain import to_plain
 
 #: The first bytes of a zip archive, torch's checkpoint container.
 ZIP_MAGIC = b"PK\x03\x04"
@@ -37,52 +38,6 @@ ZIP_MAGIC = b"PK\x03\x04"
 ANCHORS_FILE = "anchors.yaml"
 #: Keys of the anchors file's layout; report keys never replace them.
 ANCHORS_KEYS = ("anchors", "levels", "strides")
-
-
-# ------------------------------------------------------------------------------ plain values
-
-
-def to_plain(value: Any, default: Callable[[Any], Any] | None = None) -> Any:
-    """Converts a value into plain Python containers, numbers and strings.
-
-    Checkpoints must only hold what ``torch.load(weights_only=True)`` accepts, and run files
-    (YAML, JSON) only what their writers accept, so everything stored goes through this first.
-
-    Conversions: OmegaConf containers are resolved; mappings become dicts with string keys,
-    lists and tuples become lists (recursively); numpy scalars become Python numbers and
-    numpy arrays nested lists; a one-element tensor becomes a number, any other tensor nested
-    lists; paths become strings. ``None``, booleans, numbers and strings stay as they are.
-
-    Args:
-        value: The value to convert.
-        default: Applied to any other object (e.g. ``str`` for JSON); None leaves such objects
-            unchanged.
-
-    Returns:
-        The plain value.
-    """
-    try:
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(value, DictConfig | ListConfig):
-            value = OmegaConf.to_container(value, resolve=True)
-    except ImportError:  # pragma: no cover - omegaconf is a dependency
-        pass
-    if isinstance(value, np.generic):
-        return value.item()
-    if value is None or isinstance(value, bool | int | float | str):
-        return value
-    if isinstance(value, Mapping):
-        return {str(k): to_plain(v, default) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [to_plain(v, default) for v in value]
-    if isinstance(value, torch.Tensor):
-        return value.item() if value.numel() == 1 else value.tolist()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    return value if default is None else default(value)
 
 
 # ------------------------------------------------------------------------ loading checkpoints

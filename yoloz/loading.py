@@ -24,11 +24,11 @@ import lightning as L
 import torch
 from torch import nn
 
-from yoloz.checkpoint import to_plain
 from yoloz.errors import CheckpointError, ConfigError, report_errors
 from yoloz.models.yolov5_import import is_yolov5_checkpoint, read_yolov5, yolov5_detector
 from yoloz.module import YoloZModule
 from yoloz.ops import DEFAULT_IMG_SIZE
+from yoloz.plain import to_plain
 
 #: The command that converts a YOLOv5 checkpoint (`main`), as the hints print it.
 CONVERT_COMMAND = "python -m yoloz.loading"

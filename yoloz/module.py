@@ -53,7 +53,7 @@ from yoloz.acceleration import (
 )
 from yoloz.autoanchor import check_anchor_init, check_autoanchor
 from yoloz.callbacks.autoanchor import AutoAnchor
-from yoloz.checkpoint import load_checkpoint_file, to_plain
+from yoloz.checkpoint import load_checkpoint_file
 from yoloz.detections import predict_batch
 from yoloz.errors import CheckpointError, ConfigError, YolozError
 from yoloz.loss import YoloLoss
@@ -69,6 +69,7 @@ from yoloz.optim import (
     num_warmup_iters,
     optimizer_warmup_values,
 )
+from yoloz.plain import to_plain
 from yoloz.plugins import PluginError
 from yoloz.schema import complete, complete_hyp, module_defaults
 

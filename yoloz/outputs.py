@@ -16,11 +16,11 @@ from typing import Any
 
 import torch
 
-from yoloz.checkpoint import to_plain
+from yoloz.plain import to_plain
 
 
 def to_plain_json(value: Any) -> Any:
-    """A value as JSON-ready plain data (`yoloz.checkpoint.to_plain`; other objects as text)."""
+    """A value as JSON-ready plain data (`yoloz.plain.to_plain`; other objects as text)."""
     return to_plain(value, default=str)
 
 

@@ -37,6 +37,7 @@ from typing import Any
 import yaml
 
 from yoloz.errors import ConfigError
+from yoloz.plain import to_plain
 
 #: The package holding the config tree ``conf/`` (installed as ``yoloz.conf``; pyproject.toml).
 CONFIG_MODULE = "yoloz.conf"
@@ -287,8 +288,6 @@ def complete(path: str, mapping: Mapping[str, Any] | None = None) -> dict[str, A
     Raises:
         ConfigError: For a key the schema lacks, naming the close matches.
     """
-    from yoloz.checkpoint import to_plain  # imports PyTorch: not needed to check a command line
-
     given = to_plain(mapping) if mapping is not None else {}
     fields = _field_types(_schema_at(path))
     for key in given:

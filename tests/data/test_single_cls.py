@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from yoloz.checkpoint import to_plain
 from yoloz.classes import (
     CONE_CLASSES,
     default_class_subset,
@@ -18,6 +17,7 @@ from yoloz.classes import (
 from yoloz.config import compose
 from yoloz.data.datamodule import YoloDataModule
 from yoloz.errors import ConfigError
+from yoloz.plain import to_plain
 from yoloz.provenance import training_fingerprint
 
 SYNTHETIC = {"num_images": 12, "width": 320, "height": 192, "seed": 3}

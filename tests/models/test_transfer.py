@@ -10,10 +10,10 @@ import pytest
 import torch
 
 import yoloz
-from yoloz.checkpoint import to_plain
 from yoloz.errors import CheckpointError
 from yoloz.models import init_from
 from yoloz.module import YoloZModule
+from yoloz.plain import to_plain
 from yoloz.tasks.api import compose_config
 from yoloz.tasks.build import build_module
 

@@ -7,9 +7,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from yoloz.checkpoint import to_plain
 from yoloz.config import compose
 from yoloz.loading import load_module
+from yoloz.plain import to_plain
 from yoloz.provenance import training_fingerprint
 from yoloz.tasks.train import period_checkpoint
 

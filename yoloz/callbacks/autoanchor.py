@@ -26,7 +26,8 @@ import numpy as np
 import torch
 
 from yoloz.autoanchor import check_and_fit_anchors, check_autoanchor
-from yoloz.checkpoint import ANCHORS_FILE, to_plain, write_anchors_yaml
+from yoloz.checkpoint import ANCHORS_FILE, write_anchors_yaml
+from yoloz.plain import to_plain
 
 log = logging.getLogger(__name__)
 

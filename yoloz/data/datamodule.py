@@ -18,7 +18,6 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-from yoloz.checkpoint import to_plain
 from yoloz.classes import single_class_name
 from yoloz.data.augment import FilterCounts
 from yoloz.data.cache import cache_mode
@@ -27,6 +26,7 @@ from yoloz.data.errors import DatasetError
 from yoloz.data.formats.yolo import DataConfig, SplitIndex, load_data_config, scan_split
 from yoloz.data.synthetic import ensure_synthetic_dataset
 from yoloz.ops import DEFAULT_IMG_SIZE
+from yoloz.plain import to_plain
 from yoloz.schema import complete_hyp, hyp_defaults
 
 log = logging.getLogger(__name__)

@@ -27,12 +27,12 @@ import inspect
 from collections.abc import Mapping
 from typing import Any
 
-from yoloz.checkpoint import to_plain
 from yoloz.config import compose, config_options, group_options, read_option
 from yoloz.errors import ConfigError
 from yoloz.models.anchors import check_anchors_per_level, resolve_anchors
 from yoloz.models.detector import Detector, size_divisibility_of
 from yoloz.models.levels import check_levels, check_unused_levels, input_levels
+from yoloz.plain import to_plain
 from yoloz.plugins import PluginError, import_plugin, is_builtin
 from yoloz.registry import BACKBONES, HEADS, NECKS, Registry
 
@@ -126,7 +126,7 @@ def normalize_config(cfg: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def plain_mapping(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """A config node (DictConfig or mapping) as a new plain dict (`yoloz.checkpoint.to_plain`).
+    """A config node (DictConfig or mapping) as a new plain dict (`yoloz.plain.to_plain`).
 
     Raises:
         ConfigError: If ``cfg`` is not a mapping.

@@ -17,10 +17,10 @@ import lightning as L
 from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig, open_dict
 
-from yoloz.checkpoint import to_plain
 from yoloz.errors import USER_ERRORS, ConfigError
 from yoloz.models import init_from, size_divisibility
 from yoloz.module import YoloZModule
+from yoloz.plain import to_plain
 
 log = logging.getLogger(__name__)
 

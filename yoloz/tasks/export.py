@@ -7,8 +7,8 @@ from typing import Any
 
 from omegaconf import DictConfig
 
-from yoloz.checkpoint import to_plain
 from yoloz.export import FORMATS, ExportResult, export
+from yoloz.plain import to_plain
 
 
 def export_from_config(cfg: DictConfig) -> ExportResult:

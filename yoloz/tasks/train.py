@@ -26,10 +26,11 @@ from yoloz.callbacks.csv_history import CSVHistory
 from yoloz.callbacks.interrupt import InterruptCheckpoint
 from yoloz.callbacks.progress import add_default_progress_bar
 from yoloz.callbacks.summary import DetectorSummary
-from yoloz.checkpoint import load_checkpoint_file, to_plain
+from yoloz.checkpoint import load_checkpoint_file
 from yoloz.config import hydra_job
 from yoloz.errors import CheckpointError, ConfigError
 from yoloz.module import YoloZModule
+from yoloz.plain import to_plain
 from yoloz.plugins import CONFIG_KEY as PLUGINS_KEY
 from yoloz.plugins import import_plugins
 from yoloz.tasks.build import (

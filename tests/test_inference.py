@@ -1,3 +1,4 @@
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -15,12 +16,10 @@ from yoloz.inference import Predictor
 from yoloz.models import model_config, size_divisibility
 from yoloz.module import YoloZModule
 from yoloz.ops import (
-    DETECT_CONF_THRES,
-    DETECT_IOU_THRES,
-    DETECT_MAX_DET,
     boxes_to_original,
     non_max_suppression,
 )
+from yoloz.settings import DETECT
 from yoloz.sources import SourceError
 from yoloz.tasks.detect import yolo_label_lines
 
@@ -111,9 +110,7 @@ def test_equals_the_detect_path_by_hand(module, png):
     x = torch.from_numpy(np.ascontiguousarray(padded[:, :, ::-1].transpose(2, 0, 1)))[None]
     with torch.inference_mode():
         pred = module.eval_model.eval()(x.float() / 255.0)
-    (det,) = non_max_suppression(
-        pred, conf_thres=0.001, iou_thres=DETECT_IOU_THRES, max_det=DETECT_MAX_DET
-    )
+    (det,) = non_max_suppression(pred, dataclasses.replace(DETECT, conf_thres=0.001))
     det[:, :4] = boxes_to_original(det[:, :4], ratio, pad, bgr.shape[:2])
     out = predictor(bgr, bgr=True)
     assert len(det) > 0
@@ -189,9 +186,7 @@ def test_letterbox_multiple_is_the_models_size_divisibility(module):
 
 def test_thresholds_default_to_detection_settings(module):
     predictor = Predictor(module)
-    assert predictor.conf_thres == DETECT_CONF_THRES
-    assert predictor.iou_thres == DETECT_IOU_THRES and predictor.max_det == DETECT_MAX_DET
-    assert not predictor.multi_label
+    assert predictor.nms == DETECT
     assert yoloz.Predictor is Predictor
 
 

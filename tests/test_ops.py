@@ -1,3 +1,5 @@
+import dataclasses
+
 import pytest
 import torch
 
@@ -12,6 +14,7 @@ from yoloz.ops import (
     xywh_to_xyxy,
     xyxy_to_xywh,
 )
+from yoloz.settings import EVAL, NMSSettings
 
 #: Floating-point results: `.ci/run` repeats these under a second CPU instruction set.
 pytestmark = pytest.mark.numerics
@@ -78,7 +81,7 @@ def random_predictions(seed: int, batch: int = 3, n: int = 120, nc: int = 4) -> 
 )
 def test_nms_matches_brute_force(seed, kwargs):
     pred = random_predictions(seed)
-    got = non_max_suppression(pred, **kwargs)
+    got = non_max_suppression(pred, NMSSettings(**{"multi_label": False, **kwargs}))
     ref = reference_nms(pred, **kwargs)
     assert len(got) == len(ref)
     for g, r in zip(got, ref, strict=True):
@@ -88,7 +91,7 @@ def test_nms_matches_brute_force(seed, kwargs):
 
 def test_nms_defaults_and_sorting():
     pred = random_predictions(7)
-    out = non_max_suppression(pred)
+    out = non_max_suppression(pred, EVAL)
     for det in out:
         assert det.shape[1] == 6
         assert len(det) <= 300
@@ -99,14 +102,14 @@ def test_nms_defaults_and_sorting():
 def test_nms_empty_and_class_filter():
     pred = random_predictions(3)
     pred[0, :, 4] = 0.0  # image 0: no objectness anywhere
-    out = non_max_suppression(pred, conf_thres=0.1, classes=[2])
+    out = non_max_suppression(pred, dataclasses.replace(EVAL, conf_thres=0.1, classes=[2]))
     assert out[0].shape == (0, 6)
     assert len(out[1]) > 0 and (out[1][:, 5] == 2).all()
 
 
 def test_nms_rejects_bad_shape():
     with pytest.raises(ValueError, match="5 \\+ num_classes"):
-        non_max_suppression(torch.zeros(2, 10))
+        non_max_suppression(torch.zeros(2, 10), EVAL)
 
 
 def test_box_format_round_trip():

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import subprocess
 from pathlib import Path
@@ -15,6 +16,7 @@ from yoloz.cli.common import normalise_overrides
 from yoloz.config import register_resolvers
 from yoloz.errors import ConfigError, report_errors
 from yoloz.inference import Predictor
+from yoloz.settings import NMSSettings
 from yoloz.slicing import (
     SliceOptions,
     describe,
@@ -164,10 +166,14 @@ def test_merge_detections_is_class_aware_and_capped():
     boxes = torch.tensor([[0.0, 0, 10, 10], [1, 1, 10, 10], [0, 0, 10, 10], [50, 50, 60, 60]])
     scores = torch.tensor([0.9, 0.8, 0.7, 0.6])
     labels = torch.tensor([0, 0, 1, 0])
-    assert merge_detections(boxes, scores, labels, 0.5, 100).tolist() == [0, 2, 3]
-    assert merge_detections(boxes, scores, labels, 0.5, 100, agnostic=True).tolist() == [0, 3]
-    assert merge_detections(boxes, scores, labels, 0.5, 2).tolist() == [0, 2]
-    empty = merge_detections(torch.zeros(0, 4), torch.zeros(0), torch.zeros(0).long(), 0.5, 9)
+    merge = NMSSettings(0.0, 0.5, 100, False)
+    assert merge_detections(boxes, scores, labels, merge).tolist() == [0, 2, 3]
+    agnostic = dataclasses.replace(merge, agnostic=True)
+    assert merge_detections(boxes, scores, labels, agnostic).tolist() == [0, 3]
+    two = dataclasses.replace(merge, max_det=2)
+    assert merge_detections(boxes, scores, labels, two).tolist() == [0, 2]
+    nine = dataclasses.replace(merge, max_det=9)
+    empty = merge_detections(torch.zeros(0, 4), torch.zeros(0), torch.zeros(0).long(), nine)
     assert empty.shape == (0,)
 
 

@@ -23,6 +23,7 @@ import torch
 
 from yoloz.metrics import SizeBinnedMAP
 from yoloz.ops import non_max_suppression
+from yoloz.settings import EVAL
 
 
 def synthetic_detections(
@@ -132,11 +133,11 @@ def time_nms(candidates: int, runs: int, num_classes: int = 4, seed: int = 0) ->
     obj = obj.clamp(max=1.0) * 0.99 + 0.01 * (obj > 0)
     cls = torch.rand(1, n, num_classes, generator=g)
     pred = torch.cat((xy, wh, obj, cls), -1)
-    non_max_suppression(pred)
+    non_max_suppression(pred, EVAL)
     times = []
     for _ in range(runs):
         start = time.perf_counter()
-        non_max_suppression(pred)
+        non_max_suppression(pred, EVAL)
         times.append(time.perf_counter() - start)
     return float(np.median(times) * 1000)
 

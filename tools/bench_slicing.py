@@ -45,7 +45,7 @@ from yoloz.metrics.keys import (
     MAP50_SMALL_SUBSET,
     MAP50_SUBSET,
 )
-from yoloz.ops import EVAL_CONF_THRES, EVAL_IOU_THRES, EVAL_MAX_DET, EVAL_MULTI_LABEL
+from yoloz.settings import EVAL
 from yoloz.slicing import SliceOptions, tile_windows
 from yoloz.sources import read_image_bgr
 from yoloz.tasks.test import build_test_datamodule, data_node
@@ -117,10 +117,7 @@ def main() -> int:
             args.ckpt,
             device="cpu",
             img_size=s["img_size"],
-            conf_thres=EVAL_CONF_THRES,
-            iou_thres=EVAL_IOU_THRES,
-            max_det=EVAL_MAX_DET,
-            multi_label=EVAL_MULTI_LABEL,
+            nms=EVAL,
             slice=s["slice"],
         )
         for s in settings
@@ -191,12 +188,7 @@ def main() -> int:
             "img_size": base.img_size,
             "test_images": len(images),
             "image_shape": list(shape),
-            "nms": {
-                "conf_thres": EVAL_CONF_THRES,
-                "iou_thres": EVAL_IOU_THRES,
-                "max_det": EVAL_MAX_DET,
-                "multi_label": EVAL_MULTI_LABEL,
-            },
+            "nms": EVAL.thresholds(),
             "latency": {
                 "images": args.latency_images,
                 "warmup": args.warmup,

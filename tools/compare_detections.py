@@ -32,7 +32,7 @@ from torchvision.ops import box_iou
 
 from yoloz.errors import CheckpointError, report_errors
 from yoloz.inference import Predictor
-from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES, DETECT_MAX_DET
+from yoloz.settings import DETECT
 from yoloz.sources import SourceError, list_sources, read_image_bgr
 from yoloz.viz import MISS_COLOR, class_colors, draw_box, draw_detections, line_width_for, to_bgr
 
@@ -300,9 +300,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("ckpt_b", type=Path, help="checkpoint of model B")
     parser.add_argument("images", nargs="+", help="images, folders of images or glob patterns")
     parser.add_argument("--out", type=Path, default=Path("compare"), help="output folder")
-    parser.add_argument("--conf", type=float, default=DETECT_CONF_THRES, help="score threshold")
-    parser.add_argument("--iou", type=float, default=DETECT_IOU_THRES, help="NMS IoU threshold")
-    parser.add_argument("--max-det", type=int, default=DETECT_MAX_DET, help="most boxes per image")
+    parser.add_argument("--conf", type=float, default=DETECT.conf_thres, help="score threshold")
+    parser.add_argument("--iou", type=float, default=DETECT.iou_thres, help="NMS IoU threshold")
+    parser.add_argument("--max-det", type=int, default=DETECT.max_det, help="most boxes per image")
     parser.add_argument("--match-iou", type=float, default=0.5, help="IoU that counts as found")
     parser.add_argument("--img-size", type=int, default=None, help="network input long side")
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")

@@ -15,14 +15,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from yoloz.ops import (
-    DETECT_CONF_THRES,
-    DETECT_IOU_THRES,
-    DETECT_MAX_DET,
-    DETECT_MULTI_LABEL,
-    detections_to_original,
-    non_max_suppression,
-)
+from yoloz.ops import detections_to_original, non_max_suppression
+from yoloz.settings import DETECT, NMSSettings
 
 
 @dataclass
@@ -135,12 +129,7 @@ def predict_batch(
     images: Tensor,
     metas: Sequence[Mapping[str, Any]],
     class_names: Sequence[str],
-    conf_thres: float = DETECT_CONF_THRES,
-    iou_thres: float = DETECT_IOU_THRES,
-    max_det: int = DETECT_MAX_DET,
-    multi_label: bool = DETECT_MULTI_LABEL,
-    agnostic: bool = False,
-    classes: Sequence[int] | None = None,
+    settings: NMSSettings = DETECT,
 ) -> list[Detections]:
     """Forward, NMS and letterbox inverse of one batch of the data pipeline.
 
@@ -153,24 +142,11 @@ def predict_batch(
             parameters (float16 for a half model).
         metas: Per image ``ratio``, ``pad``, ``orig_shape`` (and ``path``), as ``collate`` gives.
         class_names: Names by class index.
-        conf_thres: Score threshold.
-        iou_thres: NMS IoU threshold.
-        max_det: Most detections per image.
-        multi_label: One candidate per (box, class) above the threshold.
-        agnostic: Class-agnostic NMS.
-        classes: Keep only these class indices.
+        settings: The NMS (`yoloz.settings.DETECT` by default).
 
     Returns:
         One `Detections` per image, in original-image pixels, on the CPU.
     """
     pred = model(images.to(input_dtype(model)) / 255.0)
-    detections = non_max_suppression(
-        pred.float(),
-        conf_thres=conf_thres,
-        iou_thres=iou_thres,
-        max_det=max_det,
-        multi_label=multi_label,
-        agnostic=agnostic,
-        classes=classes,
-    )
+    detections = non_max_suppression(pred.float(), settings)
     return to_detections(detections, metas, class_names)

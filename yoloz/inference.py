@@ -21,6 +21,7 @@ what it writes, `yoloz.tasks.detect`'s.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections import defaultdict
 from collections.abc import Callable, Mapping, Sequence
@@ -40,13 +41,8 @@ from yoloz.export.metadata import METADATA_FILE
 from yoloz.export.runtime import load_runtime
 from yoloz.loading import load_for_inference, resolve_device
 from yoloz.models import check_img_size, size_divisibility
-from yoloz.ops import (
-    DEFAULT_IMG_SIZE,
-    DETECT_CONF_THRES,
-    DETECT_IOU_THRES,
-    DETECT_MAX_DET,
-    DETECT_MULTI_LABEL,
-)
+from yoloz.ops import DEFAULT_IMG_SIZE
+from yoloz.settings import DETECT, NMSSettings
 from yoloz.slicing import SliceOptions, predict_sliced, slice_options
 from yoloz.sources import ImageInput, as_bgr, read_image_bgr
 
@@ -88,13 +84,16 @@ class Predictor:
         device: ``auto``, ``cpu``, ``cuda[:i]`` or a `torch.device` (default: ``auto`` for a
             checkpoint, the model's own device for a model).
         half: Run in float16 (CUDA only; ignored on the CPU).
-        conf_thres: Score threshold.
+        conf_thres: Score threshold (this and the next five, when given, replace that field
+            of ``nms``).
         iou_thres: NMS IoU threshold.
         max_det: Most detections per image.
         multi_label: One candidate per (box, class) above the threshold (YOLOv5's evaluation
             setting; detection keeps each box's best class).
         agnostic: Class-agnostic NMS.
-        classes: Keep only these class indices (None keeps all).
+        classes: Keep only these class indices (None: those of ``nms``, all by default).
+        nms: The NMS settings (`yoloz.settings.DETECT`: YOLOv5's ``detect.py``; the sliced
+            test passes `yoloz.settings.EVAL`).
         batch_size: Most images per forward pass.
         fuse: Fold BatchNorm into the convolutions (checkpoints only; a given model is never
             modified that way).
@@ -118,20 +117,28 @@ class Predictor:
         img_size: int | None = None,
         device: str | torch.device | None = None,
         half: bool = False,
-        conf_thres: float = DETECT_CONF_THRES,
-        iou_thres: float = DETECT_IOU_THRES,
-        max_det: int = DETECT_MAX_DET,
-        multi_label: bool = DETECT_MULTI_LABEL,
-        agnostic: bool = False,
+        conf_thres: float | None = None,
+        iou_thres: float | None = None,
+        max_det: int | None = None,
+        multi_label: bool | None = None,
+        agnostic: bool | None = None,
         classes: Sequence[int] | None = None,
+        nms: NMSSettings = DETECT,
         batch_size: int = DEFAULT_BATCH_SIZE,
         fuse: bool = True,
         slice: SliceOptions | Mapping[str, Any] | bool | None = None,
         backend: str | None = None,
     ) -> None:
-        for key, value in (("conf_thres", conf_thres), ("iou_thres", iou_thres)):
-            if not 0.0 <= float(value) <= 1.0:
-                raise ConfigError(f"{key} must lie in [0, 1], got {value}")
+        changes = {
+            "conf_thres": conf_thres,
+            "iou_thres": iou_thres,
+            "max_det": max_det,
+            "multi_label": multi_label,
+            "agnostic": agnostic,
+            "classes": classes,
+        }
+        #: The NMS of every prediction: ``nms`` with the fields given one by one replaced.
+        self.nms = dataclasses.replace(nms, **{k: v for k, v in changes.items() if v is not None})
         self.checkpoint: Path | None = None
         hparams: Mapping[str, Any] = {}
         if isinstance(model, str | os.PathLike) and uses_runtime(model, backend):
@@ -179,12 +186,6 @@ class Predictor:
         else:
             size = img_size or hparams.get("img_size") or DEFAULT_IMG_SIZE
             self.img_size = check_img_size(size, self.stride)
-        self.conf_thres = float(conf_thres)
-        self.iou_thres = float(iou_thres)
-        self.max_det = int(max_det)
-        self.multi_label = bool(multi_label)
-        self.agnostic = bool(agnostic)
-        self.classes = None if classes is None else [int(c) for c in classes]
         #: Sliced inference of `predict` (None: each image whole).
         self.slice: SliceOptions | None = slice_options(slice)
         self.batch_size = max(1, int(batch_size))
@@ -268,12 +269,7 @@ class Predictor:
                         batch["images"].to(self.device),
                         batch["meta"],
                         self.class_names,
-                        conf_thres=self.conf_thres,
-                        iou_thres=self.iou_thres,
-                        max_det=self.max_det,
-                        multi_label=self.multi_label,
-                        agnostic=self.agnostic,
-                        classes=self.classes,
+                        self.nms,
                     )
                     for i, det in zip(chunk, dets, strict=True):
                         results[i] = det

@@ -72,6 +72,7 @@ from yoloz.optim import (
 from yoloz.plain import to_plain
 from yoloz.plugins import PluginError
 from yoloz.schema import complete, complete_hyp, module_defaults
+from yoloz.settings import EVAL, NMSSettings
 
 log = logging.getLogger(__name__)
 
@@ -218,7 +219,7 @@ class YoloZModule(L.LightningModule):
         self._nonfinite_in_a_row = 0
         #: NMS settings of validation and test (``eval_cfg`` unless `set_evaluation` changed
         #: them for a test); the stored hyperparameters keep what the model was trained with.
-        self.eval_settings: dict[str, Any] = dict(eval_cfg)
+        self.eval_settings: NMSSettings = NMSSettings.from_mapping(eval_cfg, EVAL, "eval_cfg")
         #: Long side of the test input (the training image size unless `set_evaluation`).
         self.eval_img_size = int(img_size)
 
@@ -237,7 +238,7 @@ class YoloZModule(L.LightningModule):
             img_size: Long side of the test input.
         """
         if eval_cfg:
-            self.eval_settings = complete("module.eval_cfg", {**self.eval_settings, **eval_cfg})
+            self.eval_settings = NMSSettings.from_mapping(eval_cfg, self.eval_settings, "eval_cfg")
         if img_size is not None:
             self.eval_img_size = int(img_size)
 

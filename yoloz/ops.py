@@ -6,9 +6,9 @@ user's image live in "original" pixels. The data pipeline records, per image, ``
 ``y_input = y_orig * gain_h + top``. :func:`boxes_to_input` and :func:`boxes_to_original` are
 the two directions of that mapping.
 
-This module imports nothing of yoloz, so every floor (data, models, metrics, callbacks,
-inference, export) reads the shared defaults here: the network input size
-(:data:`DEFAULT_IMG_SIZE`) and the settings of the two uses of NMS (``EVAL_*``, ``DETECT_*``).
+This module imports only `yoloz.settings` of yoloz, so every floor (data, models, metrics,
+callbacks, inference, export) reads the network input size here (:data:`DEFAULT_IMG_SIZE`);
+NMS takes the validated settings of `yoloz.settings` (``EVAL``, ``DETECT``).
 """
 
 from __future__ import annotations
@@ -20,20 +20,22 @@ import torch
 from torch import Tensor
 from torchvision.ops import batched_nms
 
+from yoloz.settings import DETECT, EVAL, NMSSettings
+
 #: The network input size (long side, pixels) when nothing else sets one: YOLOv5's 640, the
 #: ``img_size`` of ``conf/train.yaml``.
 DEFAULT_IMG_SIZE = 640
 
-# Settings of the two uses of NMS (YOLOv5's val.py and detect.py defaults): evaluation keeps
-# every class above the threshold as its own candidate (multi-label), detection the best one.
-EVAL_CONF_THRES = 0.001
-EVAL_IOU_THRES = 0.6
-EVAL_MAX_DET = 300
-EVAL_MULTI_LABEL = True
-DETECT_CONF_THRES = 0.25
-DETECT_IOU_THRES = 0.45
-DETECT_MAX_DET = 1000
-DETECT_MULTI_LABEL = False
+# The NMS settings of evaluation and detection, as loose values for readers not yet taking
+# `yoloz.settings.NMSSettings` (the instances `EVAL` and `DETECT` are the one source).
+EVAL_CONF_THRES = EVAL.conf_thres
+EVAL_IOU_THRES = EVAL.iou_thres
+EVAL_MAX_DET = EVAL.max_det
+EVAL_MULTI_LABEL = EVAL.multi_label
+DETECT_CONF_THRES = DETECT.conf_thres
+DETECT_IOU_THRES = DETECT.iou_thres
+DETECT_MAX_DET = DETECT.max_det
+DETECT_MULTI_LABEL = DETECT.multi_label
 
 # At most this many candidates per image enter NMS (highest scores first); guards against
 # an untrained model that scores every anchor above the threshold.
@@ -138,33 +140,21 @@ def boxes_to_original(
     return clip_boxes(out, orig_shape) if orig_shape is not None else out
 
 
-def non_max_suppression(
-    pred: Tensor,
-    conf_thres: float = EVAL_CONF_THRES,
-    iou_thres: float = EVAL_IOU_THRES,
-    max_det: int = EVAL_MAX_DET,
-    multi_label: bool = False,
-    agnostic: bool = False,
-    classes: Sequence[int] | None = None,
-) -> list[Tensor]:
+def non_max_suppression(pred: Tensor, settings: NMSSettings) -> list[Tensor]:
     """Confidence filter and class-aware NMS of decoded detector output.
 
     The score of a (box, class) pair is ``objectness * class probability``; pairs with a score
-    strictly above ``conf_thres`` are kept. Without ``multi_label`` each box keeps its best
-    class only; with it, every class above the threshold makes its own candidate (as YOLOv5
-    does for evaluation). NMS runs per class through ``torchvision.ops.batched_nms`` (or over
-    all classes at once with ``agnostic``), discarding a box whose IoU with a higher-scoring
-    kept box exceeds ``iou_thres``; the best ``max_det`` survivors are returned.
+    strictly above ``settings.conf_thres`` are kept. Without ``multi_label`` each box keeps its
+    best class only; with it, every class above the threshold makes its own candidate (as
+    YOLOv5 does for evaluation). NMS runs per class through ``torchvision.ops.batched_nms`` (or
+    over all classes at once with ``agnostic``), discarding a box whose IoU with a
+    higher-scoring kept box exceeds ``iou_thres``; the best ``max_det`` survivors are returned.
 
     Args:
         pred: ``[B, N, 5 + nc]`` decoded output (cx, cy, w, h in input pixels, objectness
             probability, class probabilities).
-        conf_thres: score threshold (0.001 for evaluation, 0.25 for detection).
-        iou_thres: NMS IoU threshold (0.6 for evaluation, 0.45 for detection).
-        max_det: most detections kept per image.
-        multi_label: one candidate per (box, class) above the threshold.
-        agnostic: suppress across classes.
-        classes: keep only these class indices (None keeps all).
+        settings: The NMS (`yoloz.settings.EVAL` for evaluation, `DETECT` for detection, or a
+            changed copy).
 
     Returns:
         B tensors ``[n, 6]`` = (x1, y1, x2, y2, score, class) in input pixels, sorted by
@@ -172,31 +162,19 @@ def non_max_suppression(
     """
     if pred.ndim != 3 or pred.shape[-1] < 6:
         raise ValueError(f"pred must be [B, N, 5 + num_classes], got {tuple(pred.shape)}")
-    if not 0.0 <= conf_thres <= 1.0 or not 0.0 <= iou_thres <= 1.0:
-        raise ValueError(f"thresholds must lie in [0, 1], got conf={conf_thres}, iou={iou_thres}")
-    return [
-        _nms_one_image(x, conf_thres, iou_thres, max_det, multi_label, agnostic, classes)
-        for x in pred
-    ]
+    return [_nms_one_image(x, settings) for x in pred]
 
 
-def _nms_one_image(
-    x: Tensor,
-    conf_thres: float,
-    iou_thres: float,
-    max_det: int,
-    multi_label: bool,
-    agnostic: bool,
-    classes: Sequence[int] | None,
-) -> Tensor:
+def _nms_one_image(x: Tensor, settings: NMSSettings) -> Tensor:
     """NMS of one image's ``[N, 5 + nc]`` predictions; see :func:`non_max_suppression`."""
+    conf_thres, classes = settings.conf_thres, settings.classes
     # score = obj * cls <= obj, so boxes with obj <= conf_thres can never pass.
     x = x[x[:, 4] > conf_thres]
     if x.shape[0] == 0:
         return x.new_zeros((0, 6))
     boxes = xywh_to_xyxy(x[:, :4])
     scores = x[:, 5:] * x[:, 4:5]
-    if multi_label:
+    if settings.multi_label:
         box_idx, cls_idx = (scores > conf_thres).nonzero(as_tuple=True)
         det = torch.cat(
             (boxes[box_idx], scores[box_idx, cls_idx, None], cls_idx[:, None].to(x.dtype)), 1
@@ -211,9 +189,9 @@ def _nms_one_image(
         return det
     if det.shape[0] > MAX_NMS_CANDIDATES:
         det = det[det[:, 4].argsort(descending=True)[:MAX_NMS_CANDIDATES]]
-    groups = torch.zeros_like(det[:, 5]) if agnostic else det[:, 5]
-    keep = batched_nms(det[:, :4].float(), det[:, 4].float(), groups.long(), iou_thres)
-    return det[keep[:max_det]]
+    groups = torch.zeros_like(det[:, 5]) if settings.agnostic else det[:, 5]
+    keep = batched_nms(det[:, :4].float(), det[:, 4].float(), groups.long(), settings.iou_thres)
+    return det[keep[: settings.max_det]]
 
 
 def detections_to_original(
@@ -255,7 +233,7 @@ def targets_from_meta(metas: Sequence[Mapping]) -> list[dict[str, Tensor]]:
 
 
 def evaluation_outputs(
-    decoded: Tensor, metas: Sequence[Mapping[str, Any]], eval_cfg: Mapping[str, Any]
+    decoded: Tensor, metas: Sequence[Mapping[str, Any]], settings: NMSSettings
 ) -> dict[str, Any]:
     """Evaluation NMS of a batch and its targets, both in original-image pixels.
 
@@ -266,17 +244,11 @@ def evaluation_outputs(
         decoded: ``[B, N, 5 + nc]`` decoded predictions in network-input pixels.
         metas: The batch's per-image ``meta`` (letterbox ``ratio``, ``pad``, ``orig_shape``,
             and the ground truth).
-        eval_cfg: ``conf_thres``, ``iou_thres``, ``max_det`` and ``multi_label``.
+        settings: The evaluation NMS (`yoloz.settings.EVAL` unless a test changed it).
 
     Returns:
         ``{"preds": [{"boxes", "scores", "labels"}], "target": [{"boxes", "labels"}]}``.
     """
-    detections = non_max_suppression(
-        decoded.float(),
-        conf_thres=eval_cfg["conf_thres"],
-        iou_thres=eval_cfg["iou_thres"],
-        max_det=eval_cfg["max_det"],
-        multi_label=eval_cfg["multi_label"],
-    )
+    detections = non_max_suppression(decoded.float(), settings)
     preds = detections_to_original([d.cpu() for d in detections], metas)
     return {"preds": preds, "target": targets_from_meta(metas)}

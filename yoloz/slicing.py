@@ -22,6 +22,7 @@ Cost: ``len(tile_windows(h, w, size, overlap)) + full`` forward passes per image
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
@@ -34,6 +35,7 @@ from torchvision.ops import batched_nms
 
 from yoloz.detections import Detections
 from yoloz.errors import ConfigError
+from yoloz.settings import NMSSettings
 
 #: Pixels (original image) from an inner tile edge within which a tile's box counts as cut.
 CUT_MARGIN = 2.0
@@ -208,35 +210,33 @@ def tile_windows(
     ]
 
 
-def merge_detections(
-    boxes: Tensor,
-    scores: Tensor,
-    labels: Tensor,
-    iou_thres: float,
-    max_det: int,
-    agnostic: bool = False,
-) -> Tensor:
+def merge_detections(boxes: Tensor, scores: Tensor, labels: Tensor, nms: NMSSettings) -> Tensor:
     """Indices of the candidates that survive class-aware NMS (``torchvision.ops.batched_nms``).
 
     A candidate is dropped when a higher-scoring kept candidate of the same class (any class
-    with ``agnostic``) overlaps it by an IoU above ``iou_thres``.
+    with ``nms.agnostic``) overlaps it by an IoU above ``nms.iou_thres``; the best
+    ``nms.max_det`` are kept (the candidates passed a score threshold already).
 
     Args:
         boxes: ``[n, 4]`` xyxy in one frame (the original image's pixels).
         scores: ``[n]`` confidences.
         labels: ``[n]`` int64 class indices.
-        iou_thres: NMS IoU threshold.
-        max_det: Most indices returned.
-        agnostic: Suppress across classes.
+        nms: The merge's NMS (its ``iou_thres``, ``max_det`` and ``agnostic``).
 
     Returns:
         int64 ``[k]`` indices into the candidates, ``k <= max_det``, by decreasing score.
     """
     if boxes.shape[0] == 0:
         return torch.zeros(0, dtype=torch.int64, device=boxes.device)
-    groups = torch.zeros_like(labels) if agnostic else labels
-    keep = batched_nms(boxes.float(), scores.float(), groups.long(), float(iou_thres))
-    return keep[: int(max_det)]
+    groups = torch.zeros_like(labels) if nms.agnostic else labels
+    keep = batched_nms(boxes.float(), scores.float(), groups.long(), nms.iou_thres)
+    return keep[: nms.max_det]
+
+
+def merge_settings(nms: NMSSettings, options: SliceOptions) -> NMSSettings:
+    """The NMS of the merge: the passes' with ``options.merge_iou`` and ``options.agnostic``."""
+    iou = nms.iou_thres if options.merge_iou is None else float(options.merge_iou)
+    return dataclasses.replace(nms, iou_thres=iou, agnostic=options.agnostic or nms.agnostic)
 
 
 def cut_by_window(
@@ -269,9 +269,7 @@ def cut_by_window(
 class UnslicedPredictor(Protocol):
     """What sliced inference needs of a `~yoloz.inference.Predictor`: NMS settings, whole passes."""
 
-    iou_thres: float
-    max_det: int
-    agnostic: bool
+    nms: NMSSettings
 
     def predict_unsliced(self, images: list[np.ndarray], bgr: bool = False) -> list[Detections]:
         """One `Detections` per image, each image run whole."""
@@ -290,10 +288,10 @@ def predict_sliced(
     letterboxed shape share forward passes), their boxes are shifted by each tile's origin,
     the boxes the tiles cut are dropped (``options.drop_cut``, with ``options.full``) and the
     rest merged by `merge_detections` at ``options.merge_iou`` (default the predictor's
-    ``iou_thres``), class-aware unless ``options.agnostic`` or the predictor's ``agnostic``,
-    keeping the predictor's ``max_det`` best. An image that fits in one tile runs once (the
-    whole image), and a single pass is returned as the predictor gave it, unmerged: its
-    boxes equal those of the unsliced predictor exactly.
+    ``iou_thres``; `merge_settings`), class-aware unless ``options.agnostic`` or the
+    predictor's ``agnostic``, keeping the predictor's ``max_det`` best. An image that fits in
+    one tile runs once (the whole image), and a single pass is returned as the predictor gave
+    it, unmerged: its boxes equal those of the unsliced predictor exactly.
 
     Args:
         predictor: The `yoloz.inference.Predictor` (its model, letterbox and NMS settings).
@@ -336,10 +334,7 @@ def predict_sliced(
         for name, keep in zip(part.names, mask.tolist(), strict=True)
         if keep
     ]
-    iou = predictor.iou_thres if options.merge_iou is None else options.merge_iou
-    keep = merge_detections(
-        boxes, scores, labels, iou, predictor.max_det, options.agnostic or predictor.agnostic
-    )
+    keep = merge_detections(boxes, scores, labels, merge_settings(predictor.nms, options))
     return Detections(
         boxes=boxes[keep],
         scores=scores[keep],

@@ -316,8 +316,8 @@ def test_testing_leaves_the_trained_hyperparameters_alone(trained_run):
     assert module.hparams.img_size == stored["img_size"] != 96
     assert dict(module.hparams.eval_cfg) == dict(stored["eval_cfg"])
     assert module.eval_img_size == 96
-    assert module.eval_settings["conf_thres"] == 0.2 and module.eval_settings["max_det"] == 7
-    assert module.eval_settings["iou_thres"] == stored["eval_cfg"]["iou_thres"]
+    assert module.eval_settings.conf_thres == 0.2 and module.eval_settings.max_det == 7
+    assert module.eval_settings.iou_thres == stored["eval_cfg"]["iou_thres"]
 
 
 def test_the_plain_test_refuses_slicing_and_names_the_sliced_one(trained_run):

@@ -10,6 +10,7 @@ import yaml
 from yoloz.errors import ConfigError
 from yoloz.export import export, load_runtime
 from yoloz.export.metadata import METADATA_FILE, read_metadata
+from yoloz.settings import NMSSettings
 
 onnxruntime = pytest.importorskip("onnxruntime")
 
@@ -174,7 +175,7 @@ def test_nms_in_the_graph_equals_yoloz_nms(trained_run, tmp_path):
     for image in check_images(None, (64, 64), model, dynamic=False):
         rows = runtime(image)[0]
         with torch.no_grad():
-            expected = non_max_suppression(model(image), 0.001, 0.45, 40, multi_label=False)[0]
+            expected = non_max_suppression(model(image), NMSSettings(0.001, 0.45, 40, False))[0]
         count = len(expected)
         found += count
         padded = torch.nn.functional.pad(expected, (0, 0, 0, 40 - count))

@@ -16,13 +16,8 @@ from torch import Tensor, nn
 
 from yoloz.host import HostLoad, cpu_model
 from yoloz.models.summary import count_gflops
-from yoloz.ops import (
-    EVAL_CONF_THRES,
-    EVAL_IOU_THRES,
-    EVAL_MAX_DET,
-    EVAL_MULTI_LABEL,
-    non_max_suppression,
-)
+from yoloz.ops import non_max_suppression
+from yoloz.settings import EVAL, NMSSettings
 
 
 @runtime_checkable
@@ -90,10 +85,7 @@ class LatencyCallback(L.Callback):
         channels_last: run model and input in channels-last memory format (on the 2-core CPU
             1.1-1.34x faster for yolov5_s and yoloz_s; off by default, as YOLOv5 measures in
             the contiguous layout).
-        conf_thres: NMS confidence threshold.
-        iou_thres: NMS IoU threshold.
-        max_det: NMS detections per image.
-        multi_label: NMS candidates per class (evaluation) rather than per box.
+        nms: The timed NMS (`yoloz.settings.EVAL`, the test's).
         log: log the numbers through the module (off for use outside a Trainer).
     """
 
@@ -106,10 +98,7 @@ class LatencyCallback(L.Callback):
         half: bool = True,
         fuse: bool = True,
         channels_last: bool = False,
-        conf_thres: float = EVAL_CONF_THRES,
-        iou_thres: float = EVAL_IOU_THRES,
-        max_det: int = EVAL_MAX_DET,
-        multi_label: bool = EVAL_MULTI_LABEL,
+        nms: NMSSettings = EVAL,
         log: bool = True,
     ) -> None:
         super().__init__()
@@ -124,12 +113,7 @@ class LatencyCallback(L.Callback):
         self.half = half
         self.fuse = fuse
         self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
-        self.nms_kwargs = {
-            "conf_thres": conf_thres,
-            "iou_thres": iou_thres,
-            "max_det": max_det,
-            "multi_label": multi_label,
-        }
+        self.nms = nms
         self.log = log
         self.results: dict[str, Any] = {}
 
@@ -288,7 +272,7 @@ class LatencyCallback(L.Callback):
             )
         sync()
         t2 = time.perf_counter()
-        non_max_suppression(out, **self.nms_kwargs)
+        non_max_suppression(out, self.nms)
         sync()
         t3 = time.perf_counter()
         pre, inf, nms = (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3

@@ -37,6 +37,7 @@ from yoloz.export.packages import require_package
 from yoloz.loading import resolve_device
 from yoloz.models import check_img_size
 from yoloz.ops import evaluation_outputs
+from yoloz.settings import EVAL, NMSSettings
 
 #: Letterbox fill of the data pipeline, as a fraction of 255.
 PAD_VALUE = 114 / 255.0
@@ -443,4 +444,5 @@ class RuntimeModule(L.LightningModule):
             ``{"preds": [{"boxes", "scores", "labels"}], "target": [{"boxes", "labels"}]}``.
         """
         decoded = self.runtime(batch["images"].float() / 255.0)
-        return evaluation_outputs(decoded, batch["meta"], self.hparams.eval_cfg)
+        settings = NMSSettings.from_mapping(self.hparams.eval_cfg, EVAL, "eval_cfg")
+        return evaluation_outputs(decoded, batch["meta"], settings)

@@ -18,7 +18,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from omegaconf import DictConfig, ListConfig
+from omegaconf import DictConfig
 from torch import Tensor
 from tqdm import tqdm
 
@@ -26,6 +26,8 @@ from yoloz.config import required
 from yoloz.detections import Detections
 from yoloz.errors import ConfigError
 from yoloz.inference import Predictor
+from yoloz.plain import to_plain
+from yoloz.settings import DETECT, NMSSettings
 from yoloz.slicing import describe, slice_options
 from yoloz.sources import SourceError, SourceItem, list_sources, read_image_bgr, video_frames
 from yoloz.viz import class_colors, draw_detections
@@ -272,9 +274,7 @@ def detect(cfg: DictConfig) -> DetectSummary:
     usage = "yoloz-detect ckpt=PATH source=IMAGE|FOLDER|VIDEO"
     ckpt = Path(str(required(cfg, "ckpt", usage))).expanduser()
     source = str(required(cfg, "source", usage))
-    for key in ("conf_thres", "iou_thres"):
-        if not 0.0 <= float(cfg[key]) <= 1.0:
-            raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
+    nms = detection_settings(cfg)
     items = list_sources(source)
     slicing = slice_options(cfg.get("slice"))
     predictor = Predictor.from_checkpoint(
@@ -282,11 +282,7 @@ def detect(cfg: DictConfig) -> DetectSummary:
         device=cfg.device,
         half=bool(cfg.half),
         img_size=int(cfg.img_size) if cfg.img_size else None,
-        conf_thres=float(cfg.conf_thres),
-        iou_thres=float(cfg.iou_thres),
-        max_det=int(cfg.max_det),
-        agnostic=bool(cfg.agnostic_nms),
-        classes=_classes(cfg.get("classes")),
+        nms=nms,
         slice=slicing,
         backend=None if cfg.get("backend") in (None, "auto") else str(cfg.backend),
     )
@@ -300,8 +296,8 @@ def detect(cfg: DictConfig) -> DetectSummary:
         show_conf=not cfg.hide_conf,
         line_width=int(cfg.line_width) if cfg.line_width else None,
     )
-    if predictor.classes is not None:
-        unknown = sorted(set(predictor.classes) - set(range(len(predictor.class_names))))
+    if nms.classes is not None:
+        unknown = sorted(set(nms.classes) - set(range(len(predictor.class_names))))
         if unknown:
             raise ConfigError(
                 f"classes={unknown} not in the model's {len(predictor.class_names)} classes "
@@ -313,10 +309,10 @@ def detect(cfg: DictConfig) -> DetectSummary:
         "model": predictor.model_name,
         "source": source,
         "img_size": predictor.img_size,
-        "conf_thres": predictor.conf_thres,
-        "iou_thres": predictor.iou_thres,
+        "conf_thres": nms.conf_thres,
+        "iou_thres": nms.iou_thres,
         "device": str(predictor.device),
-        "classes": predictor.classes,
+        "classes": None if nms.classes is None else list(nms.classes),
         "slice": slicing.to_dict() if slicing is not None else None,
     }
     if slicing is not None:
@@ -331,15 +327,17 @@ def detect(cfg: DictConfig) -> DetectSummary:
     return summary
 
 
-def _classes(value: Any) -> list[int] | None:
-    """The ``classes`` option as a list of indices (``0`` or ``[0, 2]``; null keeps all).
+def detection_settings(cfg: DictConfig) -> NMSSettings:
+    """The NMS of ``yoloz-detect``: `yoloz.settings.DETECT` with the command's values.
 
     Raises:
-        ConfigError: For anything but integers.
+        ConfigError: For a threshold outside [0, 1], a bad ``max_det`` or class list.
     """
-    if value is None:
-        return None
-    values = list(value) if isinstance(value, ListConfig | list | tuple) else [value]
-    if not values or not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
-        raise ConfigError(f"classes must be class indices, e.g. [0, 2], got {value}")
-    return [int(v) for v in values]
+    values = {
+        "conf_thres": cfg.conf_thres,
+        "iou_thres": cfg.iou_thres,
+        "max_det": cfg.max_det,
+        "agnostic": cfg.agnostic_nms,
+        "classes": to_plain(cfg.get("classes")),
+    }
+    return NMSSettings.from_mapping(values, DETECT, "yoloz-detect")

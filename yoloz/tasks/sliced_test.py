@@ -31,6 +31,7 @@ from yoloz.errors import ConfigError
 from yoloz.export.runtime import is_runtime
 from yoloz.inference import Predictor
 from yoloz.ops import targets_from_meta
+from yoloz.settings import EVAL, NMSSettings
 from yoloz.slicing import SliceOptions, describe, slice_options, tile_windows
 from yoloz.sources import read_image_bgr
 from yoloz.tasks.test import finish_test, prepare_test
@@ -51,11 +52,8 @@ class SlicedEvalModule(L.LightningModule):
     Args:
         module: The `YoloZModule` (its ``eval_model``, the EMA weights when it has them).
         options: The slicing.
-        conf_thres: Score threshold (evaluation: 0.001).
-        iou_thres: NMS IoU threshold of each pass (and of the merge unless
-            ``options.merge_iou``).
-        max_det: Most detections per pass and per image.
-        multi_label: One candidate per (box, class) above the threshold.
+        nms: The NMS of each pass (`yoloz.settings.EVAL` unless the test changed it), and of
+            the merge with ``options.merge_iou`` and ``options.agnostic``.
         batch_size: Most passes (tiles) per forward pass.
     """
 
@@ -63,10 +61,7 @@ class SlicedEvalModule(L.LightningModule):
         self,
         module: Any,
         options: SliceOptions,
-        conf_thres: float,
-        iou_thres: float,
-        max_det: int,
-        multi_label: bool,
+        nms: NMSSettings,
         batch_size: int = 16,
     ) -> None:
         super().__init__()
@@ -76,12 +71,7 @@ class SlicedEvalModule(L.LightningModule):
         #: The detector (an ``nn.Module``, or an export's `yoloz.export.runtime.RuntimeModel`).
         self.detector: Any = module.eval_model
         self.options = options
-        self.nms = {
-            "conf_thres": float(conf_thres),
-            "iou_thres": float(iou_thres),
-            "max_det": int(max_det),
-            "multi_label": bool(multi_label),
-        }
+        self.nms = nms
         self.batch_size = int(batch_size)
         self._predictor: Any = None
 
@@ -103,7 +93,7 @@ class SlicedEvalModule(L.LightningModule):
             device=getattr(model, "device", None) if is_runtime(model) else self.device,
             batch_size=self.batch_size,
             slice=self.options,
-            **self.nms,
+            nms=self.nms,
         )
 
     def on_test_start(self) -> None:
@@ -267,13 +257,13 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
     setup = prepare_test(cfg)  # a checkpoint, or an export's runtime
     log.info("testing %s on %s, %s", setup.ckpt, setup.origin, describe(options))
     print(f"yoloz-test: {describe(options)}")
-    eval_cfg = setup.eval_cfg
-    sliced = SlicedEvalModule(setup.module, options, **eval_cfg, batch_size=int(cfg.batch_size))
+    nms = NMSSettings.from_mapping(setup.eval_cfg, EVAL, "yoloz-test")
+    sliced = SlicedEvalModule(setup.module, options, nms, batch_size=int(cfg.batch_size))
     latency_callback = SlicedLatencyCallback(
         options,
         num_images=int(cfg.latency.num_images),
         warmup=int(cfg.latency.warmup),
         half=bool(cfg.latency.half),
-        **eval_cfg,
+        nms=nms,
     )
     return finish_test(cfg, setup, sliced, latency_callback, extra={"slice": options.to_dict()})

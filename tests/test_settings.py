@@ -1,0 +1,90 @@
+"""yoloz.settings: the validated NMS settings and the config nodes that hold the same values."""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+
+import pytest
+
+from yoloz.errors import ConfigError
+from yoloz.schema import read_config
+from yoloz.settings import DETECT, EVAL, GRAPH, NMS_KEYS, NMSSettings
+
+
+def test_the_instances_are_yolov5s_val_and_detect_settings():
+    assert EVAL.thresholds() == {
+        "conf_thres": 0.001,
+        "iou_thres": 0.6,
+        "max_det": 300,
+        "multi_label": True,
+    }
+    assert DETECT.thresholds() == {
+        "conf_thres": 0.25,
+        "iou_thres": 0.45,
+        "max_det": 1000,
+        "multi_label": False,
+    }
+    assert dataclasses.replace(DETECT, max_det=300) == GRAPH
+    assert NMS_KEYS == ("conf_thres", "iou_thres", "max_det", "multi_label", "agnostic", "classes")
+
+
+def test_each_config_node_holds_the_values_of_its_instance():
+    assert read_config("train")["module"]["eval_cfg"] == EVAL.thresholds()
+    test = read_config("test")
+    assert {key: test[key] for key in EVAL.thresholds()} == EVAL.thresholds()
+    detect = read_config("detect")
+    assert {key: detect[key] for key in ("conf_thres", "iou_thres", "max_det")} == {
+        key: getattr(DETECT, key) for key in ("conf_thres", "iou_thres", "max_det")
+    }
+    assert (detect["agnostic_nms"], detect["classes"]) == (DETECT.agnostic, DETECT.classes)
+    export = read_config("export")
+    assert {key: export[key] for key in ("conf_thres", "iou_thres", "max_det")} == {
+        key: getattr(GRAPH, key) for key in ("conf_thres", "iou_thres", "max_det")
+    }
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"conf_thres": 1.5}, r"conf_thres must lie in \[0, 1\], got 1.5"),
+        ({"iou_thres": -0.1}, r"iou_thres must lie in \[0, 1\], got -0.1"),
+        ({"conf_thres": "high"}, r"conf_thres must be a number in \[0, 1\], got 'high'"),
+        ({"conf_thres": True}, r"conf_thres must be a number"),
+        ({"max_det": 0}, r"max_det must be a whole number >= 1, got 0"),
+        ({"max_det": 2.5}, r"max_det must be a whole number >= 1"),
+        ({"multi_label": 1}, r"multi_label must be true or false, got 1"),
+        ({"agnostic": "yes"}, r"agnostic must be true or false"),
+        ({"classes": [0, -1]}, r"classes must be class indices"),
+        ({"classes": "[a]"}, r"classes must be class indices"),
+        ({"classes": []}, r"classes must be class indices"),
+    ],
+)
+def test_a_bad_value_is_one_error_naming_the_field(change, message):
+    with pytest.raises(ConfigError, match=message):
+        dataclasses.replace(DETECT, **change)
+
+
+def test_values_are_normalised():
+    settings = NMSSettings(conf_thres=0, iou_thres=1, max_det=5, multi_label=False, classes=2)
+    assert settings.conf_thres == 0.0 and isinstance(settings.conf_thres, float)
+    assert settings.classes == (2,)
+    assert dataclasses.replace(settings, classes=[3, 1]).classes == (3, 1)
+    assert settings.as_dict()["classes"] == [2]
+
+
+def test_from_mapping_fills_from_its_base_and_names_a_close_match():
+    settings = NMSSettings.from_mapping({"conf_thres": 0.3}, DETECT)
+    assert settings == dataclasses.replace(DETECT, conf_thres=0.3)
+    assert NMSSettings.from_mapping(None, EVAL) is EVAL
+    with pytest.raises(ConfigError, match="yoloz-test: unknown key 'iou_thresh'; did you mean"):
+        NMSSettings.from_mapping({"iou_thresh": 0.5}, EVAL, "yoloz-test")
+    with pytest.raises(ConfigError, match="unknown key 'zzz'; one of conf_thres"):
+        NMSSettings.from_mapping({"zzz": 1}, EVAL)
+
+
+def test_the_module_imports_no_pytorch():
+    code = "import sys, yoloz.settings; print('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "False"

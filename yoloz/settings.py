@@ -1,0 +1,146 @@
+"""Settings shared by several commands, each one validated type with its named instances.
+
+`NMSSettings` is what every use of non-maximum suppression takes: the evaluation of a
+validation or test (`EVAL`, YOLOv5's ``val.py``), detection (`DETECT`, YOLOv5's
+``detect.py``) and the NMS inside an exported graph (`GRAPH`). The detections of a model, the
+`~yoloz.Predictor`, the latency callback, the sliced test, the confusion matrix and the export
+read these instances or a validated copy of them (`NMSSettings.from_mapping` for a config node,
+`dataclasses.replace` for a change), and the NMS nodes of ``conf/{train,test,detect,export}.yaml``
+hold the same values (``tests/test_settings.py`` checks them).
+
+This module imports nothing of PyTorch, so the command-line checks validate a threshold before
+any model loads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from yoloz.errors import ConfigError
+
+__all__ = ["DETECT", "EVAL", "GRAPH", "NMS_KEYS", "NMSSettings"]
+
+
+def _unit_interval(name: str, value: Any) -> float:
+    """``value`` as a float in [0, 1], else a `ConfigError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{name} must be a number in [0, 1], got {value!r}")
+    if not 0.0 <= float(value) <= 1.0:
+        raise ConfigError(f"{name} must lie in [0, 1], got {value}")
+    return float(value)
+
+
+def _switch(name: str, value: Any) -> bool:
+    """``value`` as a bool (true/false only), else a `ConfigError` naming ``name``."""
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name} must be true or false, got {value!r}")
+    return value
+
+
+def _positive_count(name: str, value: Any) -> int:
+    """``value`` as an int >= 1, else a `ConfigError` naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ConfigError(f"{name} must be a whole number >= 1, got {value!r}")
+    return int(value)
+
+
+def _class_indices(value: Any) -> tuple[int, ...] | None:
+    """Class indices as a tuple of ints >= 0, or None for every class."""
+    if value is None:
+        return None
+    values = [value] if isinstance(value, int) and not isinstance(value, bool) else value
+    wrong = not isinstance(values, Sequence) or isinstance(values, str) or not values
+    if not wrong:
+        wrong = any(isinstance(i, bool) or not isinstance(i, int) or i < 0 for i in values)
+    if wrong:
+        raise ConfigError(f"classes must be class indices, e.g. [0, 2], or null; got {value!r}")
+    return tuple(int(index) for index in values)
+
+
+@dataclass(frozen=True)
+class NMSSettings:
+    """One use of NMS: its thresholds, its cap and how it treats classes.
+
+    Attributes:
+        conf_thres: Score threshold (``objectness * class probability``), in [0, 1]; a
+            candidate must score strictly above it.
+        iou_thres: A box whose IoU with a higher-scoring kept box exceeds it is dropped, in
+            [0, 1].
+        max_det: Most detections kept per image.
+        multi_label: Every class above ``conf_thres`` makes its own candidate (evaluation);
+            False: each box keeps its best class only (detection).
+        agnostic: Suppress across classes instead of per class.
+        classes: Keep only these class indices; None keeps all.
+
+    Raises:
+        ConfigError: For a value out of its range or of the wrong type.
+    """
+
+    conf_thres: float
+    iou_thres: float
+    max_det: int
+    multi_label: bool
+    agnostic: bool = False
+    classes: tuple[int, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "conf_thres", _unit_interval("conf_thres", self.conf_thres))
+        object.__setattr__(self, "iou_thres", _unit_interval("iou_thres", self.iou_thres))
+        object.__setattr__(self, "max_det", _positive_count("max_det", self.max_det))
+        object.__setattr__(self, "multi_label", _switch("multi_label", self.multi_label))
+        object.__setattr__(self, "agnostic", _switch("agnostic", self.agnostic))
+        object.__setattr__(self, "classes", _class_indices(self.classes))
+
+    @classmethod
+    def from_mapping(
+        cls, values: Mapping[str, Any] | None, base: NMSSettings, where: str = "NMS settings"
+    ) -> NMSSettings:
+        """``base`` with the keys of ``values`` replaced, validated.
+
+        Args:
+            values: Some of the fields by name (a config node or a checkpoint's stored
+                ``eval_cfg``); None: ``base`` itself.
+            base: The settings the missing keys come from (`EVAL`, `DETECT`, ...).
+            where: What the values are, for the error of an unknown key.
+
+        Returns:
+            The settings.
+
+        Raises:
+            ConfigError: For an unknown key (naming the close match) or a bad value.
+        """
+        given = dict(values or {})
+        if not given:
+            return base
+        unknown = [key for key in given if key not in NMS_KEYS]
+        if unknown:
+            close = difflib.get_close_matches(unknown[0], NMS_KEYS, n=1)
+            hint = f"; did you mean {close[0]}?" if close else f"; one of {', '.join(NMS_KEYS)}"
+            raise ConfigError(f"{where}: unknown key {unknown[0]!r}{hint}")
+        return dataclasses.replace(base, **given)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The fields as a plain dict (``classes`` a list), as checkpoints and metadata store."""
+        values = dataclasses.asdict(self)
+        values["classes"] = None if self.classes is None else list(self.classes)
+        return values
+
+    def thresholds(self) -> dict[str, Any]:
+        """The four values a config node or an export's metadata records (no class choice)."""
+        return {key: getattr(self, key) for key in NMS_KEYS[:4]}
+
+
+#: The field names, in order.
+NMS_KEYS: tuple[str, ...] = tuple(f.name for f in dataclasses.fields(NMSSettings))
+
+#: Evaluation (validation, ``yoloz-test``): YOLOv5's ``val.py``, every class a candidate.
+EVAL = NMSSettings(conf_thres=0.001, iou_thres=0.6, max_det=300, multi_label=True)
+#: Detection (``yoloz-detect``, the `~yoloz.Predictor`): YOLOv5's ``detect.py``, best class.
+DETECT = NMSSettings(conf_thres=0.25, iou_thres=0.45, max_det=1000, multi_label=False)
+#: NMS inside an exported graph (``yoloz-export nms=true``): detection's thresholds with a
+#: fixed output of 300 rows per image.
+GRAPH = dataclasses.replace(DETECT, max_det=300)

@@ -10,7 +10,15 @@ import pytest
 
 from yoloz.errors import ConfigError
 from yoloz.schema import read_config
-from yoloz.settings import DETECT, EVAL, GRAPH, NMS_KEYS, NMSSettings
+from yoloz.settings import (
+    DETECT,
+    EVAL,
+    GRAPH,
+    NMS_KEYS,
+    NMSSettings,
+    SliceOptions,
+    slice_options,
+)
 
 
 def test_the_instances_are_yolov5s_val_and_detect_settings():
@@ -84,7 +92,18 @@ def test_from_mapping_fills_from_its_base_and_names_a_close_match():
         NMSSettings.from_mapping({"zzz": 1}, EVAL)
 
 
+def test_the_slice_nodes_hold_the_defaults_of_slice_options():
+    defaults = SliceOptions().to_dict()
+    for command in ("test", "detect"):
+        node = dict(read_config(command)["slice"])
+        assert node.pop("enabled") is False, command
+        assert node == defaults, command
+    assert slice_options(read_config("test")["slice"]) is None
+    assert slice_options({**read_config("detect")["slice"], "enabled": True}) == SliceOptions()
+
+
 def test_the_module_imports_no_pytorch():
+
     code = "import sys, yoloz.settings; print('torch' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "False"

@@ -16,15 +16,8 @@ from yoloz.cli.common import normalise_overrides
 from yoloz.config import register_resolvers
 from yoloz.errors import ConfigError, report_errors
 from yoloz.inference import Predictor
-from yoloz.settings import NMSSettings
-from yoloz.slicing import (
-    SliceOptions,
-    describe,
-    merge_detections,
-    predict_sliced,
-    slice_options,
-    tile_windows,
-)
+from yoloz.settings import NMSSettings, SliceOptions, slice_options
+from yoloz.slicing import describe, merge_detections, predict_sliced, tile_windows
 
 CONE_NAMES = list(CONE_CLASSES)
 

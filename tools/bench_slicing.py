@@ -45,8 +45,8 @@ from yoloz.metrics.keys import (
     MAP50_SMALL_SUBSET,
     MAP50_SUBSET,
 )
-from yoloz.settings import EVAL
-from yoloz.slicing import SliceOptions, tile_windows
+from yoloz.settings import EVAL, SliceOptions
+from yoloz.slicing import tile_windows
 from yoloz.sources import read_image_bgr
 from yoloz.tasks.test import build_test_datamodule, data_node
 

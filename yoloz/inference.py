@@ -42,8 +42,8 @@ from yoloz.export.runtime import load_runtime
 from yoloz.loading import load_for_inference, resolve_device
 from yoloz.models import check_img_size, size_divisibility
 from yoloz.ops import DEFAULT_IMG_SIZE
-from yoloz.settings import DETECT, NMSSettings
-from yoloz.slicing import SliceOptions, predict_sliced, slice_options
+from yoloz.settings import DETECT, NMSSettings, SliceOptions, slice_options
+from yoloz.slicing import predict_sliced
 from yoloz.sources import ImageInput, as_bgr, read_image_bgr
 
 #: Most images per forward pass of `Predictor.predict`.
@@ -97,7 +97,7 @@ class Predictor:
         batch_size: Most images per forward pass.
         fuse: Fold BatchNorm into the convolutions (checkpoints only; a given model is never
             modified that way).
-        slice: Sliced inference (`yoloz.slicing`): a `~yoloz.slicing.SliceOptions`, a mapping
+        slice: Sliced inference (`yoloz.slicing`): a `~yoloz.settings.SliceOptions`, a mapping
             of its fields, or True for its defaults (640 px tiles, overlap 0.2, plus the whole
             image); None or False runs each image whole.
         backend: For a path: ``torch`` (a ``.ckpt``), or ``onnxruntime``, ``openvino``,

@@ -1,5 +1,9 @@
 """Settings shared by several commands, each one validated type with its named instances.
 
+Sliced inference's options are `SliceOptions` (`slice_options` reads the ``slice`` node of
+``conf/test.yaml`` and ``conf/detect.yaml``, whose values are the dataclass's defaults;
+``tests/test_settings.py`` checks both nodes).
+
 `NMSSettings` is what every use of non-maximum suppression takes: the evaluation of a
 validation or test (`EVAL`, YOLOv5's ``val.py``), detection (`DETECT`, YOLOv5's
 ``detect.py``) and the NMS inside an exported graph (`GRAPH`). The detections of a model, the
@@ -16,13 +20,23 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import numbers
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 from yoloz.errors import ConfigError
+from yoloz.plain import to_plain
 
-__all__ = ["DETECT", "EVAL", "GRAPH", "NMS_KEYS", "NMSSettings"]
+__all__ = [
+    "DETECT",
+    "EVAL",
+    "GRAPH",
+    "NMS_KEYS",
+    "NMSSettings",
+    "SliceOptions",
+    "slice_options",
+]
 
 
 def _unit_interval(name: str, value: Any) -> float:
@@ -144,3 +158,123 @@ DETECT = NMSSettings(conf_thres=0.25, iou_thres=0.45, max_det=1000, multi_label=
 #: NMS inside an exported graph (``yoloz-export nms=true``): detection's thresholds with a
 #: fixed output of 300 rows per image.
 GRAPH = dataclasses.replace(DETECT, max_det=300)
+
+
+# ------------------------------------------------------------------------------ slicing
+
+#: The switch of the config node (``slice.enabled``); not a field of `SliceOptions`.
+ENABLED_KEY = "enabled"
+
+
+@dataclass(frozen=True)
+class SliceOptions:
+    """How an image is cut into tiles and how their detections are merged.
+
+    Attributes:
+        size: Tile side in pixels of the original image (tiles are ``size`` x ``size``, cut
+            to the image where it is smaller). Each tile is letterboxed to the predictor's
+            ``img_size``, so the magnification against the whole image is
+            ``max(h, w) / size``.
+        overlap: Fraction of ``size`` that neighbouring tiles share at least, in [0, 1);
+            an object smaller than ``overlap * size`` lies whole in some tile.
+        full: Also run the whole image (for objects larger than a tile's overlap).
+        merge_iou: IoU above which the merge discards the lower-scoring of two boxes of one
+            class; None: the predictor's NMS IoU (``iou_thres``).
+        agnostic: Merge across classes (one box per object whatever its class).
+        drop_cut: With ``full``, drop a tile's boxes that touch one of the tile's edges inside
+            the image (within `yoloz.slicing.CUT_MARGIN` pixels): they are objects the tile
+            cuts, whose whole box the merge would keep beside the cut one (their IoU is low).
+            An object smaller than the overlap lies whole in a neighbouring tile; a larger one
+            is the whole image's. Without ``full`` the cut boxes are kept (they may be all
+            there is).
+    """
+
+    size: int = 640
+    overlap: float = 0.2
+    full: bool = True
+    merge_iou: float | None = None
+    agnostic: bool = False
+    drop_cut: bool = True
+
+    def __post_init__(self) -> None:
+        """Checks the values.
+
+        Raises:
+            ConfigError: For a size that is not a positive integer, an overlap outside [0, 1),
+                a merge IoU outside [0, 1] or a switch that is not a boolean.
+        """
+        if isinstance(self.size, bool) or not isinstance(self.size, numbers.Integral):
+            raise ConfigError(f"slice.size must be a whole number of pixels, got {self.size!r}")
+        if self.size < 1:
+            raise ConfigError(f"slice.size must be at least 1 pixel, got {self.size}")
+        if not _is_number(self.overlap) or not 0.0 <= float(self.overlap) < 1.0:
+            raise ConfigError(f"slice.overlap must lie in [0, 1), got {self.overlap!r}")
+        if self.merge_iou is not None and (
+            not _is_number(self.merge_iou) or not 0.0 <= float(self.merge_iou) <= 1.0
+        ):
+            raise ConfigError(
+                f"slice.merge_iou must lie in [0, 1] or be null, got {self.merge_iou!r}"
+            )
+        for key in ("full", "agnostic", "drop_cut"):
+            if not isinstance(getattr(self, key), bool):
+                raise ConfigError(f"slice.{key} must be true or false, got {getattr(self, key)!r}")
+        object.__setattr__(self, "size", int(self.size))
+        object.__setattr__(self, "overlap", float(self.overlap))
+        if self.merge_iou is not None:
+            object.__setattr__(self, "merge_iou", float(self.merge_iou))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The options as plain values (what ``results.json`` and ``detections.json`` record)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _is_number(value: Any) -> bool:
+    """A real number (NumPy's too, which register as `numbers.Real`), not a boolean."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def slice_options(value: SliceOptions | Mapping[str, Any] | bool | None) -> SliceOptions | None:
+    """The slicing a user asked for, or None for none.
+
+    Args:
+        value: None or False (no slicing); True (the defaults of `SliceOptions`); a
+            `SliceOptions`; or a mapping of its fields, optionally with ``enabled`` (the
+            config node of ``yoloz-detect`` / ``yoloz-test``: ``enabled: false`` turns slicing
+            off whatever the other keys say; a mapping without it slices).
+
+    Returns:
+        The options, or None when slicing is off.
+
+    Raises:
+        ConfigError: For an unknown key (naming the close match), a bad value or a value of
+            another type.
+    """
+    if value is None or value is False:
+        return None
+    if value is True:
+        return SliceOptions()
+    if isinstance(value, SliceOptions):
+        return value
+    if not isinstance(value, Mapping) and not _is_dict_config(value):
+        raise ConfigError(
+            f"slice must be true, false or a mapping of {_field_names()}, got {value!r}"
+        )
+    items = {str(k): to_plain(v) for k, v in value.items()}
+    allowed = [*_field_names(), ENABLED_KEY]
+    for key in items:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f"; did you mean slice.{close[0]}?" if close else ""
+            raise ConfigError(f"unknown key slice.{key}{hint} (keys: {', '.join(allowed)})")
+    enabled = items.pop(ENABLED_KEY, True)
+    if not isinstance(enabled, bool):
+        raise ConfigError(f"slice.enabled must be true or false, got {enabled!r}")
+    return SliceOptions(**items) if enabled else None
+
+
+def _field_names() -> list[str]:
+    return [f.name for f in fields(SliceOptions)]
+
+
+def _is_dict_config(value: Any) -> bool:
+    return type(value).__name__ == "DictConfig" and hasattr(value, "items")

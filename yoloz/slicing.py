@@ -23,10 +23,7 @@ Cost: ``len(tile_windows(h, w, size, overlap)) + full`` forward passes per image
 from __future__ import annotations
 
 import dataclasses
-import difflib
-from collections.abc import Mapping
-from dataclasses import dataclass, fields
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -34,135 +31,10 @@ from torch import Tensor
 from torchvision.ops import batched_nms
 
 from yoloz.detections import Detections
-from yoloz.errors import ConfigError
-from yoloz.settings import NMSSettings
+from yoloz.settings import NMSSettings, SliceOptions
 
 #: Pixels (original image) from an inner tile edge within which a tile's box counts as cut.
 CUT_MARGIN = 2.0
-
-#: The switch of the config node (``slice.enabled``); not a field of `SliceOptions`.
-ENABLED_KEY = "enabled"
-
-
-@dataclass(frozen=True)
-class SliceOptions:
-    """How an image is cut into tiles and how their detections are merged.
-
-    Attributes:
-        size: Tile side in pixels of the original image (tiles are ``size`` x ``size``, cut
-            to the image where it is smaller). Each tile is letterboxed to the predictor's
-            ``img_size``, so the magnification against the whole image is
-            ``max(h, w) / size``.
-        overlap: Fraction of ``size`` that neighbouring tiles share at least, in [0, 1);
-            an object smaller than ``overlap * size`` lies whole in some tile.
-        full: Also run the whole image (for objects larger than a tile's overlap).
-        merge_iou: IoU above which the merge discards the lower-scoring of two boxes of one
-            class; None: the predictor's NMS IoU (``iou_thres``).
-        agnostic: Merge across classes (one box per object whatever its class).
-        drop_cut: With ``full``, drop a tile's boxes that touch one of the tile's edges inside
-            the image (within `CUT_MARGIN` pixels): they are objects the tile cuts, whose
-            whole box the merge would keep beside the cut one (their IoU is low). An object
-            smaller than the overlap lies whole in a neighbouring tile; a larger one is the
-            whole image's. Without ``full`` the cut boxes are kept (they may be all there is).
-    """
-
-    size: int = 640
-    overlap: float = 0.2
-    full: bool = True
-    merge_iou: float | None = None
-    agnostic: bool = False
-    drop_cut: bool = True
-
-    def __post_init__(self) -> None:
-        """Checks the values.
-
-        Raises:
-            ConfigError: For a size that is not a positive integer, an overlap outside [0, 1),
-                a merge IoU outside [0, 1] or a switch that is not a boolean.
-        """
-        if isinstance(self.size, bool) or not isinstance(self.size, int | np.integer):
-            raise ConfigError(f"slice.size must be a whole number of pixels, got {self.size!r}")
-        if self.size < 1:
-            raise ConfigError(f"slice.size must be at least 1 pixel, got {self.size}")
-        if not _is_number(self.overlap) or not 0.0 <= float(self.overlap) < 1.0:
-            raise ConfigError(f"slice.overlap must lie in [0, 1), got {self.overlap!r}")
-        if self.merge_iou is not None and (
-            not _is_number(self.merge_iou) or not 0.0 <= float(self.merge_iou) <= 1.0
-        ):
-            raise ConfigError(
-                f"slice.merge_iou must lie in [0, 1] or be null, got {self.merge_iou!r}"
-            )
-        for key in ("full", "agnostic", "drop_cut"):
-            if not isinstance(getattr(self, key), bool):
-                raise ConfigError(f"slice.{key} must be true or false, got {getattr(self, key)!r}")
-        object.__setattr__(self, "size", int(self.size))
-        object.__setattr__(self, "overlap", float(self.overlap))
-        if self.merge_iou is not None:
-            object.__setattr__(self, "merge_iou", float(self.merge_iou))
-
-    def to_dict(self) -> dict[str, Any]:
-        """The options as plain values (what ``results.json`` and ``detections.json`` record)."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
-
-
-def _is_number(value: Any) -> bool:
-    return isinstance(value, int | float | np.number) and not isinstance(value, bool)
-
-
-def slice_options(value: SliceOptions | Mapping[str, Any] | bool | None) -> SliceOptions | None:
-    """The slicing a user asked for, or None for none.
-
-    Args:
-        value: None or False (no slicing); True (the defaults of `SliceOptions`); a
-            `SliceOptions`; or a mapping of its fields, optionally with ``enabled`` (the
-            config node of ``yoloz-detect`` / ``yoloz-test``: ``enabled: false`` turns slicing
-            off whatever the other keys say; a mapping without it slices).
-
-    Returns:
-        The options, or None when slicing is off.
-
-    Raises:
-        ConfigError: For an unknown key (naming the close match), a bad value or a value of
-            another type.
-    """
-    if value is None or value is False:
-        return None
-    if value is True:
-        return SliceOptions()
-    if isinstance(value, SliceOptions):
-        return value
-    if not isinstance(value, Mapping) and not _is_dict_config(value):
-        raise ConfigError(
-            f"slice must be true, false or a mapping of {_field_names()}, got {value!r}"
-        )
-    items = {str(k): _plain(v) for k, v in value.items()}
-    allowed = [*_field_names(), ENABLED_KEY]
-    for key in items:
-        if key not in allowed:
-            close = difflib.get_close_matches(key, allowed, n=1)
-            hint = f"; did you mean slice.{close[0]}?" if close else ""
-            raise ConfigError(f"unknown key slice.{key}{hint} (keys: {', '.join(allowed)})")
-    enabled = items.pop(ENABLED_KEY, True)
-    if not isinstance(enabled, bool):
-        raise ConfigError(f"slice.enabled must be true or false, got {enabled!r}")
-    return SliceOptions(**items) if enabled else None
-
-
-def _field_names() -> list[str]:
-    return [f.name for f in fields(SliceOptions)]
-
-
-def _is_dict_config(value: Any) -> bool:
-    return type(value).__name__ == "DictConfig" and hasattr(value, "items")
-
-
-def _plain(value: Any) -> Any:
-    """A config value as a plain Python value (OmegaConf nodes resolve to containers)."""
-    if type(value).__module__.startswith("omegaconf"):
-        from omegaconf import OmegaConf
-
-        return OmegaConf.to_container(value, resolve=True)
-    return value
 
 
 def _starts(length: int, size: int, overlap: float) -> list[int]:

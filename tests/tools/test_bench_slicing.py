@@ -5,7 +5,7 @@ import pytest
 import yaml
 
 from yoloz.errors import ConfigError
-from yoloz.slicing import SliceOptions
+from yoloz.settings import SliceOptions
 
 
 @pytest.fixture(scope="module")

@@ -43,7 +43,7 @@ def _test_task(cfg: DictConfig) -> None:
     quiet_expected_warnings()
     if cfg.get("model_file") is None and (cfg.get("backend") or "torch") == "torch":
         required(cfg, "ckpt", USAGE)  # before PyTorch and Lightning load
-    from yoloz.slicing import slice_options
+    from yoloz.settings import slice_options
     from yoloz.tasks.sliced_test import evaluate_sliced
     from yoloz.tasks.test import evaluate
 

@@ -27,8 +27,8 @@ from yoloz.detections import Detections
 from yoloz.errors import ConfigError
 from yoloz.inference import Predictor
 from yoloz.plain import to_plain
-from yoloz.settings import DETECT, NMSSettings
-from yoloz.slicing import describe, slice_options
+from yoloz.settings import DETECT, NMSSettings, slice_options
+from yoloz.slicing import describe
 from yoloz.sources import SourceError, SourceItem, list_sources, read_image_bgr, video_frames
 from yoloz.viz import class_colors, draw_detections
 

@@ -31,8 +31,8 @@ from yoloz.errors import ConfigError
 from yoloz.export.runtime import is_runtime
 from yoloz.inference import Predictor
 from yoloz.ops import targets_from_meta
-from yoloz.settings import EVAL, NMSSettings
-from yoloz.slicing import SliceOptions, describe, slice_options, tile_windows
+from yoloz.settings import EVAL, NMSSettings, SliceOptions, slice_options
+from yoloz.slicing import describe, tile_windows
 from yoloz.sources import read_image_bgr
 from yoloz.tasks.test import finish_test, prepare_test
 

@@ -34,7 +34,7 @@ from yoloz.loading import load_module
 from yoloz.models import check_img_size, model_summary
 from yoloz.outputs import METRICS_FILE, PREDICTIONS_FILE, RESULTS_FILE, to_plain_json
 from yoloz.provenance import provenance
-from yoloz.slicing import slice_options
+from yoloz.settings import slice_options
 from yoloz.tasks.build import build_datamodule, trainer_kwargs
 
 log = logging.getLogger(__name__)

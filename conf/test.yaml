@@ -46,6 +46,12 @@ area_edges: [1024, 9216]
 # Confusion matrix thresholds (detection settings).
 confusion_conf: 0.25
 confusion_iou: 0.45
+# Registered metrics computed beside the size-binned mAP, P/R at best F1 and the confusion
+# matrix (which always run): a plugin's @METRICS.register("boxes_per_image") module, e.g.
+#   yoloz-test ckpt=best.ckpt plugins=[mylab.metrics] metrics=[boxes_per_image]
+# Their figures join results.json, metrics.csv and the table (docs/architecture.md, "Adding a
+# metric").
+metrics: []
 
 # Batch-1 latency protocol: a fused copy of the model, warm-up then timed test images.
 latency:
@@ -55,6 +61,13 @@ latency:
   channels_last: false  # channels-last memory format (faster CPU convolutions)
 
 plots: true
+
+# Lightning callbacks added to the test's own (mAP, latency, test files and batch plots, which
+# the keys above configure), in order: each entry a Hydra `_target_` node, as in train's
+# conf/callbacks/, or `name:` of a callback registered with @CALLBACKS.register(...):
+#   yoloz-test ckpt=best.ckpt +callbacks.timer._target_=lightning.pytorch.callbacks.Timer
+#   yoloz-test ckpt=best.ckpt plugins=[mylab.callbacks] +callbacks.mine.name=mine
+callbacks: {}
 
 # Sliced inference (yoloz.slicing) on each test image at its full resolution: tiles of `size`
 # original pixels sharing `overlap` of their side, each letterboxed to img_size, plus the whole

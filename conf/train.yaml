@@ -40,6 +40,10 @@ seed: 0
 # best.ckpt is chosen by (val/map50: its best val mAP@0.5), or test/<key> of the test results
 # of best.ckpt (test/map50, test/map50_small, ...); null returns nothing.
 optimized_metric: val/map50
+# Registered metrics computed beside the size-binned mAP in validation and in the test after fit
+# (callbacks/size_binned_map.yaml), e.g. plugins=[mylab.metrics] metrics=[boxes_per_image]: a
+# figure is logged as val/<key>, a results.csv column and, for the test, in results.json.
+metrics: []
 
 # Training image size (square, multiple of 32) and the global batch (all devices together).
 img_size: 640

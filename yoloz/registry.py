@@ -1,4 +1,4 @@
-"""Name-to-class registries for model components.
+"""Name-to-class registries: model components, evaluation metrics, Lightning callbacks.
 
 A registry is a small dict-backed mapping filled by a decorator::
 
@@ -13,6 +13,10 @@ imports it on its first use, then the plugins of the ``yoloz.plugins`` entry poi
 import, and ``import yoloz`` stays free of PyTorch until a model is needed. Each name keeps its
 owner (`Registry.owner`): the plugin module whose import registered it, or the module of the
 registered object; a name registered twice names both owners.
+
+`METRICS` holds the metrics the size-binned mAP callback runs beside its own (the protocol and
+the checks are in `yoloz.metrics.base`), `CALLBACKS` the Lightning callbacks a config may name
+with ``name:`` instead of ``_target_`` (`yoloz.tasks.build.instantiate_group`).
 """
 
 from __future__ import annotations
@@ -120,7 +124,8 @@ class Registry:
     def _unknown_message(self, name: str) -> str:
         close = difflib.get_close_matches(str(name), self._registered(), n=3, cutoff=0.5)
         hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
-        return f"unknown {self.kind} {name!r}.{hint} Registered: {', '.join(self.names())}"
+        names = ", ".join(self.names()) or "none"
+        return f"unknown {self.kind} {name!r}.{hint} Registered: {names}"
 
     def __contains__(self, name: object) -> bool:
         return name in self._registered()
@@ -153,3 +158,11 @@ COMPONENTS = "yoloz.models"
 BACKBONES = Registry("backbone", COMPONENTS)
 NECKS = Registry("neck", COMPONENTS)
 HEADS = Registry("head", COMPONENTS)
+
+#: The module whose import registers yoloz's own metrics (`yoloz.metrics.base`).
+METRIC_COMPONENTS = "yoloz.metrics.base"
+#: The package whose import registers yoloz's own callbacks by name.
+CALLBACK_COMPONENTS = "yoloz.callbacks"
+
+METRICS = Registry("metric", METRIC_COMPONENTS)
+CALLBACKS = Registry("callback", CALLBACK_COMPONENTS)

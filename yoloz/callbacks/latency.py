@@ -23,6 +23,7 @@ from yoloz.ops import (
     EVAL_MULTI_LABEL,
     non_max_suppression,
 )
+from yoloz.registry import CALLBACKS
 
 
 @runtime_checkable
@@ -55,6 +56,7 @@ PHASES = ("preprocess", "inference", "nms", "total")
 LOGGED_FIGURES = ("fps", "params", "gflops")
 
 
+@CALLBACKS.register("latency")
 class LatencyCallback(L.Callback):
     """Times pre-processing, inference and NMS of single images, as the study does.
 

@@ -1,4 +1,9 @@
-"""Size-binned mAP during validation and testing, with a printed table and test plots."""
+"""Size-binned mAP during validation and testing, with a printed table and test plots.
+
+Beside its own size-binned mAP the callback runs the registered metrics a config names
+(``metrics: [boxes_per_image]``, `yoloz.metrics.base`) on the same predictions; their figures
+join its results, the printed table and ``metrics.csv`` under the keys they publish.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +17,14 @@ from torch import Tensor
 
 from yoloz.checkpoint import to_plain
 from yoloz.metrics import DetectionConfusionMatrix, SizeBinnedMAP
+from yoloz.metrics.base import (
+    MetricError,
+    build_metric,
+    checked_figures,
+    metric_names,
+    metric_stages,
+    published_keys,
+)
 from yoloz.metrics.keys import (
     AP50_PER_CLASS,
     AP_PER_CLASS,
@@ -20,16 +33,20 @@ from yoloz.metrics.keys import (
     INPUT_FRAME,
     MAP,
     MAP50,
+    METRIC_KEYS,
     ORIGINAL_FRAME,
     PRECISION,
     RECALL,
     SUBSET_SUFFIX,
+    MetricKey,
     result_key,
 )
 from yoloz.metrics.size_binned_map import COCO_MAX_DETECTIONS
 from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES, boxes_to_input
+from yoloz.registry import CALLBACKS
 
 
+@CALLBACKS.register("size_binned_map")
 class SizeBinnedMAPCallback(L.Callback):
     """Feeds the module's val/test predictions to :class:`~yoloz.metrics.SizeBinnedMAP`.
 
@@ -63,6 +80,12 @@ class SizeBinnedMAPCallback(L.Callback):
     are written there. :attr:`results` keeps the last computed dict per stage, and
     :meth:`plain_results` gives it JSON-ready.
 
+    ``metrics`` names registered metrics (`yoloz.registry.METRICS`) run beside the size-binned
+    mAP in the stages each takes (validation and test unless it says otherwise), on the
+    predictions of the ``frame``: their figures join :attr:`results` under the keys they
+    publish (:attr:`metric_keys`), so they are logged, kept in ``results.json``, and their
+    scalars printed in the table's ``all`` row (keys with a ``header``).
+
     Args:
         class_subset: class names or indices averaged again into the ``*_subset`` keys.
         max_detections: last entry of COCO's maxDets.
@@ -76,6 +99,11 @@ class SizeBinnedMAPCallback(L.Callback):
         confusion_iou: IoU threshold of the confusion matrix (default detection's NMS IoU).
         print_table: print the results table after testing.
         log_per_class: also log AP@0.5 of each class.
+        metrics: names of registered metrics to run beside the size-binned mAP (default none).
+
+    Raises:
+        RegistryError: For an unknown metric name (with the close matches).
+        MetricError: For a metric listed twice or publishing another one's key.
     """
 
     def __init__(
@@ -91,6 +119,7 @@ class SizeBinnedMAPCallback(L.Callback):
         confusion_iou: float = DETECT_IOU_THRES,
         print_table: bool = True,
         log_per_class: bool = True,
+        metrics: Sequence[str] | None = None,
     ) -> None:
         super().__init__()
         if frame not in FRAMES:
@@ -106,12 +135,23 @@ class SizeBinnedMAPCallback(L.Callback):
         self.confusion_iou = float(confusion_iou)
         self.print_table = print_table
         self.log_per_class = log_per_class
+        self.metric_names = metric_names(metrics)
         self.results: dict[str, dict[str, Tensor]] = {}
         self.details: dict[str, dict[str, Any]] = {}
         self.confusion: dict[str, Tensor] = {}
         self.plot_paths: dict[str, Path] = {}
         self._metrics: dict[str, SizeBinnedMAP] = {}
         self._confusions: dict[str, DetectionConfusionMatrix] = {}
+        self._extra: dict[str, dict[str, Any]] = {}
+
+    @property
+    def metric_keys(self) -> tuple[MetricKey, ...]:
+        """The keys the configured metrics publish, in the order of ``metrics``."""
+        return tuple(key for name in self.metric_names for key in published_keys(name))
+
+    def published_keys(self) -> dict[str, dict[str, Any]]:
+        """`metric_keys` as ``results.json`` keeps them: ``{name: {meaning, header, digits}}``."""
+        return {key.name: key.plain() for key in self.metric_keys}
 
     @property
     def last_results(self) -> dict[str, Tensor]:
@@ -135,12 +175,28 @@ class SizeBinnedMAPCallback(L.Callback):
             other = self._other_frame_key(stage)
             if other is not None:
                 self._metrics[other] = self._new_metric(num_classes, class_names)
+            self._extra[stage] = self._new_extra_metrics(stage, num_classes, class_names)
         # On the module's device so that DDP gathers work with any backend (NCCL included).
         other = self._other_frame_key(stage)
         running = [self._metrics[stage], self._confusions[stage]]
         for m in running + ([self._metrics[other]] if other else []):
             m.reset()
             m.to(pl_module.device)
+        for m in self._extra[stage].values():
+            m.reset()
+            if callable(getattr(m, "to", None)):
+                m.to(pl_module.device)
+
+    def _new_extra_metrics(
+        self, stage: str, num_classes: int, class_names: list[str] | None
+    ) -> dict[str, Any]:
+        """The configured metrics that run in ``stage``, by name."""
+        names = class_names or [str(k) for k in range(num_classes)]
+        return {
+            name: build_metric(name, num_classes, names)
+            for name in self.metric_names
+            if stage in metric_stages(name)
+        }
 
     def _new_metric(self, num_classes: int, class_names: list[str] | None) -> SizeBinnedMAP:
         return SizeBinnedMAP(
@@ -168,6 +224,8 @@ class SizeBinnedMAPCallback(L.Callback):
             self._metrics[other].update(*framed[self.other_frame])
         if stage == "test":
             self._confusions[stage].update(preds, target)
+        for extra in self._extra[stage].values():
+            extra.update(preds, target)
 
     def _finish(self, stage: str, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         metric = self._metrics[stage]
@@ -178,8 +236,10 @@ class SizeBinnedMAPCallback(L.Callback):
             for key, value in self._metrics[other].compute().items():
                 if bins & set(key.split("_")):
                     results[result_key(key, frame=self.other_frame)] = value.detach().cpu()
+        results.update(self._extra_figures(stage, results))
         self.results[stage] = results
-        self.details[stage] = metric.details
+        keys = tuple(k for name in self._extra[stage] for k in published_keys(name))
+        self.details[stage] = {**metric.details, METRIC_KEYS: keys}
         scalars = {f"{stage}/{k}": float(v) for k, v in results.items() if v.numel() == 1}
         scalars = {k: v for k, v in scalars.items() if not k.startswith(f"{stage}/ap")}
         if self.log_per_class:
@@ -190,6 +250,23 @@ class SizeBinnedMAPCallback(L.Callback):
         pl_module.log_dict(scalars, sync_dist=False, add_dataloader_idx=False)
         if stage == "test":
             self.confusion[stage] = self._confusions[stage].compute().cpu()
+
+    def _extra_figures(self, stage: str, results: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """What the stage's configured metrics compute, as CPU tensors by key.
+
+        Raises:
+            MetricError: If a metric computes other keys than it publishes, or one of the
+                size-binned mAP's own keys.
+        """
+        figures: dict[str, Tensor] = {}
+        for name, extra in self._extra[stage].items():
+            for key, value in checked_figures(name, extra.compute()).items():
+                if key in results:
+                    raise MetricError(
+                        f"metric {name!r} publishes {key!r}, a key of the size-binned mAP"
+                    )
+                figures[key] = _as_tensor(value)
+        return figures
 
     # --------------------------------------------------------------------------- hooks
 
@@ -264,6 +341,13 @@ class SizeBinnedMAPCallback(L.Callback):
         return out
 
 
+def _as_tensor(value: Any) -> Tensor:
+    """A metric's figure as a CPU tensor (Python numbers in float64, so they print exactly)."""
+    if isinstance(value, Tensor):
+        return value.detach().cpu()
+    return torch.as_tensor(value, dtype=torch.float64)
+
+
 def _classes_of(pl_module: L.LightningModule) -> tuple[int, list[str] | None]:
     """Number of classes and names from the module's hyperparameters or attributes."""
     hp = getattr(pl_module, "hparams", {}) or {}
@@ -311,7 +395,9 @@ def results_rows(results: Mapping[str, Any], details: Mapping[str, Any]) -> list
     Returns:
         Rows with the keys ``class``, ``labels`` (ground-truth boxes), ``precision`` and
         ``recall`` (at the best-F1 confidence), ``map50``, ``map50_<bin>`` per size bin and
-        ``map`` (IoU .50:.95), in that order. Values are floats as computed (COCO's -1: no
+        ``map`` (IoU .50:.95), in that order, then the scalar keys of the configured metrics
+        (``details["metric_keys"]``, `MetricKey` entries with a ``header``): their value in
+        the ``all`` row, None in the others. Values are floats as computed (COCO's -1: no
         ground truth); a class's precision and recall are at the all-class best-F1
         confidence, as YOLOv5's (None in details computed without them).
     """
@@ -344,6 +430,28 @@ def results_rows(results: Mapping[str, Any], details: Mapping[str, Any]) -> list
             row[result_key(MAP50, bin_name)] = per_bin[k][b]
         row[MAP] = ap[k]
         rows.append(row)
+    return _with_metric_columns(rows, results, tabled_keys(results, details))
+
+
+def tabled_keys(results: Mapping[str, Any], details: Mapping[str, Any]) -> tuple[MetricKey, ...]:
+    """The configured metrics' keys the table prints: those with a header and a scalar value."""
+    keys = details.get(METRIC_KEYS, ())
+    return tuple(
+        key
+        for key in keys
+        if key.header is not None
+        and key.name in results
+        and torch.as_tensor(results[key.name]).numel() == 1
+    )
+
+
+def _with_metric_columns(
+    rows: list[dict[str, Any]], results: Mapping[str, Any], keys: Sequence[MetricKey]
+) -> list[dict[str, Any]]:
+    """The rows with one column per key: the figure in the ``all`` row, None in the others."""
+    for index, row in enumerate(rows):
+        for key in keys:
+            row[key.name] = float(torch.as_tensor(results[key.name])) if index == 0 else None
     return rows
 
 
@@ -371,19 +479,26 @@ def format_results_table(results: Mapping[str, Tensor], details: Mapping[str, An
 
     Returns:
         The rows of `results_rows` as a multi-line string; "-" marks values without ground
-        truth.
+        truth. A configured metric's key with a ``header`` is a column after ``mAP50-95``,
+        its value in the ``all`` row printed with the key's ``digits``.
     """
     bins = list(details["bin_names"])
     names = list(details["class_names"])
+    extra = {key.name: key for key in tabled_keys(results, details)}
     header = ["class", "labels", "P", "R", "mAP50", *bins, "mAP50-95"]
+    header += [str(key.header) for key in extra.values()]
     subset = list(details.get("subset_indices", []))
     subset_label = "subset: " + "+".join(names[i] for i in subset)
     table = [header]
     for index, row in enumerate(results_rows(results, details)):
         # The subset's row (second, when there is one) is labelled with its classes.
         label = subset_label if index == 1 and subset else str(row["class"])
-        values = [value for key, value in row.items() if key not in ("class", "labels")]
-        table.append([label, str(row["labels"]), *[_fmt(value) for value in values]])
+        cells = [
+            extra[key].format(value) if key in extra else _fmt(value)
+            for key, value in row.items()
+            if key not in ("class", "labels")
+        ]
+        table.append([label, str(row["labels"]), *cells])
     widths = [max(len(r[c]) for r in table) for c in range(len(header))]
     lines = [
         "  ".join(

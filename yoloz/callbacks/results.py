@@ -17,7 +17,9 @@ written for YOLOv5's ``results.csv`` read ours::
 (``x/lr<j>``: parameter group j, bias / weight / norm as in YOLOv5; empty for a group the
 optimiser lacks.) Ours follow: ``precision``, ``recall``, ``map50``, ``map`` (the same figures
 under their metric keys, `yoloz.metrics.keys`), ``map50_small``, ``map50_medium``,
-``map50_large`` and ``lr/pg<j>`` for every group. `plot_results` draws each figure once.
+``map50_large`` and ``lr/pg<j>`` for every group, then one column per key of the registered
+metrics validation ran (``metrics: [...]``; the keys the mAP callback's metrics publish,
+`yoloz.metrics.keys.MetricKey`). `plot_results` draws each figure once.
 """
 
 from __future__ import annotations
@@ -40,7 +42,9 @@ from yoloz.metrics.keys import (
     MAP50_SMALL,
     PRECISION,
     RECALL,
+    MetricKey,
 )
+from yoloz.registry import CALLBACKS
 
 RESULTS_CSV = "results.csv"
 RESULTS_PNG = "results.png"
@@ -171,21 +175,40 @@ def plot_results(rows: Sequence[Mapping[str, Any]], path: str | Path) -> Path:
     return path
 
 
-def format_epoch_line(row: Mapping[str, Any], max_epochs: int | None) -> str:
-    """One line of an epoch's val figures, e.g. ``Epoch 3/36: mAP@0.5 0.412, ...``."""
+def validated_metric_keys(trainer: L.Trainer) -> tuple[MetricKey, ...]:
+    """The keys of the registered metrics whose ``val/<key>`` the trainer's callbacks logged.
+
+    The keys come from the callbacks that run metrics (their ``metric_keys``: the size-binned
+    mAP callback's), so a metric's column needs no entry here.
+    """
+    logged = trainer.callback_metrics
+    keys = (key for c in trainer.callbacks for key in getattr(c, "metric_keys", ()))
+    found = {key.name: key for key in keys if f"val/{key.name}" in logged}
+    return tuple(found.values())
+
+
+def format_epoch_line(
+    row: Mapping[str, Any], max_epochs: int | None, keys: Sequence[MetricKey] = ()
+) -> str:
+    """One line of an epoch's val figures, e.g. ``Epoch 3/36: mAP@0.5 0.412, ...``.
+
+    ``keys``: the registered metrics' keys of the row; those with a header follow the rest.
+    """
     total = f"/{max_epochs}" if max_epochs and max_epochs > 0 else ""
 
     def fmt(key: str) -> str:
         value = _number(row.get(key))
         return "-" if math.isnan(value) else f"{value:.4f}"
 
+    extra = "".join(f", {key.header} {fmt(key.name)}" for key in keys if key.header is not None)
     return (
         f"Epoch {int(row['epoch']) + 1}{total}: val mAP@0.5 {fmt(MAP50)}, "
         f"mAP@0.5:0.95 {fmt(MAP)}, small/medium/large {fmt(MAP50_SMALL)}/"
-        f"{fmt(MAP50_MEDIUM)}/{fmt(MAP50_LARGE)}, P {fmt(PRECISION)}, R {fmt(RECALL)}"
+        f"{fmt(MAP50_MEDIUM)}/{fmt(MAP50_LARGE)}, P {fmt(PRECISION)}, R {fmt(RECALL)}{extra}"
     )
 
 
+@CALLBACKS.register("results")
 class ResultsCallback(L.Callback):
     """Writes ``results.csv`` and ``results.png`` after each validation of a fit (global rank 0).
 
@@ -250,7 +273,7 @@ class ResultsCallback(L.Callback):
         if self.plot:
             plot_results(rows, self.dirpath / RESULTS_PNG)
         if self.verbose:
-            line = format_epoch_line(row, trainer.max_epochs)
+            line = format_epoch_line(row, trainer.max_epochs, validated_metric_keys(trainer))
             bar = trainer.progress_bar_callback
             if bar is not None and hasattr(bar, "print"):
                 bar.print(line)
@@ -260,7 +283,8 @@ class ResultsCallback(L.Callback):
     def epoch_row(self, trainer: L.Trainer) -> dict[str, Any]:
         """The row of the current epoch, YOLOv5's columns first (`with_yolov5_columns`).
 
-        ``epoch`` (from 0), losses, figures, ``lr/pg<j>``.
+        ``epoch`` (from 0), losses, figures, ``lr/pg<j>``, the registered metrics' figures
+        (`validated_metric_keys`).
         """
         metrics = trainer.callback_metrics
         row: dict[str, Any] = {"epoch": int(trainer.current_epoch)}
@@ -273,6 +297,8 @@ class ResultsCallback(L.Callback):
         for optimizer in trainer.optimizers:
             for j, group in enumerate(optimizer.param_groups):
                 row[f"lr/pg{j}"] = f"{float(group['lr']):.6g}"
+        for key in validated_metric_keys(trainer):  # logged, so scalar
+            row[key.name] = round(float(metrics[f"val/{key.name}"]), 6)
         return with_yolov5_columns(row)
 
     def state_dict(self) -> dict[str, Any]:

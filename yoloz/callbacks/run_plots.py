@@ -17,12 +17,14 @@ import lightning as L
 import numpy as np
 
 from yoloz.ops import DETECT_CONF_THRES, boxes_to_input
+from yoloz.registry import CALLBACKS
 
 log = logging.getLogger(__name__)
 
 LABELS_PNG = "labels.png"
 
 
+@CALLBACKS.register("labels_plot")
 class LabelsPlot(L.Callback):
     """Writes ``<dirpath>/labels.png`` of the train split at fit start (global rank 0).
 
@@ -105,6 +107,7 @@ def batch_mosaic(
     return mosaic
 
 
+@CALLBACKS.register("train_batch_plot")
 class TrainBatchPlot(L.Callback):
     """Writes ``train_batch0..{num_batches-1}.jpg``: the first batches of a fit, with boxes.
 
@@ -177,6 +180,7 @@ def prediction_rows(preds: Any, meta: Any, width: int, height: int, conf: float)
     return torch.cat(rows) if rows else torch.zeros(0, 7)
 
 
+@CALLBACKS.register("test_batch_plot")
 class TestBatchPlot(L.Callback):
     """Writes ``val_batch{i}_labels.jpg`` and ``val_batch{i}_pred.jpg`` of the first test batches.
 

@@ -1,8 +1,10 @@
 """Evaluation metrics, one file each: size-binned COCO mAP, P/R at best F1, confusion matrix.
 
-`yoloz.metrics.keys` names the size bins and result keys (no imports). The metric classes load
-on first use (PEP 562), so that readers of the key table alone (the report, dataset
-statistics) do not import torchmetrics and the evaluator.
+`yoloz.metrics.keys` names the size bins and result keys (nothing of yoloz or PyTorch
+imported); `yoloz.metrics.base` is the protocol of the metrics registered in
+`yoloz.registry.METRICS`, which the size-binned mAP callback runs beside its own. The metric
+classes load on first use (PEP 562), so that readers of the key table alone (the report,
+dataset statistics) do not import torchmetrics and the evaluator.
 """
 
 from __future__ import annotations

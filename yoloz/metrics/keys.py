@@ -14,13 +14,19 @@ A key is ``<figure>[_<size bin>][_subset][_<frame>]``:
 - ``_input``: binned by size in network-input pixels, where the default frame is the
   original image's (``yoloz.callbacks.SizeBinnedMAPCallback(both_frames=True)``).
 
-This module imports nothing, so light readers (the report, dataset statistics) use it without
-loading the evaluator.
+Besides those built-in keys, a registered metric (`yoloz.metrics.base`) publishes its own as
+`MetricKey` entries (name, meaning, how the test table prints it); ``results.json`` carries them
+under `METRIC_KEYS`, so readers take a plugin metric's keys from the file without importing it.
+
+This module imports nothing of yoloz or PyTorch, so light readers (the report, dataset
+statistics) use it without loading the evaluator.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 #: Side lengths in pixels of the size-bin edges (COCO): small < 32², medium < 96² <= large.
 SIZE_EDGES: tuple[int, ...] = (32, 96)
@@ -105,3 +111,57 @@ def size_bins_text(
     for edge, name in zip(edges, names[1:], strict=True):
         text += f" < {edge}{square} <= {name}"
     return text
+
+
+#: The ``results.json`` entry holding the keys of the registered metrics that ran (by key name).
+METRIC_KEYS = "metric_keys"
+
+
+@dataclass(frozen=True)
+class MetricKey:
+    """A figure a registered metric publishes: its key, its meaning, how the test table prints it.
+
+    Attributes:
+        name: The result key (``boxes_per_image``), logged as ``val/<name>`` / ``test/<name>``.
+        meaning: One line saying what the figure is.
+        header: The column heading of the printed test table (and of the report's tables);
+            None keeps the figure out of the tables (it is still in ``results.json``).
+        digits: Decimals the tables print.
+    """
+
+    name: str
+    meaning: str
+    header: str | None = None
+    digits: int = 3
+
+    def plain(self) -> dict[str, Any]:
+        """The key as JSON-ready values (``results.json`` under `METRIC_KEYS`), name excluded."""
+        return {"meaning": self.meaning, "header": self.header, "digits": self.digits}
+
+    def format(self, value: float | None) -> str:
+        """A value as the tables print it: `digits` decimals, blank when not computed."""
+        return "" if value is None else f"{value:.{self.digits}f}"
+
+
+def metric_keys_from_plain(entries: Mapping[str, Any] | None) -> tuple[MetricKey, ...]:
+    """The `MetricKey` entries of a ``results.json``'s `METRIC_KEYS` mapping, in its order.
+
+    Args:
+        entries: ``{name: {"meaning", "header", "digits"}}`` as `MetricKey.plain` writes it;
+            None or a non-mapping for none (a file written before metrics published keys).
+    """
+    if not isinstance(entries, Mapping):
+        return ()
+    keys = []
+    for name, entry in entries.items():
+        entry = entry if isinstance(entry, Mapping) else {}
+        header = entry.get("header")
+        keys.append(
+            MetricKey(
+                name=str(name),
+                meaning=str(entry.get("meaning", "")),
+                header=None if header is None else str(header),
+                digits=int(entry.get("digits", 3)),
+            )
+        )
+    return tuple(keys)

@@ -3,8 +3,10 @@
 ``yoloz-train`` (after fit) and ``yoloz-test`` write ``results.json`` into their run folder
 (see `yoloz.cli.common.run_test`): the resolved training config under ``config``, every
 metric under ``metrics``, the batch-1 latency figures under ``latency``, and ``params``,
-``gflops``, ``img_size``. A Hydra multirun puts one such folder per job under
-``multirun/DATE/TIME/N``; the study tool copies finished runs to ``reports/<study>/runs/<job>``.
+``gflops``, ``img_size``, and what the registered metrics that ran publish about their keys
+under ``metric_keys`` (their figures are read beside the built-in ones). A Hydra multirun puts
+one such folder per job under ``multirun/DATE/TIME/N``; the study tool copies finished runs to
+``reports/<study>/runs/<job>``.
 """
 
 from __future__ import annotations
@@ -27,7 +29,10 @@ from yoloz.metrics.keys import (
     MAP50_SMALL,
     MAP50_SMALL_SUBSET,
     MAP50_SUBSET,
+    MetricKey,
+    metric_keys_from_plain,
 )
+from yoloz.metrics.keys import METRIC_KEYS as PUBLISHED_KEYS_ENTRY
 from yoloz.provenance import training_fingerprint
 
 RESULTS_FILE = "results.json"
@@ -87,7 +92,7 @@ class Run:
         config: The resolved training config (empty when the file has none).
         lr0: ``config.hyp.lr0``, None when absent.
         values: Every figure of :data:`VALUE_KEYS` as a float, NaN when missing (COCO's -1,
-            "no objects in this bin", is missing too).
+            "no objects in this bin", is missing too), then those of `metric_keys`.
         variant: The variant name (set by `yoloz.report.variants.name_runs`).
         scale: The scale letter (``n`` .. ``x``, ``?`` for non-standard multiples).
         fingerprint: The training fingerprint (`yoloz.provenance.training_fingerprint`): from
@@ -104,6 +109,8 @@ class Run:
             replaced by those it trained with (``anchors.yaml``), so a variant whose fitted
             anchors equal another's auto-anchored ones pools with it ("" without a config).
         subset_names: The class subset of the ``*_subset`` figures (e.g. yellow, blue).
+        metric_keys: The keys the run's registered metrics published (``metric_keys`` of its
+            ``results.json``), whose figures `values` holds after the built-in ones.
     """
 
     path: Path
@@ -120,6 +127,7 @@ class Run:
     latency_source: str = ""
     pool_key: str = ""
     subset_names: tuple[str, ...] = ()
+    metric_keys: tuple[MetricKey, ...] = ()
 
     @property
     def has_subset(self) -> bool:
@@ -286,6 +294,11 @@ def read_run(path: Path, root: Path | None = None) -> Run:
     if missing:
         raise ReportError(f"{path}: metric {missing[0]!r} missing")
     values = {key: _number(metrics.get(key)) for key in METRIC_KEYS}
+    published = tuple(
+        key
+        for key in metric_keys_from_plain(results.get(PUBLISHED_KEYS_ENTRY))
+        if key.name not in VALUE_KEYS
+    )
     img_size = results.get("img_size", config.get("img_size"))
     latency, retimed = _latency_record(path, results)
     values.update(
@@ -311,7 +324,10 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         model=model,
         config=config,
         lr0=None if math.isnan(lr0) else lr0,
-        values={key: values[key] for key in VALUE_KEYS},
+        values={
+            **{key: values[key] for key in VALUE_KEYS},
+            **{key.name: _number(metrics.get(key.name)) for key in published},
+        },
         fingerprint=origin.get("fingerprint") or training_fingerprint(config) or "",
         commit=code_label(origin.get("code")),
         latency_under_load=latency.get("under_load") is True,
@@ -320,6 +336,7 @@ def read_run(path: Path, root: Path | None = None) -> Run:
         ),
         pool_key=pool_key(config, path.parent / ANCHORS_FILE),
         subset_names=tuple(str(n) for n in subset) if isinstance(subset, list) else (),
+        metric_keys=published,
     )
 
 

@@ -1,6 +1,7 @@
 """Aggregates runs per variant and scale, and writes the report's tables and CSV files.
 
-- ``results.csv``: one row per run (:data:`RESULTS_COLUMNS`).
+- ``results.csv``: one row per run (:data:`RESULTS_COLUMNS`, the keys the runs' registered
+  metrics published after the numeric columns, `published_keys`).
 - ``summary.csv``: one row per (variant, scale): ``n``, then ``<column>_mean`` and
   ``<column>_std`` of every numeric column of ``results.csv``.
 - ``report.md``: per setting (scale and training image size), each variant's mean ± std (std
@@ -39,6 +40,7 @@ from yoloz.metrics.keys import (
     MAP50_SMALL_SUBSET,
     MAP50_SUBSET,
     SIZE_BINS,
+    MetricKey,
     result_key,
     size_bins_text,
 )
@@ -142,7 +144,20 @@ class Row:
 
     def count(self, key: str) -> int:
         """Number of runs that have the figure ``key``."""
-        return sum(not math.isnan(run.values[key]) for run in self.runs)
+        return sum(not math.isnan(run.values.get(key, math.nan)) for run in self.runs)
+
+
+def published_keys(runs: Sequence[Run]) -> tuple[MetricKey, ...]:
+    """The keys the runs' registered metrics published, in the order first seen (by name)."""
+    found: dict[str, MetricKey] = {}
+    for run in runs:
+        for key in run.metric_keys:
+            found.setdefault(key.name, key)
+    return tuple(found.values())
+
+
+def _runs_of(rows: Sequence[Row]) -> list[Run]:
+    return [run for row in rows for run in row.runs]
 
 
 def _row_key(variant: str, scale: str, img_size: int) -> tuple[int, str, int, bool, str]:
@@ -178,8 +193,10 @@ def aggregate(runs: Sequence[Run]) -> list[Row]:
     rows = []
     for (variant, scale, size), members in groups.items():
         row = Row(variant=variant, scale=scale, runs=members, img_size=size)
-        for key in members[0].values:
-            values = [m.values[key] for m in members if not math.isnan(m.values[key])]
+        names = dict.fromkeys(key for member in members for key in member.values)
+        for key in names:
+            found = (m.values.get(key, math.nan) for m in members)
+            values = [value for value in found if not math.isnan(value)]
             row.mean[key] = statistics.fmean(values) if values else math.nan
             row.std[key] = statistics.stdev(values) if len(values) > 1 else math.nan
         rows.append(row)
@@ -298,12 +315,17 @@ def _csv_text(header: Sequence[str], rows: Sequence[Sequence]) -> str:
 
 
 def results_csv(runs: Sequence[Run]) -> str:
-    """The per-run CSV text: :data:`RESULTS_COLUMNS`, one row per run in report order."""
+    """The per-run CSV text: :data:`RESULTS_COLUMNS`, one row per run in report order.
+
+    The keys of the runs' registered metrics (`published_keys`) follow the numeric columns.
+    """
+    numeric = (*NUMERIC_COLUMNS, *(key.name for key in published_keys(runs)))
+    header = ("variant", "scale", *numeric, *RESULTS_COLUMNS[2 + len(NUMERIC_COLUMNS) :])
     records = [
         [
             run.variant,
             run.scale,
-            *(run.values[c] for c in NUMERIC_COLUMNS),
+            *(run.values.get(c, math.nan) for c in numeric),
             run.latency_source,
             run.fingerprint,
             run.commit,
@@ -311,24 +333,26 @@ def results_csv(runs: Sequence[Run]) -> str:
         ]
         for run in sort_runs(runs)
     ]
-    return _csv_text(RESULTS_COLUMNS, records)
+    return _csv_text(header, records)
 
 
 def summary_csv(rows: Sequence[Row]) -> str:
     """The per-(variant, scale) CSV text: ``n`` and mean and std of every numeric column.
 
     ``latency_source`` ends each record: ``in-run`` latencies were timed inside each run's
-    test, on a machine shared with whatever else ran; ``retimed`` ones all together.
+    test, on a machine shared with whatever else ran; ``retimed`` ones all together. The keys
+    of the runs' registered metrics (`published_keys`) follow the numeric columns.
     """
+    numeric = (*NUMERIC_COLUMNS, *(key.name for key in published_keys(_runs_of(rows))))
     header = ["variant", "scale", "img_size", "n"]
-    for column in NUMERIC_COLUMNS:
+    for column in numeric:
         header += [f"{column}_mean", f"{column}_std"]
     header.append("latency_source")
     records = []
     for row in rows:
         record: list = [row.variant, row.scale, row.img_size, row.n]
-        for column in NUMERIC_COLUMNS:
-            record += [row.mean[column], row.std[column]]
+        for column in numeric:
+            record += [row.mean.get(column, math.nan), row.std.get(column, math.nan)]
         records.append([*record, row.latency_source])
     return _csv_text(header, records)
 
@@ -338,9 +362,10 @@ def _fmt(value: float, digits: int) -> str:
 
 
 def _fmt_mean(row: Row, key: str, digits: int) -> str:
-    text = _fmt(row.mean[key], digits)
-    if not math.isnan(row.std[key]):
-        text += f" ± {row.std[key]:.{digits}f}"
+    mean, std = row.mean.get(key, math.nan), row.std.get(key, math.nan)
+    text = _fmt(mean, digits)
+    if not math.isnan(std):
+        text += f" ± {std:.{digits}f}"
     return text
 
 
@@ -381,10 +406,16 @@ def _distinct(rows: Sequence[Row], key: str) -> str:
 
 
 def scale_table(rows: Sequence[Row], compared: Sequence[str] = COMPARED) -> str:
-    """The report table of one setting's rows (see the module docstring)."""
+    """The report table of one setting's rows (see the module docstring).
+
+    The keys with a header that the runs' registered metrics published follow the built-in
+    figures, printed with their digits.
+    """
     base = baselines(rows).get(rows[0].setting) if rows else None
+    extra = [key for key in published_keys(_runs_of(rows)) if key.header is not None]
     header = ["variant", "n"]
     header += [LABELS[k] for k in SCALE_TABLE_METRICS]
+    header += [str(key.header) for key in extra]
     header += [LABELS[LATENCY_INFERENCE], "params M", "GFLOPs"]
     for key in compared:
         header += [f"Δ {LABELS[key]} (Welch t)", f"{LABELS[key]} vs noise"]
@@ -392,6 +423,7 @@ def scale_table(rows: Sequence[Row], compared: Sequence[str] = COMPARED) -> str:
     for row in rows:
         cells = [row.variant, str(row.n)]
         cells += [_fmt_mean(row, k, 4) for k in SCALE_TABLE_METRICS]
+        cells += [_fmt_mean(row, key.name, key.digits) for key in extra]
         cells += [_fmt_latency(row, 1), _fmt_params(row), _fmt_gflops(row)]
         for key in compared:
             cells += [

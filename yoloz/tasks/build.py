@@ -2,7 +2,8 @@
 
 Hydra's ``_target_`` instantiation is reserved for Lightning-level objects (trainer, data module,
 callbacks, loggers); a failure becomes one `ConfigError` line naming the object, or the user error
-that caused it.
+that caused it. A callback may also be named by ``name:`` in `yoloz.registry.CALLBACKS` (a
+plugin's ``@CALLBACKS.register("mine")``), its other keys the arguments.
 """
 
 from __future__ import annotations
@@ -21,24 +22,54 @@ from yoloz.checkpoint import to_plain
 from yoloz.errors import USER_ERRORS, ConfigError
 from yoloz.models import init_from, size_divisibility
 from yoloz.module import YoloZModule
+from yoloz.registry import Registry
 
 log = logging.getLogger(__name__)
 
 
-def instantiate_group(node: Any) -> list[Any]:
-    """Instantiates every ``_target_`` entry of a callbacks/logger group node."""
+def instantiate_group(node: Any, registry: Registry | None = None) -> list[Any]:
+    """Instantiates every entry of a callbacks/logger group node, in its order.
+
+    Args:
+        node: ``{entry: {_target_: ..., **arguments}}``; with ``registry``, an entry may name a
+            registered class instead (``{name: mine, **arguments}``). Other entries (comments,
+            values) are skipped.
+        registry: The registry of ``name:`` entries (`yoloz.registry.CALLBACKS`); None: only
+            ``_target_`` entries.
+
+    Raises:
+        ConfigError: If an entry cannot be built (naming it and the cause).
+        RegistryError: For an unknown ``name:`` (with the close matches).
+    """
     if node is None:
         return []
     objects = []
     for name, entry in node.items():
-        if isinstance(entry, Mapping | DictConfig) and "_target_" in entry:
+        if not isinstance(entry, Mapping | DictConfig):
+            continue
+        if "_target_" in entry:
             try:
                 objects.append(hydra.utils.instantiate(entry))
             except hydra.errors.InstantiationException as exc:
                 raise ConfigError(
                     f"cannot build {name!r} ({entry['_target_']}): {_cause(exc)}"
                 ) from None
+        elif registry is not None and "name" in entry:
+            objects.append(_build_registered(registry, str(name), to_plain(entry)))
     return objects
+
+
+def _build_registered(registry: Registry, entry: str, arguments: dict[str, Any]) -> Any:
+    """Builds ``arguments["name"]`` of ``registry`` with the other arguments."""
+    name = str(arguments.pop("name"))
+    component = registry.get(name)
+    try:
+        return component(**arguments)
+    except TypeError as exc:
+        raise ConfigError(
+            f"cannot build {entry!r} ({registry.kind} {name}, {registry.owner(name)}): "
+            f"{_cause(exc)}"
+        ) from None
 
 
 def runs_on_cpu(trainer_cfg: Mapping[str, Any]) -> bool:

@@ -31,11 +31,13 @@ from yoloz.config import required
 from yoloz.errors import ConfigError
 from yoloz.export.runtime import RuntimeModule, is_runtime, load_runtime
 from yoloz.loading import load_module
+from yoloz.metrics.keys import METRIC_KEYS
 from yoloz.models import check_img_size, model_summary
 from yoloz.outputs import METRICS_FILE, PREDICTIONS_FILE, RESULTS_FILE, to_plain_json
 from yoloz.provenance import provenance
+from yoloz.registry import CALLBACKS
 from yoloz.slicing import slice_options
-from yoloz.tasks.build import build_datamodule, trainer_kwargs
+from yoloz.tasks.build import build_datamodule, instantiate_group, trainer_kwargs
 
 log = logging.getLogger(__name__)
 
@@ -43,15 +45,21 @@ log = logging.getLogger(__name__)
 RUN_CONFIG = "config.yaml"
 
 
-def default_test_callbacks(module: Any, out_dir: str | os.PathLike | None = None) -> list[Any]:
+def default_test_callbacks(
+    module: Any,
+    out_dir: str | os.PathLike | None = None,
+    metrics: Sequence[str] | None = None,
+) -> list[Any]:
     """The size-binned mAP (table, plots in ``out_dir``) and batch-1 latency callbacks.
 
     With ``out_dir``, also `~yoloz.callbacks.TestBatchPlot`: the first three test batches'
     ``val_batch*_labels.jpg`` / ``val_batch*_pred.jpg``. The study's class subset (yellow and
-    blue) is reported when the dataset has both classes.
+    blue) is reported when the dataset has both classes; ``metrics`` names the registered
+    metrics the mAP callback runs beside its own.
     """
     subset = default_class_subset(list(module.hparams.class_names))
-    callbacks = [SizeBinnedMAPCallback(class_subset=subset, plot_dir=out_dir), LatencyCallback()]
+    map_callback = SizeBinnedMAPCallback(class_subset=subset, plot_dir=out_dir, metrics=metrics)
+    callbacks = [map_callback, LatencyCallback()]
     if out_dir is not None:
         callbacks.append(TestBatchPlot(out_dir))
     return callbacks
@@ -66,6 +74,7 @@ def run_test(
     callbacks: Sequence[Any] | None = None,
     loggers: Sequence[Any] | bool = False,
     training_config: Mapping[str, Any] | None = None,
+    metrics: Sequence[str] | None = None,
 ) -> dict[str, Any]:
     """Tests ``module`` on the test split and writes ``results.json``; shared by the commands.
 
@@ -86,11 +95,14 @@ def run_test(
         loggers: Loggers for the test Trainer (False: none).
         training_config: The resolved config the model was trained with (its fingerprint goes
             into ``provenance``); None when unknown.
+        metrics: Registered metrics of the default mAP callback (a given one has its own).
 
     Returns:
         The results written to ``results.json``: ``model``, ``params``, ``gflops``,
         ``img_size``, ``device``, ``precision``, ``class_names``, ``metrics`` (every key of
-        the size-binned mAP, ``per_class``, the test losses), ``latency`` (the latency
+        the size-binned mAP and of the registered metrics that ran, ``per_class``, the test
+        losses), ``metric_keys`` (what those metrics publish about their keys: meaning,
+        table header, digits; `yoloz.metrics.keys.MetricKey`), ``latency`` (the latency
         callback's figures), ``latency_ms`` (median batch-1 total), ``model_config``,
         ``config``, ``provenance`` (`yoloz.provenance.provenance`: code version and commit,
         library versions, the training fingerprint and seed).
@@ -99,7 +111,7 @@ def run_test(
     given = list(callbacks or [])
     chosen = [
         c
-        for c in default_test_callbacks(module, out)
+        for c in default_test_callbacks(module, out, metrics)
         if not any(isinstance(g, type(c)) for g in given)
     ] + given
     kwargs = trainer_kwargs(trainer_cfg)
@@ -136,6 +148,7 @@ def run_test(
         "class_names": list(module.hparams.class_names),
         "class_subset": _subset_names(map_cb.class_subset, module.hparams.class_names),
         "metrics": metrics,
+        METRIC_KEYS: map_cb.published_keys(),
         "latency": latency,
         "latency_ms": latency.get("latency_ms"),
         "model_config": to_plain_json(dict(module.hparams.model)),
@@ -307,6 +320,7 @@ def prepare_test(cfg: DictConfig) -> TestSetup:
         plot_dir=out_dir if cfg.plots else None,
         confusion_conf=float(cfg.confusion_conf),
         confusion_iou=float(cfg.confusion_iou),
+        metrics=to_plain(cfg.get("metrics")),
     )
     return TestSetup(
         module, ckpt, eval_cfg, img_size, subset, node, origin, datamodule, out_dir, map_callback
@@ -321,6 +335,10 @@ def finish_test(
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Tests ``tested`` with the setup's data and callbacks, writes every file, prints a line.
+
+    The callbacks: the setup's mAP callback, the latency callback, the test files and batch
+    plots, then those of the config's ``callbacks`` node (`instantiate_group`: ``_target_``
+    entries, or ``name:`` of `yoloz.registry.CALLBACKS`), in its order.
 
     Args:
         cfg: The composed ``conf/test.yaml``.
@@ -348,7 +366,13 @@ def finish_test(
         cfg.trainer,
         out_dir,
         config=resolved,
-        callbacks=[setup.map_callback, latency_callback, outputs, batch_plot],
+        callbacks=[
+            setup.map_callback,
+            latency_callback,
+            outputs,
+            batch_plot,
+            *instantiate_group(cfg.get("callbacks"), CALLBACKS),
+        ],
         training_config=run_config_of(setup.ckpt),
     )
     results.update(extra or {})

@@ -32,6 +32,7 @@ from yoloz.errors import CheckpointError, ConfigError
 from yoloz.module import YoloZModule
 from yoloz.plugins import CONFIG_KEY as PLUGINS_KEY
 from yoloz.plugins import import_plugins
+from yoloz.registry import CALLBACKS
 from yoloz.tasks.build import (
     best_checkpoint,
     build_datamodule,
@@ -214,7 +215,7 @@ def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -
     summary enabled and none configured, `DetectorSummary` (Lightning rejects a summary
     callback under ``trainer.enable_model_summary=false``).
     """
-    callbacks = instantiate_group(cfg.get("callbacks"))
+    callbacks = instantiate_group(cfg.get("callbacks"), CALLBACKS)
     periodic = period_checkpoint(out_dir, int(cfg.get("save_period", -1)))
     callbacks += [periodic] if periodic is not None else []
     callbacks.append(RunFolderCallback(out_dir, resolved))
@@ -251,8 +252,8 @@ def test_after_fit(
     """Tests a trained module as the train command does after fit; writes ``results.json``.
 
     The test split of ``datamodule``, the run's trainer and latency settings
-    (`after_fit_test_settings`), the run's config as both the results' config and the training
-    config of their provenance.
+    (`after_fit_test_settings`), the registered metrics of ``metrics:``, the run's config as
+    both the results' config and the training config of their provenance.
 
     Returns:
         The results written to ``out_dir/results.json`` (`yoloz.tasks.test.run_test`).
@@ -272,6 +273,7 @@ def test_after_fit(
         config=resolved,
         callbacks=[latency],
         training_config=resolved,
+        metrics=cfg.get("metrics"),
     )
 
 

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from yoloz.host import HostLoad, cpu_model
 from yoloz.models.summary import count_gflops
 from yoloz.ops import non_max_suppression
+from yoloz.registry import CALLBACKS
 from yoloz.settings import EVAL, NMSSettings
 
 
@@ -50,6 +51,7 @@ PHASES = ("preprocess", "inference", "nms", "total")
 LOGGED_FIGURES = ("fps", "params", "gflops")
 
 
+@CALLBACKS.register("latency")
 class LatencyCallback(L.Callback):
     """Times pre-processing, inference and NMS of single images, as the study does.
 

@@ -35,7 +35,7 @@ from yoloz.data.augment import letterbox
 from yoloz.data.dataset import collate, to_chw_rgb
 from yoloz.detections import Detections, first_parameter, predict_batch
 from yoloz.errors import ConfigError
-from yoloz.export.formats import ALL_BACKENDS, MODEL_SUFFIXES
+from yoloz.export.formats import all_backends, model_suffixes
 from yoloz.export.metadata import METADATA_FILE
 from yoloz.export.runtime import load_runtime
 from yoloz.loading import load_for_inference, resolve_device
@@ -101,8 +101,9 @@ class Predictor:
         slice: Sliced inference (`yoloz.slicing`): a `~yoloz.slicing.SliceOptions`, a mapping
             of its fields, or True for its defaults (640 px tiles, overlap 0.2, plus the whole
             image); None or False runs each image whole.
-        backend: For a path: ``torch`` (a ``.ckpt``), or ``onnxruntime``, ``openvino``,
-            ``torchscript``, ``tensorrt`` for a ``yoloz-export`` folder or model file
+        backend: For a path: ``torch`` (a ``.ckpt``), or a runtime backend (``onnxruntime``,
+            ``openvino``, ``torchscript``, ``tensorrt``, a plugin's; `yoloz.export.BACKENDS`)
+            for a ``yoloz-export`` folder or model file
             (`yoloz.runtime.load_runtime`; None picks by the path: a checkpoint runs in torch,
             an export in its format's runtime).
 
@@ -308,12 +309,13 @@ def uses_runtime(path: str | os.PathLike, backend: str | None) -> bool:
     Raises:
         ConfigError: For an unknown backend name.
     """
-    if backend not in (None, "", "auto") and backend not in ALL_BACKENDS:
-        raise ConfigError(f"unknown backend {backend!r}; one of {', '.join(ALL_BACKENDS)}")
+    backends = all_backends()
+    if backend not in (None, "", "auto") and backend not in backends:
+        raise ConfigError(f"unknown backend {backend!r}; one of {', '.join(backends)}")
     if backend not in (None, "", "auto"):
         return backend != "torch"
     candidate = Path(path).expanduser()
-    return (candidate / METADATA_FILE).is_file() or candidate.suffix in MODEL_SUFFIXES | {".yaml"}
+    return (candidate / METADATA_FILE).is_file() or candidate.suffix in model_suffixes() | {".yaml"}
 
 
 def input_multiple(model: Any, config: Mapping[str, Any] | None = None) -> int:

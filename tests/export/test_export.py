@@ -304,16 +304,43 @@ def test_import_yoloz_reaches_the_export_function(tmp_path):
 
 
 def test_one_table_names_every_format_and_backend():
-    from yoloz.export.formats import ALL_BACKENDS, BACKENDS, FORMATS, MODEL_SUFFIXES
-    from yoloz.export.runtime import RUNTIMES
+    from yoloz.export.formats import BACKENDS, FORMATS, all_backends, model_suffixes
+    from yoloz.export.runtime import RuntimeModel, runtime_class
 
-    assert set(RUNTIMES) == set(BACKENDS) and ("torch", *BACKENDS) == ALL_BACKENDS
+    assert ("torch", *BACKENDS) == all_backends()
+    for name, backend in BACKENDS.items():
+        cls = runtime_class(name)
+        assert issubclass(cls, RuntimeModel) and cls.backend == name
+        assert all(f in FORMATS for f in backend.formats)
     for name, fmt in FORMATS.items():
         assert fmt.name == name and name in BACKENDS[fmt.backend].formats
+        assert callable(fmt.write) and FORMATS.owner(name) == "yoloz.export.formats"
     assert len({f.model_file for f in FORMATS.values()}) == len(FORMATS)
-    assert {".onnx", ".torchscript", ".xml", ".engine"} == MODEL_SUFFIXES
-    for backend in BACKENDS.values():
-        assert all(f in FORMATS for f in backend.formats)
+    assert {".onnx", ".torchscript", ".xml", ".engine"} == model_suffixes()
+    assert [n for n, f in FORMATS.items() if f.int8] == ["onnx", "openvino"]
+    assert [n for n, f in FORMATS.items() if f.via_onnx] == ["openvino", "tensorrt"]
+    assert {n: f.half for n, f in FORMATS.items()} == {
+        "onnx": "cuda",
+        "torchscript": "cuda",
+        "openvino": "weights",
+        "tensorrt": "cuda",
+    }
+    assert {n: f.extra for n, f in FORMATS.items()} == {
+        "onnx": "onnx",
+        "torchscript": "",
+        "openvino": "openvino",
+        "tensorrt": "",
+    }
+
+
+def test_the_exporter_has_no_per_format_branch():
+    from pathlib import Path
+
+    import yoloz.export.exporter as exporter
+
+    source = Path(exporter.__file__).read_text()
+    for name in ("onnx", "torchscript", "openvino", "tensorrt"):
+        assert f'== "{name}"' not in source and f'!= "{name}"' not in source, name
 
 
 def test_the_default_export_is_dynamic_and_in_graph_nms_fixes_the_shape(tmp_path):

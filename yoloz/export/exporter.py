@@ -1,4 +1,4 @@
-"""Export of trained (or untrained preset) detectors to ONNX, TorchScript, OpenVINO, TensorRT.
+"""Export of trained (or untrained preset) detectors to a runtime format (ONNX, TorchScript, ...).
 
 ``yoloz-export`` runs `export`; in Python::
 
@@ -13,7 +13,8 @@ The graph maps float ``[B, 3, H, W]`` in 0..1 to the decoded ``[B, N, 5 + nc]`` 
 model. Each export is a folder with the model file(s) and ``metadata.yaml``
 (`yoloz.export.metadata`), and is checked after writing: the runtime's outputs on a few real
 images are compared with PyTorch's, and the export fails above a tolerance
-(`yoloz.export.checking`). What each format offers comes from `yoloz.export.formats.FORMATS`.
+(`yoloz.export.checking`). What each format offers, and its writer, come from its row of
+`yoloz.export.formats.FORMATS` (a plugin's rows included): this module has no per-format code.
 
 ``int8=true`` quantises statically on ``calib_images`` training images of ``calib``: an ONNX
 export with ONNX Runtime's QDQ post-training quantisation (per-channel int8 weights, uint8
@@ -41,16 +42,19 @@ from torch import nn
 from yoloz.classes import CONE_CLASSES
 from yoloz.errors import ConfigError
 from yoloz.export.checking import calibration_images, check_images, self_check
-from yoloz.export.formats import FORMATS
+from yoloz.export.formats import (
+    BACKENDS,
+    FORMATS,
+    HALF_NONE,
+    HALF_ON_CUDA,
+    INTERMEDIATE_ONNX,
+    Format,
+    WriteRequest,
+    get_format,
+    plugin_of,
+)
 from yoloz.export.metadata import METADATA_FILE, file_sha256, write_metadata
 from yoloz.export.nms import GraphNMS
-from yoloz.export.quantize import quantize_onnx, quantize_openvino
-from yoloz.export.writers import (
-    write_onnx,
-    write_openvino,
-    write_tensorrt,
-    write_torchscript,
-)
 from yoloz.loading import load_for_inference
 from yoloz.models import build_model, build_model_from_config, list_models, model_summary
 from yoloz.ops import (
@@ -130,7 +134,8 @@ def export(
         model: A preset name (``yoloz_s``, ...) or a model config instead of a checkpoint
             (random weights, for benchmarking runtimes), or a `~yoloz.models.Detector`
             (exported as it is, fused; a copy, the given model is left unchanged).
-        format: ``onnx``, ``torchscript``, ``openvino`` or ``tensorrt`` (CUDA and TensorRT).
+        format: A row of `yoloz.export.formats.FORMATS`: ``onnx``, ``torchscript``,
+            ``openvino``, ``tensorrt`` (CUDA and TensorRT), or a plugin's.
         img_size: Input long side (square input), or ``[H, W]``; default the checkpoint's
             training image size (640 for a preset). Multiples of the model's
             ``size_divisibility``.
@@ -139,8 +144,9 @@ def export(
             the export letterboxes as the checkpoint does and gives its results. None (the
             default): dynamic, except with ``nms`` (a fixed batch). A fixed shape (False)
             letterboxes every image into it: detections drift from the checkpoint's.
-        half: fp16 (onnx/torchscript/tensorrt on a CUDA device; openvino stores fp16 weights).
-        simplify: Run onnxslim on the ONNX graph (onnx, openvino, tensorrt).
+        half: fp16, as the format's row says (onnx/torchscript/tensorrt trace in fp16 on a
+            CUDA device; openvino stores fp16 weights).
+        simplify: Run onnxslim on the ONNX graph (onnx and the formats written through ONNX).
         nms: NMS inside the graph (`yoloz.export.nms.GraphNMS`): the graph returns
             ``[B, max_det, 6]`` detections (x1, y1, x2, y2, score, class; zero rows after the
             last) for a runtime of its own; yoloz's commands take the default decoded
@@ -148,7 +154,8 @@ def export(
             a fixed batch (``dynamic=false``).
         out: The export folder (default: beside the checkpoint, ``<stem>_<format>[_int8]``;
             ``runs/export/<preset>_<format>[_int8]`` for a preset).
-        int8: Static int8 quantisation (onnx and openvino), calibrated on ``calib``.
+        int8: Static int8 quantisation (the formats with a quantiser: onnx and openvino),
+            calibrated on ``calib``.
         calib: ``data.yaml`` (its train split), an image folder, or ``synthetic`` (the
             synthetic cones).
         calib_images: Calibration images (the first of the sorted list).
@@ -167,44 +174,47 @@ def export(
         ConfigError: For a bad option, a missing runtime package, or a failed self-check.
         CheckpointError: If ``ckpt`` is not a yoloz checkpoint.
     """
-    dynamic = (not nms) if dynamic is None else bool(dynamic)
-    fmt = _check_format(format, int8, half, nms, device, dynamic, batch)
+    row = get_format(format)
+    dynamic = (row.dynamic and not nms) if dynamic is None else bool(dynamic)
+    _check_options(row, int8, half, nms, device, dynamic, batch)
     if int8 and calib is None:  # before the model is loaded: the error comes at once
         raise ConfigError("int8=true needs calib=data.yaml (or an image folder, or synthetic)")
     source = _load_source(ckpt, model, num_classes)
     shape = _input_shape(img_size or source.img_size, source.model, batch)
-    folder = _export_folder(out, source, fmt, int8, overwrite)
+    folder = _export_folder(out, source, row.name, int8, overwrite)
     target = torch.device(device)
-    net = _prepare(source.model, target, half and fmt != "openvino")
+    traced_in_half = half and row.half == HALF_ON_CUDA
+    net = _prepare(source.model, target, traced_in_half)
     nms_settings = None
     if nms:
         nms_settings = {"conf_thres": conf_thres, "iou_thres": iou_thres, "max_det": max_det}
         net = GraphNMS(net, **nms_settings).eval()
-    dtype = torch.float16 if half and fmt != "openvino" else torch.float32
+    dtype = torch.float16 if traced_in_half else torch.float32
     example = torch.full((batch, 3, *shape), 0.5, device=target, dtype=dtype)
-    model_path = folder / FORMATS[fmt].model_file
-    onnx_path = folder / FORMATS["onnx"].model_file
-    calibration: dict[str, Any] | None = None
-    if fmt == "torchscript":
-        write_torchscript(net, example, model_path)
-    else:
-        write_onnx(net, example, onnx_path, dynamic, simplify=simplify)
-        if int8:
-            images = calibration_images(calib, calib_images, shape, source.model, dynamic)
-            if fmt == "openvino":
-                calibration = quantize_openvino(onnx_path, model_path, images)
-            else:
-                calibration = quantize_onnx(onnx_path, onnx_path, images)
-            calibration["source"] = str(calib)
-        if fmt == "openvino":
-            if not int8:
-                write_openvino(onnx_path, model_path, half)
-            onnx_path.unlink()
-        elif fmt == "tensorrt":
-            write_tensorrt(onnx_path, model_path, example, dynamic, half)
-            onnx_path.unlink()
+    model_path = folder / row.model_file
+    request = WriteRequest(
+        format=row,
+        model=net,
+        example=example,
+        path=model_path,
+        dynamic=dynamic,
+        half=half,
+        simplify=simplify,
+        calibration=(
+            calibration_images(calib, calib_images, shape, source.model, dynamic) if int8 else None
+        ),
+        onnx_path=folder / INTERMEDIATE_ONNX if row.via_onnx else None,
+    )
+    calibration = row.write(request)
+    if request.onnx_path is not None:
+        request.onnx_path.unlink(missing_ok=True)
+    if calibration is not None:
+        calibration["source"] = str(calib)
+    fmt = row.name
     precision = "int8" if int8 else ("fp16" if half else "fp32")
     metadata = _metadata(source, fmt, model_path, shape, batch, dynamic, precision, calibration)
+    if plugin_of(fmt) is not None:  # loading it without the plugin names the module to install
+        metadata["plugin"] = plugin_of(fmt)
     if nms_settings is not None:
         metadata.update(
             nms=True,
@@ -229,31 +239,41 @@ def export(
 # ----------------------------------------------------------------------- options and input
 
 
-def _check_format(
-    fmt: str, int8: bool, half: bool, nms: bool, device: str, dynamic: bool, batch: int
-) -> str:
-    """Validates the format and the options that depend on it."""
-    fmt = str(fmt).lower()
-    if fmt not in FORMATS:
-        raise ConfigError(f"unknown format {fmt!r}; one of {', '.join(FORMATS)}")
-    offered = FORMATS[fmt]
+def _check_options(
+    row: Format, int8: bool, half: bool, nms: bool, device: str, dynamic: bool, batch: int
+) -> None:
+    """Validates the options that depend on the format's row.
+
+    Raises:
+        ConfigError: For an option the format does not offer, or a bad combination.
+    """
+    fmt = row.name
+    if row.backend not in BACKENDS:
+        raise ConfigError(
+            f"format={fmt} is run by backend {row.backend!r}, which is not registered; one of "
+            f"{', '.join(BACKENDS)}"
+        )
     if nms and dynamic:
         raise ConfigError("nms=true needs a fixed batch: export it with dynamic=false")
+    if dynamic and not row.dynamic:
+        raise ConfigError(f"format={fmt} has a fixed input shape: export it with dynamic=false")
     if nms and int8:
         raise ConfigError("choose nms=true or int8=true: int8 exports return decoded candidates")
-    if int8 and not offered.int8:
+    if int8 and not row.int8:
         with_int8 = " or ".join(f.name for f in FORMATS.values() if f.int8)
         raise ConfigError(f"int8=true works for format={with_int8}, not {fmt}")
     if int8 and half:
         raise ConfigError("choose int8=true or half=true, not both")
+    if half and row.half == HALF_NONE:
+        with_half = " or ".join(f.name for f in FORMATS.values() if f.half != HALF_NONE)
+        raise ConfigError(f"half=true works for format={with_half}, not {fmt}")
     on_cuda = str(device).startswith("cuda")
-    if half and offered.half_needs_cuda and not on_cuda:
+    if half and row.half == HALF_ON_CUDA and not on_cuda:
         raise ConfigError(f"half=true for format={fmt} needs device=cuda (fp16 runs on GPUs)")
     if on_cuda and not torch.cuda.is_available():
         raise ConfigError(f"device={device} asked for, but CUDA is not available here")
     if int(batch) < 1:
         raise ConfigError(f"batch must be >= 1, got {batch}")
-    return fmt
 
 
 def _load_source(

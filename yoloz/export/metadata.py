@@ -2,7 +2,7 @@
 
 Every export folder holds the model file(s) and this file::
 
-    format: onnx                 # onnx | torchscript | openvino | tensorrt
+    format: onnx                 # a row of yoloz.export.formats.FORMATS
     model_file: model.onnx       # relative to the folder
     model: yoloz_s               # preset name
     class_names: [yellow, blue, orange, large_orange]
@@ -22,8 +22,11 @@ Every export folder holds the model file(s) and this file::
     params: 7012345
     gflops: 15.9
     versions: {yoloz: 0.1.0, torch: 2.14.1, onnx: ...}
+    plugin: mylab.fmt            # only for a plugin's format: the module that registers it
 
-It is read with ``yaml.safe_load`` only.
+It is read with ``yaml.safe_load`` only, and its ``format`` must name a registered row: a
+plugin's format is known once its module is imported (``plugins: [mylab.fmt]`` or an entry
+point); reading the file never imports what it names.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ import yaml
 
 from yoloz.checkpoint import to_plain
 from yoloz.errors import ConfigError
-from yoloz.export.formats import ALL_BACKENDS, BACKENDS, FORMATS
+from yoloz.export.formats import BACKENDS, FORMATS, all_backends
 
 #: The metadata file of an export folder.
 METADATA_FILE = "metadata.yaml"
@@ -120,9 +123,7 @@ def read_metadata(model_file: str | os.PathLike) -> tuple[dict[str, Any], Path]:
     if missing:
         raise ConfigError(f"{meta_path}: missing {', '.join(missing)} (not a yoloz export?)")
     if metadata["format"] not in FORMATS:
-        raise ConfigError(
-            f"{meta_path}: unknown format {metadata['format']!r}; one of {', '.join(FORMATS)}"
-        )
+        raise ConfigError(_unknown_format(meta_path, metadata))
     model_path = meta_path.parent / str(metadata["model_file"])
     named = given.is_dir() or given.name == METADATA_FILE
     same = (
@@ -139,6 +140,18 @@ def read_metadata(model_file: str | os.PathLike) -> tuple[dict[str, Any], Path]:
     return metadata, model_path
 
 
+def _unknown_format(meta_path: Path, metadata: Mapping[str, Any]) -> str:
+    """The error for a format no row describes; it names the plugin the export records."""
+    message = f"{meta_path}: unknown format {metadata['format']!r}; one of {', '.join(FORMATS)}"
+    plugin = metadata.get("plugin")
+    if plugin:
+        message += (
+            f" (format {metadata['format']!r} is registered by the plugin {plugin}: import it "
+            f"with plugins=[{plugin}], or install its package)"
+        )
+    return message
+
+
 def choose_backend(metadata: Mapping[str, Any], backend: str | None, where: Path) -> str:
     """The backend to run an export with: the one asked for, if it runs that format.
 
@@ -147,9 +160,14 @@ def choose_backend(metadata: Mapping[str, Any], backend: str | None, where: Path
     """
     fmt = str(metadata["format"])
     if backend in (None, "", "auto"):
-        return FORMATS[fmt].backend
+        backend = FORMATS[fmt].backend
+        if backend not in BACKENDS:
+            raise ConfigError(
+                f"{where} is a {fmt} model, run by backend {backend!r}, which is not registered"
+            )
+        return backend
     if backend not in BACKENDS:
-        raise ConfigError(f"unknown backend {backend!r}; one of {', '.join(ALL_BACKENDS)}")
+        raise ConfigError(f"unknown backend {backend!r}; one of {', '.join(all_backends())}")
     runs = BACKENDS[backend].formats
     if fmt not in runs:
         raise ConfigError(

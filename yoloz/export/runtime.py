@@ -1,4 +1,4 @@
-"""Exported models as callables: ONNX Runtime, OpenVINO, TorchScript and TensorRT backends.
+"""Exported models as callables: ONNX Runtime, OpenVINO, TorchScript and TensorRT (and plugins').
 
 `load_runtime` opens what ``yoloz-export`` wrote (a folder with the model file and its
 ``metadata.yaml``) and returns a `RuntimeModel`, which maps float ``[B, 3, H, W]`` images in
@@ -16,6 +16,10 @@ and right with the letterbox grey (114), which leaves box coordinates unchanged,
 larger than the exported one is run in chunks. The runtime packages are optional extras
 (``pip install yoloz[onnx]``, ``yoloz[openvino]``; TensorRT comes with NVIDIA's wheels), and
 a missing one is a one-line error naming the extra.
+
+Each backend's row of `yoloz.export.formats.BACKENDS` names its runtime class, a subclass of
+`RuntimeModel` (a plugin's backend subclasses it too: `_open` and `forward`); `load_runtime`
+finds the class through that row.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ import torch
 from torch import Tensor
 
 from yoloz.errors import ConfigError
+from yoloz.export.formats import BACKENDS
 from yoloz.export.metadata import choose_backend, read_metadata
 from yoloz.export.packages import require_package
 from yoloz.loading import resolve_device
@@ -347,10 +352,20 @@ class TensorRtModel(RuntimeModel):
         return out
 
 
-#: The runtime class of each backend of `yoloz.export.formats.BACKENDS`.
-RUNTIMES: dict[str, type[RuntimeModel]] = {
-    cls.backend: cls for cls in (OnnxRuntimeModel, OpenVinoModel, TorchScriptModel, TensorRtModel)
-}
+def runtime_class(backend: str) -> type[RuntimeModel]:
+    """The `RuntimeModel` subclass of a registered backend, through its row.
+
+    Raises:
+        ConfigError: If the row's runtime does not resolve or is not a `RuntimeModel`.
+    """
+    row = BACKENDS[backend]
+    found = row.runtime_class()
+    if not issubclass(found, RuntimeModel):
+        raise ConfigError(
+            f"runtime of backend {backend!r} {row.runtime!r}: not a yoloz.export.runtime."
+            "RuntimeModel subclass"
+        )
+    return found
 
 
 def load_runtime(
@@ -363,8 +378,9 @@ def load_runtime(
 
     Args:
         model_file: The export folder, its ``metadata.yaml`` or its model file.
-        backend: ``onnxruntime``, ``openvino``, ``torchscript`` or ``tensorrt``; None (or
-            ``auto``) picks the one for the export's format.
+        backend: A row of `yoloz.export.formats.BACKENDS` (``onnxruntime``, ``openvino``,
+            ``torchscript``, ``tensorrt`` or a plugin's); None (or ``auto``) picks the one for
+            the export's format.
         device: ``cpu``, ``cuda[:i]`` or ``auto``.
         allow_nms: Open an ``nms=true`` export too (its calls return ``[B, max_det, 6]``
             detections, which yoloz's evaluation and detection do not take).
@@ -379,7 +395,7 @@ def load_runtime(
     metadata, path = read_metadata(model_file)
     chosen = choose_backend(metadata, backend, path)
     target = resolve_device(device)
-    return RUNTIMES[chosen](path, metadata, target, allow_nms)
+    return runtime_class(chosen)(path, metadata, target, allow_nms)
 
 
 def is_runtime(model: Any) -> bool:

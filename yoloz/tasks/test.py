@@ -29,6 +29,7 @@ from yoloz.checkpoint import to_plain
 from yoloz.classes import CONE_CLASSES, default_class_subset, resolve_class_subset
 from yoloz.config import required
 from yoloz.errors import ConfigError
+from yoloz.export.formats import BACKENDS
 from yoloz.export.runtime import RuntimeModule, is_runtime, load_runtime
 from yoloz.loading import load_module
 from yoloz.models import check_img_size, model_summary
@@ -392,8 +393,8 @@ def _runtime_module(
     """A `yoloz.export.runtime.RuntimeModule` of an export, on the trainer's device."""
     if backend == "torch":
         raise ConfigError(
-            "model_file= is an export: name its runtime, backend=onnxruntime|openvino|"
-            "torchscript|tensorrt (backend=torch tests ckpt=PATH)"
+            f"model_file= is an export: name its runtime, backend={'|'.join(BACKENDS)} "
+            "(backend=torch tests ckpt=PATH)"
         )
     accelerator = str(cfg.trainer.get("accelerator", "cpu"))
     device = {"auto": "auto", "gpu": "cuda", "cuda": "cuda"}.get(accelerator, "cpu")

@@ -17,7 +17,7 @@ task_name: detect
 # yoloz.plugins entry point need no entry here (docs/architecture.md, "Plugins").
 plugins: []
 # A yoloz-train checkpoint, or a yoloz-export folder/model file (then backend= picks its
-# runtime: onnxruntime | openvino | torchscript | tensorrt; auto: by the file).
+# runtime, a row of yoloz.export.formats.BACKENDS, a plugin's too; auto: by the file).
 ckpt: ???
 backend: auto
 source: ???

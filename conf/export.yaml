@@ -4,8 +4,8 @@
 #   yoloz-export ckpt=best.ckpt format=openvino img_size=640
 #   yoloz-export ckpt=best.ckpt format=onnx int8=true calib=path/to/data.yaml
 #   yoloz-export model=yoloz_s format=onnx dynamic=false   # random weights, 1x3x640x640 input
-# The export folder (out=...) holds model.onnx | model.torchscript | model.xml + model.bin |
-# model.engine and metadata.yaml; run it with yoloz-test/yoloz-detect backend=... or
+# The export folder (out=...) holds the format's model file (model.onnx, model.xml + model.bin,
+# ...) and metadata.yaml; run it with yoloz-test/yoloz-detect backend=... or
 # yoloz.Predictor(folder).
 # A checkpoint's export goes beside it (or to out=): the command makes no run folder of its own
 # (no runs/export/<date> with Hydra's .hydra/ and export.log), only a preset's export folder.
@@ -23,14 +23,16 @@ hydra:
 
 task_name: export
 # Plugin modules to import before anything is built (a team's own backbones, necks, heads
-# registered with @NECKS.register(...)), e.g. plugins=[mylab.necks]; installed plugins with a
-# yoloz.plugins entry point need no entry here (docs/architecture.md, "Plugins").
+# registered with @NECKS.register(...), export formats with register_format(...)), e.g.
+# plugins=[mylab.fmt]; installed plugins with a yoloz.plugins entry point need no entry here
+# (docs/architecture.md, "Plugins").
 plugins: []
 ckpt: null
 # model=PRESET (conf/model) instead of ckpt: untrained weights, for benchmarking runtimes.
 num_classes: null  # of a preset (default 4, the cones')
 
-# onnx | torchscript | openvino | tensorrt (CUDA device with TensorRT installed)
+# A row of yoloz.export.formats.FORMATS: onnx, torchscript, openvino, tensorrt (CUDA device with
+# TensorRT installed) or a plugin's; what each offers (half, int8, dynamic) is on its row.
 format: onnx
 # Input long side (square), or [height, width]; null: the checkpoint's training size (640).
 img_size: null
@@ -40,7 +42,7 @@ batch: 1
 # batch x 3 x img_size x img_size input; every image is letterboxed into that square, and
 # detections drift from the checkpoint's (see the README's Export section).
 dynamic: null
-# fp16 (onnx/torchscript/tensorrt: device=cuda; openvino: fp16 weights).
+# fp16, as the format's row says (traced on device=cuda, or fp16 weights as openvino stores).
 half: false
 # onnxslim on the ONNX graph.
 simplify: false
@@ -51,8 +53,8 @@ nms: false
 conf_thres: 0.25
 iou_thres: 0.45
 max_det: 300
-# Static int8 post-training quantisation (onnx, openvino), calibrated on calib's train images:
-# a data.yaml, an image folder, or synthetic (the synthetic cones).
+# Static int8 post-training quantisation (the formats with a quantiser: onnx, openvino),
+# calibrated on calib's train images: a data.yaml, an image folder, or synthetic (the cones).
 int8: false
 calib: null
 calib_images: 100

@@ -21,7 +21,8 @@ task_name: test
 plugins: []
 # A yoloz-train checkpoint (backend=torch), or model_file= of yoloz-export with its runtime.
 ckpt: null
-# torch | onnxruntime | openvino | torchscript | tensorrt (CUDA). An export is tested on the
+# torch, or a runtime of yoloz.export.formats.BACKENDS (onnxruntime, openvino, torchscript,
+# tensorrt on CUDA, a plugin's) for model_file=. An export is tested on the
 # dataset of the checkpoint it was exported from (its config.yaml), unless data= is given.
 backend: torch
 model_file: null

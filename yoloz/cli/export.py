@@ -1,4 +1,7 @@
-"""``yoloz-export``: write a checkpoint or preset as ONNX, TorchScript, OpenVINO or TensorRT.
+"""``yoloz-export``: write a checkpoint or preset as ONNX, TorchScript, OpenVINO, TensorRT, ...
+
+The formats are the rows of `yoloz.export.formats.FORMATS`, a plugin's included
+(``plugins=[mylab.fmt] format=myformat``).
 
 Usage::
 

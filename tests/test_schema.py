@@ -28,6 +28,7 @@ from yoloz.schema import (
     keys,
     module_defaults,
 )
+from yoloz.settings import EVAL
 from yoloz.tasks.api import compose_config
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,12 +86,7 @@ def test_module_signature_defaults_are_the_module_node():
     eval_cfg = defaults.pop("eval_cfg")
     assert {k: params[k].default for k in defaults} == defaults
     assert params["eval_cfg"].default is None  # None: every eval_cfg default
-    assert eval_cfg == {
-        "conf_thres": ops.EVAL_CONF_THRES,
-        "iou_thres": ops.EVAL_IOU_THRES,
-        "max_det": ops.EVAL_MAX_DET,
-        "multi_label": ops.EVAL_MULTI_LABEL,
-    }
+    assert eval_cfg == EVAL.thresholds()
 
 
 def test_python_defaults_come_from_the_hyp_file():

@@ -47,6 +47,7 @@ def test_each_config_node_holds_the_values_of_its_instance():
         key: getattr(DETECT, key) for key in ("conf_thres", "iou_thres", "max_det")
     }
     assert (detect["agnostic_nms"], detect["classes"]) == (DETECT.agnostic, DETECT.classes)
+    assert (test["confusion_conf"], test["confusion_iou"]) == (DETECT.conf_thres, DETECT.iou_thres)
     export = read_config("export")
     assert {key: export[key] for key in ("conf_thres", "iou_thres", "max_det")} == {
         key: getattr(GRAPH, key) for key in ("conf_thres", "iou_thres", "max_det")

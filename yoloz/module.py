@@ -226,7 +226,7 @@ class YoloZModule(L.LightningModule):
     # ----------------------------------------------------------------------------- building
 
     def set_evaluation(
-        self, eval_cfg: Mapping[str, Any] | None = None, img_size: int | None = None
+        self, eval_cfg: NMSSettings | Mapping[str, Any] | None = None, img_size: int | None = None
     ) -> None:
         """Evaluates with other NMS settings or input size (``yoloz-test``'s options).
 
@@ -234,10 +234,13 @@ class YoloZModule(L.LightningModule):
         afterwards and the test's ``results.json`` still say how the model was trained.
 
         Args:
-            eval_cfg: Keys of ``module.eval_cfg`` to replace (conf_thres, iou_thres, ...).
+            eval_cfg: The settings (an `NMSSettings`), or keys of ``module.eval_cfg`` to replace
+                (conf_thres, iou_thres, ...).
             img_size: Long side of the test input.
         """
-        if eval_cfg:
+        if isinstance(eval_cfg, NMSSettings):
+            self.eval_settings = eval_cfg
+        elif eval_cfg:
             self.eval_settings = NMSSettings.from_mapping(eval_cfg, self.eval_settings, "eval_cfg")
         if img_size is not None:
             self.eval_img_size = int(img_size)

@@ -20,22 +20,11 @@ import torch
 from torch import Tensor
 from torchvision.ops import batched_nms
 
-from yoloz.settings import DETECT, EVAL, NMSSettings
+from yoloz.settings import NMSSettings
 
 #: The network input size (long side, pixels) when nothing else sets one: YOLOv5's 640, the
 #: ``img_size`` of ``conf/train.yaml``.
 DEFAULT_IMG_SIZE = 640
-
-# The NMS settings of evaluation and detection, as loose values for readers not yet taking
-# `yoloz.settings.NMSSettings` (the instances `EVAL` and `DETECT` are the one source).
-EVAL_CONF_THRES = EVAL.conf_thres
-EVAL_IOU_THRES = EVAL.iou_thres
-EVAL_MAX_DET = EVAL.max_det
-EVAL_MULTI_LABEL = EVAL.multi_label
-DETECT_CONF_THRES = DETECT.conf_thres
-DETECT_IOU_THRES = DETECT.iou_thres
-DETECT_MAX_DET = DETECT.max_det
-DETECT_MULTI_LABEL = DETECT.multi_label
 
 # At most this many candidates per image enter NMS (highest scores first); guards against
 # an untrained model that scores every anchor above the threshold.

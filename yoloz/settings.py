@@ -36,10 +36,11 @@ __all__ = [
     "NMSSettings",
     "SliceOptions",
     "slice_options",
+    "unit_interval",
 ]
 
 
-def _unit_interval(name: str, value: Any) -> float:
+def unit_interval(name: str, value: Any) -> float:
     """``value`` as a float in [0, 1], else a `ConfigError` naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(f"{name} must be a number in [0, 1], got {value!r}")
@@ -102,8 +103,8 @@ class NMSSettings:
     classes: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "conf_thres", _unit_interval("conf_thres", self.conf_thres))
-        object.__setattr__(self, "iou_thres", _unit_interval("iou_thres", self.iou_thres))
+        object.__setattr__(self, "conf_thres", unit_interval("conf_thres", self.conf_thres))
+        object.__setattr__(self, "iou_thres", unit_interval("iou_thres", self.iou_thres))
         object.__setattr__(self, "max_det", _positive_count("max_det", self.max_det))
         object.__setattr__(self, "multi_label", _switch("multi_label", self.multi_label))
         object.__setattr__(self, "agnostic", _switch("agnostic", self.agnostic))

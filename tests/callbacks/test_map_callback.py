@@ -8,7 +8,8 @@ from yoloz.callbacks import SizeBinnedMAPCallback, format_results_table
 from yoloz.callbacks.run_plots import TestBatchPlot
 from yoloz.metrics import SizeBinnedMAP, keys
 from yoloz.metrics.size_binned_map import COCO_MAX_DETECTIONS
-from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES, boxes_to_input
+from yoloz.ops import boxes_to_input
+from yoloz.settings import DETECT
 
 
 def trainer(callbacks, tmp_path) -> L.Trainer:
@@ -158,8 +159,5 @@ def test_defaults_are_read_from_their_tables():
     assert callback.area_edges == keys.AREA_EDGES and callback.frame == keys.ORIGINAL_FRAME
     assert callback.other_frame == keys.INPUT_FRAME and callback.max_detections == 100
     assert COCO_MAX_DETECTIONS == SizeBinnedMAP(1).max_detections == 100
-    assert (callback.confusion_conf, callback.confusion_iou) == (
-        DETECT_CONF_THRES,
-        DETECT_IOU_THRES,
-    )
-    assert TestBatchPlot("unused").conf == DETECT_CONF_THRES == 0.25
+    assert callback.confusion_settings is DETECT
+    assert TestBatchPlot("unused").conf == DETECT.conf_thres == 0.25

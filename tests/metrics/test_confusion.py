@@ -1,11 +1,11 @@
 import torch
 
 from yoloz.metrics import DetectionConfusionMatrix
-from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES
+from yoloz.settings import DETECT, NMSSettings
 
 
 def test_confusion_counts_matches_misses_and_false_alarms():
-    cm = DetectionConfusionMatrix(num_classes=2, conf_thres=0.25, iou_thres=0.45)
+    cm = DetectionConfusionMatrix(num_classes=2, settings=NMSSettings(0.25, 0.45, 300, False))
     gt = {
         "boxes": torch.tensor([[0.0, 0, 10, 10], [20, 20, 30, 30], [50, 50, 60, 60]]),
         "labels": torch.tensor([0, 1, 1]),
@@ -40,4 +40,5 @@ def test_confusion_empty_images():
 
 def test_default_thresholds_are_the_detection_settings():
     cm = DetectionConfusionMatrix(num_classes=2)
-    assert (cm.conf_thres, cm.iou_thres) == (DETECT_CONF_THRES, DETECT_IOU_THRES) == (0.25, 0.45)
+    assert cm.settings is DETECT
+    assert (cm.settings.conf_thres, cm.settings.iou_thres) == (0.25, 0.45)

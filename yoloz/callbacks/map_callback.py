@@ -42,8 +42,9 @@ from yoloz.metrics.keys import (
     result_key,
 )
 from yoloz.metrics.size_binned_map import COCO_MAX_DETECTIONS
-from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES, boxes_to_input
+from yoloz.ops import boxes_to_input
 from yoloz.registry import CALLBACKS
+from yoloz.settings import DETECT, NMSSettings
 
 
 @CALLBACKS.register("size_binned_map")
@@ -95,8 +96,8 @@ class SizeBinnedMAPCallback(L.Callback):
             (`yoloz.metrics.keys.FRAMES`).
         both_frames: also bin the test results in the other frame (keys ``*_<frame>``).
         plot_dir: folder for the test plots; None writes none.
-        confusion_conf: score threshold of the confusion matrix (default detection's).
-        confusion_iou: IoU threshold of the confusion matrix (default detection's NMS IoU).
+        confusion: the confusion matrix's score and match thresholds (``conf_thres``,
+            ``iou_thres``; default detection's, `yoloz.settings.DETECT`).
         print_table: print the results table after testing.
         log_per_class: also log AP@0.5 of each class.
         metrics: names of registered metrics to run beside the size-binned mAP (default none).
@@ -115,8 +116,7 @@ class SizeBinnedMAPCallback(L.Callback):
         frame: str = ORIGINAL_FRAME,
         both_frames: bool = True,
         plot_dir: str | Path | None = None,
-        confusion_conf: float = DETECT_CONF_THRES,
-        confusion_iou: float = DETECT_IOU_THRES,
+        confusion: NMSSettings = DETECT,
         print_table: bool = True,
         log_per_class: bool = True,
         metrics: Sequence[str] | None = None,
@@ -131,8 +131,7 @@ class SizeBinnedMAPCallback(L.Callback):
         self.frame = frame
         self.other_frame = next(f for f in FRAMES if f != frame) if both_frames else None
         self.plot_dir = Path(plot_dir) if plot_dir is not None else None
-        self.confusion_conf = float(confusion_conf)
-        self.confusion_iou = float(confusion_iou)
+        self.confusion_settings = confusion
         self.print_table = print_table
         self.log_per_class = log_per_class
         self.metric_names = metric_names(metrics)
@@ -169,9 +168,7 @@ class SizeBinnedMAPCallback(L.Callback):
         metric = self._metrics.get(stage)
         if metric is None or metric.num_classes != num_classes:
             self._metrics[stage] = self._new_metric(num_classes, class_names)
-            self._confusions[stage] = DetectionConfusionMatrix(
-                num_classes, conf_thres=self.confusion_conf, iou_thres=self.confusion_iou
-            )
+            self._confusions[stage] = DetectionConfusionMatrix(num_classes, self.confusion_settings)
             other = self._other_frame_key(stage)
             if other is not None:
                 self._metrics[other] = self._new_metric(num_classes, class_names)

@@ -16,8 +16,9 @@ from typing import Any
 import lightning as L
 import numpy as np
 
-from yoloz.ops import DETECT_CONF_THRES, boxes_to_input
+from yoloz.ops import boxes_to_input
 from yoloz.registry import CALLBACKS
+from yoloz.settings import DETECT
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +194,7 @@ class TestBatchPlot(L.Callback):
         num_batches: How many of the first test batches to draw.
         max_images: Images per mosaic.
         conf: Predictions drawn are those scoring above this (default: detection's threshold,
-            `yoloz.ops.DETECT_CONF_THRES`).
+            `yoloz.settings.DETECT`'s ``conf_thres``).
     """
 
     __test__ = False  # not a pytest class
@@ -203,7 +204,7 @@ class TestBatchPlot(L.Callback):
         dirpath: str | Path,
         num_batches: int = 3,
         max_images: int = 16,
-        conf: float = DETECT_CONF_THRES,
+        conf: float = DETECT.conf_thres,
     ) -> None:
         self.dirpath = Path(dirpath)
         self.num_batches = num_batches

@@ -57,18 +57,9 @@ from yoloz.export.metadata import METADATA_FILE, file_sha256, write_metadata
 from yoloz.export.nms import GraphNMS
 from yoloz.loading import load_for_inference
 from yoloz.models import build_model, build_model_from_config, list_models, model_summary
-from yoloz.ops import (
-    DEFAULT_IMG_SIZE,
-    DETECT_CONF_THRES,
-    DETECT_IOU_THRES,
-    DETECT_MAX_DET,
-    DETECT_MULTI_LABEL,
-    EVAL_CONF_THRES,
-    EVAL_IOU_THRES,
-    EVAL_MAX_DET,
-    EVAL_MULTI_LABEL,
-)
+from yoloz.ops import DEFAULT_IMG_SIZE
 from yoloz.provenance import code_version
+from yoloz.settings import DETECT, EVAL, GRAPH, NMSSettings
 
 log = logging.getLogger(__name__)
 
@@ -123,9 +114,9 @@ def export(
     check: bool = True,
     num_classes: int | None = None,
     overwrite: bool = False,
-    conf_thres: float = DETECT_CONF_THRES,
-    iou_thres: float = DETECT_IOU_THRES,
-    max_det: int = EVAL_MAX_DET,
+    conf_thres: float | None = None,
+    iou_thres: float | None = None,
+    max_det: int | None = None,
 ) -> ExportResult:
     """Exports a checkpoint's fused EMA model, or an untrained preset, to a runtime format.
 
@@ -163,7 +154,8 @@ def export(
         check: Compare the runtime's outputs with PyTorch's after export.
         num_classes: Classes of a preset model (default 4, the cones').
         overwrite: Replace an existing export folder's files.
-        conf_thres: Score threshold of the in-graph NMS (``nms=true``).
+        conf_thres: Score threshold of the in-graph NMS (``nms=true``); this and the next two
+            replace that field of `yoloz.settings.GRAPH` (0.25, 0.45, 300 rows).
         iou_thres: IoU threshold of the in-graph NMS.
         max_det: Rows per image of the in-graph NMS.
 
@@ -185,10 +177,14 @@ def export(
     target = torch.device(device)
     traced_in_half = half and row.half == HALF_ON_CUDA
     net = _prepare(source.model, target, traced_in_half)
+    given = {"conf_thres": conf_thres, "iou_thres": iou_thres, "max_det": max_det}
+    graph_nms = NMSSettings.from_mapping(
+        {key: value for key, value in given.items() if value is not None}, GRAPH, "yoloz-export"
+    )
     nms_settings = None
     if nms:
-        nms_settings = {"conf_thres": conf_thres, "iou_thres": iou_thres, "max_det": max_det}
-        net = GraphNMS(net, **nms_settings).eval()
+        nms_settings = graph_nms
+        net = GraphNMS(net, nms_settings).eval()
     dtype = torch.float16 if traced_in_half else torch.float32
     example = torch.full((batch, 3, *shape), 0.5, device=target, dtype=dtype)
     model_path = folder / row.model_file
@@ -218,7 +214,7 @@ def export(
     if nms_settings is not None:
         metadata.update(
             nms=True,
-            nms_settings=nms_settings,
+            nms_settings=nms_settings.thresholds(),
             output="detections [B, max_det, 6]: x1, y1, x2, y2 (pixels), score, class; "
             "zero rows after the last detection",
         )
@@ -227,7 +223,7 @@ def export(
     if check:
         reference = source.model
         if nms_settings is not None:
-            reference = GraphNMS(copy.deepcopy(source.model), **nms_settings).eval()
+            reference = GraphNMS(copy.deepcopy(source.model), nms_settings).eval()
         result.check = self_check(
             reference, folder, check_images(calib, shape, source.model, dynamic), target
         )
@@ -412,20 +408,7 @@ def _metadata(
             "multiple": multiple,
             "fixed_shape": "padded at the bottom and right to input_shape" if not dynamic else None,
         },
-        "thresholds": {
-            "detect": {
-                "conf_thres": DETECT_CONF_THRES,
-                "iou_thres": DETECT_IOU_THRES,
-                "max_det": DETECT_MAX_DET,
-                "multi_label": DETECT_MULTI_LABEL,
-            },
-            "eval": {
-                "conf_thres": EVAL_CONF_THRES,
-                "iou_thres": EVAL_IOU_THRES,
-                "max_det": EVAL_MAX_DET,
-                "multi_label": EVAL_MULTI_LABEL,
-            },
-        },
+        "thresholds": {"detect": DETECT.thresholds(), "eval": EVAL.thresholds()},
         "source": {
             "checkpoint": None if source.checkpoint is None else str(source.checkpoint),
             "sha256": None if source.checkpoint is None else file_sha256(source.checkpoint),

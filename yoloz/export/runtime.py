@@ -42,7 +42,7 @@ from yoloz.export.packages import require_package
 from yoloz.loading import resolve_device
 from yoloz.models import check_img_size
 from yoloz.ops import evaluation_outputs
-from yoloz.settings import EVAL, NMSSettings
+from yoloz.settings import NMSSettings
 
 #: Letterbox fill of the data pipeline, as a fraction of 255.
 PAD_VALUE = 114 / 255.0
@@ -415,20 +415,22 @@ class RuntimeModule(L.LightningModule):
 
     Args:
         runtime: The exported model.
-        eval_cfg: ``conf_thres``, ``iou_thres``, ``max_det``, ``multi_label`` of the NMS.
+        nms: The evaluation NMS (`yoloz.settings.EVAL` with the test's values).
         img_size: The test image size (long side).
     """
 
-    def __init__(self, runtime: RuntimeModel, eval_cfg: Mapping[str, Any], img_size: int) -> None:
+    def __init__(self, runtime: RuntimeModel, nms: NMSSettings, img_size: int) -> None:
         super().__init__()
         self.runtime = runtime
+        #: The NMS of `test_step` (its values are stored as ``eval_cfg``, as a checkpoint's).
+        self.nms = nms
         self.save_hyperparameters(
             {
                 "class_names": list(runtime.class_names),
                 "num_classes": runtime.num_classes,
                 "img_size": int(img_size),
                 "model": runtime.config,
-                "eval_cfg": dict(eval_cfg),
+                "eval_cfg": nms.thresholds(),
                 "backend": runtime.backend,
                 "model_file": str(runtime.path),
             }
@@ -460,5 +462,4 @@ class RuntimeModule(L.LightningModule):
             ``{"preds": [{"boxes", "scores", "labels"}], "target": [{"boxes", "labels"}]}``.
         """
         decoded = self.runtime(batch["images"].float() / 255.0)
-        settings = NMSSettings.from_mapping(self.hparams.eval_cfg, EVAL, "eval_cfg")
-        return evaluation_outputs(decoded, batch["meta"], settings)
+        return evaluation_outputs(decoded, batch["meta"], self.nms)

@@ -10,7 +10,7 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchvision.ops import box_iou
 
-from yoloz.ops import DETECT_CONF_THRES, DETECT_IOU_THRES
+from yoloz.settings import DETECT, NMSSettings
 
 
 class DetectionConfusionMatrix(Metric):
@@ -24,10 +24,9 @@ class DetectionConfusionMatrix(Metric):
 
     Args:
         num_classes: number of classes.
-        conf_thres: lowest detection score counted (default: detection's,
-            `yoloz.ops.DETECT_CONF_THRES`).
-        iou_thres: IoU a pair must exceed to match (default: detection's NMS IoU,
-            `yoloz.ops.DETECT_IOU_THRES`).
+        settings: its ``conf_thres`` is the lowest detection score counted and its
+            ``iou_thres`` the IoU a pair must exceed to match (default: detection's,
+            `yoloz.settings.DETECT`, as YOLOv5's confusion matrix).
         **kwargs: passed to ``torchmetrics.Metric``.
     """
 
@@ -37,14 +36,12 @@ class DetectionConfusionMatrix(Metric):
     def __init__(
         self,
         num_classes: int,
-        conf_thres: float = DETECT_CONF_THRES,
-        iou_thres: float = DETECT_IOU_THRES,
+        settings: NMSSettings = DETECT,
         **kwargs: Any,
     ) -> None:
         super().__init__(**kwargs)
         self.num_classes = int(num_classes)
-        self.conf_thres = float(conf_thres)
-        self.iou_thres = float(iou_thres)
+        self.settings = settings
         size = self.num_classes + 1
         self.add_state(
             "matrix", default=torch.zeros(size, size, dtype=torch.long), dist_reduce_fx="sum"
@@ -60,7 +57,7 @@ class DetectionConfusionMatrix(Metric):
             target: per image ``{"boxes": [m, 4] xyxy, "labels": [m]}``.
         """
         for pred, gt in zip(preds, target, strict=True):
-            keep = torch.as_tensor(pred["scores"]).reshape(-1) >= self.conf_thres
+            keep = torch.as_tensor(pred["scores"]).reshape(-1) >= self.settings.conf_thres
             det_boxes = torch.as_tensor(pred["boxes"]).reshape(-1, 4)[keep].float().cpu()
             det_labels = torch.as_tensor(pred["labels"]).reshape(-1)[keep].long().cpu()
             gt_boxes = torch.as_tensor(gt["boxes"]).reshape(-1, 4).float().cpu()
@@ -79,7 +76,7 @@ class DetectionConfusionMatrix(Metric):
         gt_used = torch.zeros(len(gt_boxes), dtype=torch.bool)
         if len(det_boxes) and len(gt_boxes):
             iou = box_iou(gt_boxes, det_boxes)
-            gi, di = torch.nonzero(iou > self.iou_thres, as_tuple=True)
+            gi, di = torch.nonzero(iou > self.settings.iou_thres, as_tuple=True)
             order = iou[gi, di].argsort(descending=True, stable=True)
             for g, d in zip(gi[order].tolist(), di[order].tolist(), strict=True):
                 if gt_used[g] or det_used[d]:

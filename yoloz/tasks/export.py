@@ -43,9 +43,9 @@ def export_from_config(cfg: DictConfig) -> ExportResult:
         check=bool(cfg.check),
         num_classes=None if cfg.num_classes is None else int(cfg.num_classes),
         overwrite=bool(cfg.overwrite),
-        conf_thres=float(cfg.conf_thres),
-        iou_thres=float(cfg.iou_thres),
-        max_det=int(cfg.max_det),
+        conf_thres=cfg.conf_thres,
+        iou_thres=cfg.iou_thres,
+        max_det=cfg.max_det,
     )
     print(summary_lines(result))
     return result

@@ -31,7 +31,7 @@ from yoloz.errors import ConfigError
 from yoloz.export.runtime import is_runtime
 from yoloz.inference import Predictor
 from yoloz.ops import targets_from_meta
-from yoloz.settings import EVAL, NMSSettings, SliceOptions, slice_options
+from yoloz.settings import NMSSettings, SliceOptions, slice_options
 from yoloz.slicing import describe, tile_windows
 from yoloz.sources import read_image_bgr
 from yoloz.tasks.test import finish_test, prepare_test
@@ -257,7 +257,7 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
     setup = prepare_test(cfg)  # a checkpoint, or an export's runtime
     log.info("testing %s on %s, %s", setup.ckpt, setup.origin, describe(options))
     print(f"yoloz-test: {describe(options)}")
-    nms = NMSSettings.from_mapping(setup.eval_cfg, EVAL, "yoloz-test")
+    nms = setup.nms
     sliced = SlicedEvalModule(setup.module, options, nms, batch_size=int(cfg.batch_size))
     latency_callback = SlicedLatencyCallback(
         options,

@@ -6,6 +6,7 @@ what ``yoloz-test`` runs: both write the same ``results.json``.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -37,7 +38,7 @@ from yoloz.models import check_img_size, model_summary
 from yoloz.outputs import METRICS_FILE, PREDICTIONS_FILE, RESULTS_FILE, to_plain_json
 from yoloz.provenance import provenance
 from yoloz.registry import CALLBACKS
-from yoloz.settings import slice_options
+from yoloz.settings import DETECT, EVAL, NMSSettings, slice_options, unit_interval
 from yoloz.tasks.build import build_datamodule, instantiate_group, trainer_kwargs
 
 log = logging.getLogger(__name__)
@@ -260,7 +261,7 @@ class TestSetup:
     Attributes:
         module: The tested module (`YoloZModule`, or `yoloz.export.runtime.RuntimeModule`).
         ckpt: The checkpoint whose run the test belongs to.
-        eval_cfg: The evaluation NMS settings.
+        nms: The evaluation NMS settings (`yoloz.settings.EVAL` with the command's values).
         img_size: The test image size.
         subset: The class subset averaged again, or None.
         node: The data module config tested on.
@@ -272,7 +273,7 @@ class TestSetup:
 
     module: Any
     ckpt: Path
-    eval_cfg: dict[str, Any]
+    nms: NMSSettings
     img_size: int
     subset: list[str] | None
     node: dict[str, Any]
@@ -290,16 +291,9 @@ def prepare_test(cfg: DictConfig) -> TestSetup:
         ConfigError: For a bad setting or a dataset whose classes differ from the model's.
         DatasetError: If the dataset cannot be used.
     """
-    for key in ("conf_thres", "iou_thres", "confusion_conf", "confusion_iou"):
-        if not 0.0 <= float(cfg[key]) <= 1.0:
-            raise ConfigError(f"{key} must lie in [0, 1], got {cfg[key]}")
-    eval_cfg = {
-        "conf_thres": float(cfg.conf_thres),
-        "iou_thres": float(cfg.iou_thres),
-        "max_det": int(cfg.max_det),
-        "multi_label": bool(cfg.multi_label),
-    }
-    module, ckpt = tested_module(cfg, eval_cfg)
+    nms = NMSSettings.from_mapping({key: cfg[key] for key in EVAL.thresholds()}, EVAL)
+    confusion = confusion_settings(cfg)
+    module, ckpt = tested_module(cfg, nms)
     class_names = list(module.hparams.class_names)
     img_size = int(module.eval_img_size)
     multiple = int(module.eval_model.size_divisibility)
@@ -319,13 +313,23 @@ def prepare_test(cfg: DictConfig) -> TestSetup:
         class_subset=subset,
         area_edges=tuple(float(e) for e in cfg.area_edges),
         plot_dir=out_dir if cfg.plots else None,
-        confusion_conf=float(cfg.confusion_conf),
-        confusion_iou=float(cfg.confusion_iou),
+        confusion=confusion,
         metrics=to_plain(cfg.get("metrics")),
     )
     return TestSetup(
-        module, ckpt, eval_cfg, img_size, subset, node, origin, datamodule, out_dir, map_callback
+        module, ckpt, nms, img_size, subset, node, origin, datamodule, out_dir, map_callback
     )
+
+
+def confusion_settings(cfg: DictConfig) -> NMSSettings:
+    """The confusion matrix's score and match thresholds (``confusion_conf``, ``confusion_iou``).
+
+    Raises:
+        ConfigError: For a threshold outside [0, 1], named by its key.
+    """
+    conf = unit_interval("confusion_conf", cfg.confusion_conf)
+    iou = unit_interval("confusion_iou", cfg.confusion_iou)
+    return dataclasses.replace(DETECT, conf_thres=conf, iou_thres=iou)
 
 
 def finish_test(
@@ -383,7 +387,7 @@ def finish_test(
     return results
 
 
-def tested_module(cfg: DictConfig, eval_cfg: Mapping[str, Any]) -> tuple[Any, Path]:
+def tested_module(cfg: DictConfig, nms: NMSSettings) -> tuple[Any, Path]:
     """The module ``yoloz-test`` tests, and the checkpoint whose run it belongs to.
 
     ``backend=torch`` (default): the checkpoint's `YoloZModule`. Another backend (or a
@@ -397,7 +401,7 @@ def tested_module(cfg: DictConfig, eval_cfg: Mapping[str, Any]) -> tuple[Any, Pa
     backend = str(cfg.get("backend") or "torch")
     model_file = cfg.get("model_file")
     if model_file is not None:
-        return _runtime_module(cfg, str(model_file), backend, eval_cfg)
+        return _runtime_module(cfg, str(model_file), backend, nms)
     if backend != "torch":
         raise ConfigError(
             f"backend={backend} runs an exported model: pass model_file=PATH (from yoloz-export)"
@@ -407,12 +411,12 @@ def tested_module(cfg: DictConfig, eval_cfg: Mapping[str, Any]) -> tuple[Any, Pa
     img_size = check_img_size(
         cfg.img_size or module.hparams.img_size, module.eval_model.size_divisibility
     )
-    module.set_evaluation(eval_cfg, img_size)
+    module.set_evaluation(nms, img_size)
     return module, ckpt
 
 
 def _runtime_module(
-    cfg: DictConfig, model_file: str, backend: str, eval_cfg: Mapping[str, Any]
+    cfg: DictConfig, model_file: str, backend: str, nms: NMSSettings
 ) -> tuple[Any, Path]:
     """A `yoloz.export.runtime.RuntimeModule` of an export, on the trainer's device."""
     if backend == "torch":
@@ -427,7 +431,7 @@ def _runtime_module(
     source = (runtime.metadata.get("source") or {}).get("checkpoint")
     ckpt = Path(source) if source and Path(source).is_file() else runtime.path
     log.info("testing %s", runtime.describe())
-    return RuntimeModule(runtime, eval_cfg, img_size), ckpt
+    return RuntimeModule(runtime, nms, img_size), ckpt
 
 
 def add_test_details(

@@ -57,13 +57,15 @@ resume: null
 # init_from: start a new run from the weights of a yoloz .ckpt or an official YOLOv5 .pt
 # (yolov5s.pt ...): every tensor whose name and shape match is loaded, the rest is reported.
 init_from: null
-# Evaluate best.ckpt on the test split after fit and write results.json (with the batch-1
-# latency over `latency_images` test images after `latency_warmup` untimed ones, in the
-# channels-last memory format when `latency_channels_last`).
+# Evaluate best.ckpt on the test split after fit and write results.json, with the batch-1
+# latency protocol of yoloz-test (the same node: a fused copy of the model, `warmup` untimed
+# test images, then `num_images` timed ones; yoloz.settings.LatencySettings).
 test_after_fit: true
-latency_images: 100
-latency_warmup: 10
-latency_channels_last: false
+latency:
+  num_images: 100
+  warmup: 10
+  half: true  # fp16 on a GPU (ignored on the CPU)
+  channels_last: false  # channels-last memory format (faster CPU convolutions)
 # last.ckpt is also written every this many optimiser steps (mid-epoch crash safety).
 ckpt_every_n_steps: 50
 # epoch<E>.ckpt (E: the 0-based epoch just trained) after every save_period-th epoch, all kept

@@ -23,8 +23,8 @@ EXTRA = [
     "+data.val_batch_size=2",
     "trainer.max_epochs=1",
     "trainer.limit_train_batches=2",
-    "latency_images=2",
-    "latency_warmup=0",
+    "latency.num_images=2",
+    "latency.warmup=0",
 ]
 
 

@@ -363,7 +363,7 @@ def test_overfitting_four_images_reaches_high_map(tmp_path):
             "trainer.max_epochs=200",
             "trainer.check_val_every_n_epoch=50",
             "trainer.enable_progress_bar=false",
-            "latency_images=3",
+            "latency.num_images=3",
         ],
         output_dir=tmp_path / "run",
     )

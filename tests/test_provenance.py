@@ -31,7 +31,7 @@ def test_same_training_same_fingerprint():
         "workers=7",
         "trainer.enable_progress_bar=false",
         "test_after_fit=false",
-        "latency_images=3",
+        "latency.num_images=3",
         "logger=none",
     ):
         assert fingerprint(override) == base, override

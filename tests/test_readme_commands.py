@@ -495,8 +495,8 @@ def budget(arguments: Sequence[str], tiny: Sequence[str]) -> list[str]:
         "trainer.limit_train_batches=1",
         "trainer.limit_val_batches=1",
         "trainer.limit_test_batches=1",
-        "latency_images=2",
-        "latency_warmup=1",
+        "latency.num_images=2",
+        "latency.warmup=1",
     ]
     if not data_file:
         extra += [

@@ -14,9 +14,12 @@ from yoloz.settings import (
     DETECT,
     EVAL,
     GRAPH,
+    LATENCY,
     NMS_KEYS,
+    LatencySettings,
     NMSSettings,
     SliceOptions,
+    latency_settings,
     slice_options,
 )
 
@@ -101,6 +104,19 @@ def test_the_slice_nodes_hold_the_defaults_of_slice_options():
         assert node == defaults, command
     assert slice_options(read_config("test")["slice"]) is None
     assert slice_options({**read_config("detect")["slice"], "enabled": True}) == SliceOptions()
+
+
+def test_the_latency_nodes_of_train_and_test_are_one_protocol():
+    for command in ("train", "test"):
+        assert latency_settings(read_config(command)["latency"]) == LATENCY, command
+        assert read_config(command)["latency"] == dataclasses.asdict(LATENCY), command
+    assert latency_settings({"num_images": 5}) == dataclasses.replace(LATENCY, num_images=5)
+    with pytest.raises(ConfigError, match="unknown key latency.num_image; did you mean"):
+        latency_settings({"num_image": 5})
+    with pytest.raises(ConfigError, match="latency.warmup must be a whole number >= 0"):
+        latency_settings({"warmup": -1})
+    with pytest.raises(ConfigError, match="latency.num_images must be a whole number >= 1"):
+        LatencySettings(num_images=0)
 
 
 def test_the_module_imports_no_pytorch():

@@ -31,6 +31,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import yaml
 from cpu_study import IMG_SIZE, PROTOCOL, SCALE, keep_small_files
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -450,12 +451,36 @@ def write_report(runs: Path = REPORT_RUNS, out: Path = REPORT) -> Path:
 # ------------------------------------------------------------------ running
 
 
-def job_command(job: Job, work: Path) -> list[str]:
+#: Overrides whose key was renamed since the protocol's commit: new prefix -> the old one.
+RENAMED_KEYS = {"latency.num_images=": "latency_images=", "latency.warmup=": "latency_warmup="}
+
+
+def overrides_for(overrides: Sequence[str], code: Path) -> list[str]:
+    """``overrides`` in the key names of ``code``'s config tree.
+
+    The protocol's commit predates the ``latency`` node of ``conf/train.yaml`` (its keys were
+    ``latency_images`` and ``latency_warmup``); a job run from such a checkout gets those.
+    """
+    train = yaml.safe_load((code / "conf" / "train.yaml").read_text()) or {}
+    if "latency" in train:
+        return list(overrides)
+    renamed = []
+    for override in overrides:
+        for new, old in RENAMED_KEYS.items():
+            if override.startswith(new):
+                override = old + override[len(new) :]
+        renamed.append(override)
+    return renamed
+
+
+def job_command(job: Job, work: Path, code: Path) -> list[str]:
+    """The ``python`` arguments of a job: resume from its ``last.ckpt``, else its overrides."""
     run_dir = work / job.name
     last = run_dir / "last.ckpt"
     if last.is_file():
         return ["-m", "yoloz.cli.train", f"resume={last}", f"hydra.run.dir={run_dir}"]
-    return ["-m", "yoloz.cli.train", *job.overrides(), f"hydra.run.dir={run_dir}"]
+    overrides = overrides_for(job.overrides(), code)
+    return ["-m", "yoloz.cli.train", *overrides, f"hydra.run.dir={run_dir}"]
 
 
 def pin_config_tree(code: Path) -> None:
@@ -475,7 +500,7 @@ def start_job(job: Job, work: Path, code: Path) -> subprocess.Popen:
     run_dir = work / job.name
     run_dir.mkdir(parents=True, exist_ok=True)
     pin_config_tree(code)
-    command = job_command(job, work)
+    command = job_command(job, work, code)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(code), env.get("PYTHONPATH")]))
     log = (run_dir / "console.log").open("a")

@@ -72,8 +72,8 @@ PROTOCOL = (
     *(f"hyp.{key}={value}" for key, value in STUDY.hyp.items() if key != "lr0"),
     f"data.synthetic.num_images={NUM_IMAGES}",
     f"data.synthetic.seed={DATA_SEED}",
-    "latency_images=50",
-    "latency_warmup=5",
+    "latency.num_images=50",
+    "latency.warmup=5",
     "trainer.enable_model_summary=false",
 )
 LR_FACTORS = {"lr02": 2.0, "lr005": 0.5}
@@ -333,8 +333,7 @@ def adopt_run(job: Job, source: Path, work: Path, tmp: Path) -> Path:
         if (source / name).is_file():
             shutil.copy2(source / name, run_dir / name)
     cfg = OmegaConf.create(trained)
-    for key in ("latency_images", "latency_warmup"):  # the job's test settings
-        cfg[key] = wanted[key]
+    cfg["latency"] = wanted["latency"]  # the job's test settings
     module = load_module(best)
     datamodule = build_datamodule(cfg, int(cfg.batch_size), module.model.size_divisibility)
     datamodule.prepare_data()

@@ -258,6 +258,9 @@ KEY_ALIASES = {
     "weights": "init_from",
     "device": "trainer.devices",
     "devices": "trainer.devices",
+    "latency_images": "latency.num_images",
+    "latency_warmup": "latency.warmup",
+    "latency_channels_last": "latency.channels_last",
 }
 
 

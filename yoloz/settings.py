@@ -1,9 +1,5 @@
 """Settings shared by several commands, each one validated type with its named instances.
 
-Sliced inference's options are `SliceOptions` (`slice_options` reads the ``slice`` node of
-``conf/test.yaml`` and ``conf/detect.yaml``, whose values are the dataclass's defaults;
-``tests/test_settings.py`` checks both nodes).
-
 `NMSSettings` is what every use of non-maximum suppression takes: the evaluation of a
 validation or test (`EVAL`, YOLOv5's ``val.py``), detection (`DETECT`, YOLOv5's
 ``detect.py``) and the NMS inside an exported graph (`GRAPH`). The detections of a model, the
@@ -11,6 +7,12 @@ validation or test (`EVAL`, YOLOv5's ``val.py``), detection (`DETECT`, YOLOv5's
 read these instances or a validated copy of them (`NMSSettings.from_mapping` for a config node,
 `dataclasses.replace` for a change), and the NMS nodes of ``conf/{train,test,detect,export}.yaml``
 hold the same values (``tests/test_settings.py`` checks them).
+
+The batch-1 latency protocol of a test (after fit in ``yoloz-train``, and ``yoloz-test``) is
+`LatencySettings`, read from the one node ``latency`` of ``conf/train.yaml`` and
+``conf/test.yaml`` (`latency_settings`). Sliced inference's options are `SliceOptions`
+(`slice_options` reads the ``slice`` node of ``conf/test.yaml`` and ``conf/detect.yaml``). The
+nodes hold the dataclasses' defaults; ``tests/test_settings.py`` checks them.
 
 This module imports nothing of PyTorch, so the command-line checks validate a threshold before
 any model loads.
@@ -34,7 +36,10 @@ __all__ = [
     "GRAPH",
     "NMS_KEYS",
     "NMSSettings",
+    "LATENCY",
+    "LatencySettings",
     "SliceOptions",
+    "latency_settings",
     "slice_options",
     "unit_interval",
 ]
@@ -279,3 +284,58 @@ def _field_names() -> list[str]:
 
 def _is_dict_config(value: Any) -> bool:
     return type(value).__name__ == "DictConfig" and hasattr(value, "items")
+
+
+# ------------------------------------------------------------------------------ latency
+
+
+@dataclass(frozen=True)
+class LatencySettings:
+    """The batch-1 latency protocol: a fused copy of the model, warm-up, then timed images.
+
+    Attributes:
+        num_images: Timed test images (cycled when the split has fewer), at least 1.
+        warmup: Untimed images before them, at least 0.
+        half: fp16 on a CUDA device (ignored on the CPU).
+        channels_last: Model and input in the channels-last memory format.
+
+    Raises:
+        ConfigError: For a count out of its range or a switch that is not a boolean.
+    """
+
+    num_images: int = 100
+    warmup: int = 10
+    half: bool = True
+    channels_last: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(
+            self, "num_images", _positive_count("latency.num_images", self.num_images)
+        )
+        warmup = self.warmup
+        if isinstance(warmup, bool) or not isinstance(warmup, int) or warmup < 0:
+            raise ConfigError(f"latency.warmup must be a whole number >= 0, got {warmup!r}")
+        for key in ("half", "channels_last"):
+            _switch(f"latency.{key}", getattr(self, key))
+
+
+#: The protocol's defaults (the ``latency`` nodes hold the same values).
+LATENCY = LatencySettings()
+
+
+def latency_settings(node: LatencySettings | Mapping[str, Any] | None) -> LatencySettings:
+    """The ``latency`` node of a command as `LatencySettings` (missing keys: `LATENCY`'s).
+
+    Raises:
+        ConfigError: For an unknown key (naming the close match) or a bad value.
+    """
+    if isinstance(node, LatencySettings):
+        return node
+    values = {str(k): to_plain(v) for k, v in (node or {}).items()}
+    allowed = [f.name for f in fields(LatencySettings)]
+    for key in values:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f"; did you mean latency.{close[0]}?" if close else ""
+            raise ConfigError(f"unknown key latency.{key}{hint} (keys: {', '.join(allowed)})")
+    return dataclasses.replace(LATENCY, **values)

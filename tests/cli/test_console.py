@@ -129,6 +129,8 @@ def test_help_answers_without_torch_or_lightning(name, tmp_path):
         ("yoloz-detect", ["slice.sise=640"], "unknown key slice.sise; did you mean slice.size?"),
         # other trainers' keys and YOLOv5's flags
         ("yoloz-train", ["epochs=2"], "unknown key epochs; did you mean trainer.max_epochs=2?"),
+        ("yoloz-train", ["latency_images=5"], "did you mean latency.num_images=5?"),
+        ("yoloz-train", ["latency.images=5"], "did you mean latency.num_images?"),
         ("yoloz-train", ["--epochs", "2"], "--epochs is YOLOv5's flag; here: trainer.max_epochs=2"),
         ("yoloz-train", ["--img", "640"], "--img is YOLOv5's flag; here: img_size=640"),
         ("yoloz-train", ["--weights", "a.pt"], "--weights is YOLOv5's flag; here: init_from=a.pt"),
@@ -224,8 +226,8 @@ def test_a_tiny_fit_prints_no_lightning_tips_or_expected_warnings(
             "data.synthetic.num_images=40",
             "trainer.max_epochs=1",
             "trainer.enable_model_summary=true",
-            "latency_images=2",
-            "latency_warmup=1",
+            "latency.num_images=2",
+            "latency.warmup=1",
         )
     finally:
         for name in LIGHTNING_INFO_LOGGERS:

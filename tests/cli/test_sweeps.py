@@ -29,8 +29,8 @@ EXTRA = [
     "trainer.max_epochs=1",
     "trainer.limit_train_batches=2",
     "trainer.limit_val_batches=1",
-    "latency_images=2",
-    "latency_warmup=1",
+    "latency.num_images=2",
+    "latency.warmup=1",
 ]
 
 KNOBS = ("hyp.lr0", "hyp.momentum", "hyp.weight_decay", "hyp.mosaic")

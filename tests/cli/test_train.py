@@ -26,8 +26,8 @@ CONF = Path(__file__).resolve().parents[2] / "conf"
 EXTRA = [
     "data.synthetic.num_images=40",
     "trainer.log_every_n_steps=1",
-    "latency_images=3",
-    "latency_warmup=1",
+    "latency.num_images=3",
+    "latency.warmup=1",
 ]
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from omegaconf import OmegaConf
 
+from yoloz.settings import LATENCY
 from yoloz.tasks.train import after_fit_test_settings, describe_data, resume_command
 
 
@@ -11,22 +12,21 @@ def config(**trainer):
     return OmegaConf.create(
         {
             "trainer": {"limit_test_batches": None, "fast_dev_run": False, **trainer},
-            "latency_images": 100,
-            "latency_warmup": 10,
+            "latency": {"num_images": 100, "warmup": 10},
         }
     )
 
 
 def test_fast_dev_run_shrinks_the_test_after_fit():
-    trainer_cfg, images, warmup = after_fit_test_settings(config(fast_dev_run=True))
-    assert trainer_cfg.limit_test_batches == 1 and (images, warmup) == (2, 1)
-    trainer_cfg, _, _ = after_fit_test_settings(config(fast_dev_run=3))
+    trainer_cfg, latency = after_fit_test_settings(config(fast_dev_run=True))
+    assert trainer_cfg.limit_test_batches == 1 and (latency.num_images, latency.warmup) == (2, 1)
+    trainer_cfg, _ = after_fit_test_settings(config(fast_dev_run=3))
     assert trainer_cfg.limit_test_batches == 3
 
 
 def test_a_normal_run_tests_everything():
-    trainer_cfg, images, warmup = after_fit_test_settings(config())
-    assert trainer_cfg.limit_test_batches is None and (images, warmup) == (100, 10)
+    trainer_cfg, latency = after_fit_test_settings(config())
+    assert trainer_cfg.limit_test_batches is None and latency == LATENCY
 
 
 def test_run_descriptions():

@@ -143,3 +143,20 @@ def test_a_failing_job_is_started_once_and_the_driver_returns_1(study, tmp_path,
     )
     assert code == 1
     assert started == [job.name for job in only_first]
+
+
+def test_a_job_gets_the_key_names_of_the_checkout_it_runs_from(study, tmp_path):
+    job = study.plan(tmp_path / "report")[0]
+    for layout, expected in (
+        ("latency_images: 100\nlatency_warmup: 10\n", ["latency_images=50", "latency_warmup=5"]),
+        (
+            "latency:\n  num_images: 100\n  warmup: 10\n",
+            ["latency.num_images=50", "latency.warmup=5"],
+        ),
+    ):
+        code = tmp_path / str(len(layout))
+        (code / "conf").mkdir(parents=True)
+        (code / "conf" / "train.yaml").write_text(layout)
+        command = study.job_command(job, tmp_path / "work", code)
+        assert [a for a in command if a.startswith("latency")] == expected
+        assert len(command) == len(job.overrides()) + 3  # -m, the module, hydra.run.dir

@@ -48,7 +48,7 @@ def test_every_job_composes_with_the_same_protocol(cpu_study, tmp_path):
         assert cfg.data.synthetic.num_images == 800
         expected_lr = {"lr02": 0.008, "lr005": 0.002}.get(job.variant, 0.004)
         assert cfg.hyp.lr0 == expected_lr, job.name
-        same = (cfg.batch_size, cfg.nominal_batch_size, cfg.hyp.warmup_epochs, cfg.latency_images)
+        same = (cfg.batch_size, cfg.nominal_batch_size, cfg.hyp.warmup_epochs, cfg.latency)
         assert cfg.data.cache_images == "ram"
         protocol = protocol or same
         assert same == protocol

@@ -18,7 +18,7 @@ from yoloz.host import HostLoad, cpu_model
 from yoloz.models.summary import count_gflops
 from yoloz.ops import non_max_suppression
 from yoloz.registry import CALLBACKS
-from yoloz.settings import EVAL, NMSSettings
+from yoloz.settings import EVAL, LATENCY, LatencySettings, NMSSettings
 
 
 @runtime_checkable
@@ -93,31 +93,49 @@ class LatencyCallback(L.Callback):
 
     def __init__(
         self,
-        num_images: int = 100,
-        warmup: int = 10,
+        num_images: int = LATENCY.num_images,
+        warmup: int = LATENCY.warmup,
         when: str = "end",
         use_ema: bool = True,
-        half: bool = True,
+        half: bool = LATENCY.half,
         fuse: bool = True,
-        channels_last: bool = False,
+        channels_last: bool = LATENCY.channels_last,
         nms: NMSSettings = EVAL,
         log: bool = True,
     ) -> None:
         super().__init__()
         if when not in WHEN:
             raise ValueError(f"when must be one of {WHEN}, got {when!r}")
-        if num_images < 1 or warmup < 0:
-            raise ValueError(f"need num_images >= 1 and warmup >= 0, got {num_images}, {warmup}")
-        self.num_images = int(num_images)
-        self.warmup = int(warmup)
+        #: The protocol (validated: `yoloz.settings.LatencySettings`).
+        self.settings = LatencySettings(num_images, warmup, half, channels_last)
+        self.num_images = self.settings.num_images
+        self.warmup = self.settings.warmup
         self.when = when
         self.use_ema = use_ema
-        self.half = half
+        self.half = self.settings.half
         self.fuse = fuse
-        self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
+        self.memory_format = (
+            torch.channels_last if self.settings.channels_last else torch.contiguous_format
+        )
         self.nms = nms
         self.log = log
         self.results: dict[str, Any] = {}
+
+    @classmethod
+    def from_settings(cls, settings: LatencySettings, **kwargs: Any) -> LatencyCallback:
+        """The callback of a command's ``latency`` node (`yoloz.settings.latency_settings`).
+
+        Args:
+            settings: The protocol.
+            **kwargs: The other arguments (``nms``, ``when``, ...).
+        """
+        return cls(
+            num_images=settings.num_images,
+            warmup=settings.warmup,
+            half=settings.half,
+            channels_last=settings.channels_last,
+            **kwargs,
+        )
 
     def on_test_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """Measures here when ``when="start"``."""

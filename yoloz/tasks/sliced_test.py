@@ -31,7 +31,7 @@ from yoloz.errors import ConfigError
 from yoloz.export.runtime import is_runtime
 from yoloz.inference import Predictor
 from yoloz.ops import targets_from_meta
-from yoloz.settings import NMSSettings, SliceOptions, slice_options
+from yoloz.settings import NMSSettings, SliceOptions, latency_settings, slice_options
 from yoloz.slicing import describe, tile_windows
 from yoloz.sources import read_image_bgr
 from yoloz.tasks.test import finish_test, prepare_test
@@ -259,11 +259,8 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
     print(f"yoloz-test: {describe(options)}")
     nms = setup.nms
     sliced = SlicedEvalModule(setup.module, options, nms, batch_size=int(cfg.batch_size))
+    latency = latency_settings(cfg.get("latency"))
     latency_callback = SlicedLatencyCallback(
-        options,
-        num_images=int(cfg.latency.num_images),
-        warmup=int(cfg.latency.warmup),
-        half=bool(cfg.latency.half),
-        nms=nms,
+        options, num_images=latency.num_images, warmup=latency.warmup, half=latency.half, nms=nms
     )
     return finish_test(cfg, setup, sliced, latency_callback, extra={"slice": options.to_dict()})

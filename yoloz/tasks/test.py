@@ -38,7 +38,14 @@ from yoloz.models import check_img_size, model_summary
 from yoloz.outputs import METRICS_FILE, PREDICTIONS_FILE, RESULTS_FILE, to_plain_json
 from yoloz.provenance import provenance
 from yoloz.registry import CALLBACKS
-from yoloz.settings import DETECT, EVAL, NMSSettings, slice_options, unit_interval
+from yoloz.settings import (
+    DETECT,
+    EVAL,
+    NMSSettings,
+    latency_settings,
+    slice_options,
+    unit_interval,
+)
 from yoloz.tasks.build import build_datamodule, instantiate_group, trainer_kwargs
 
 log = logging.getLogger(__name__)
@@ -245,11 +252,8 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         )
     setup = prepare_test(cfg)
     log.info("testing %s on %s", setup.ckpt, setup.origin)
-    latency_callback = LatencyCallback(
-        num_images=int(cfg.latency.num_images),
-        warmup=int(cfg.latency.warmup),
-        half=bool(cfg.latency.half),
-        channels_last=bool(cfg.latency.channels_last),
+    latency_callback = LatencyCallback.from_settings(
+        latency_settings(cfg.get("latency")), nms=setup.nms
     )
     return finish_test(cfg, setup, setup.module, latency_callback)
 

@@ -7,6 +7,7 @@ best checkpoint (`yoloz.tasks.test.run_test`), so a run folder ends with ``resul
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import shutil
 import signal
@@ -34,6 +35,7 @@ from yoloz.plain import to_plain
 from yoloz.plugins import CONFIG_KEY as PLUGINS_KEY
 from yoloz.plugins import import_plugins
 from yoloz.registry import CALLBACKS
+from yoloz.settings import LatencySettings, latency_settings
 from yoloz.tasks.build import (
     best_checkpoint,
     build_datamodule,
@@ -230,21 +232,22 @@ def run_callbacks(cfg: DictConfig, out_dir: Path, resolved: Mapping[str, Any]) -
     return callbacks
 
 
-def after_fit_test_settings(cfg: DictConfig) -> tuple[Any, int, int]:
-    """The trainer config, latency images and warm-up of the test after fit.
+def after_fit_test_settings(cfg: DictConfig) -> tuple[Any, LatencySettings]:
+    """The trainer config and the latency protocol (``latency``) of the test after fit.
 
     ``trainer.fast_dev_run`` shrinks the test as it shrinks the fit: as many test batches as
     fit batches (1 for ``true``), 2 timed latency images after 1 warm-up image.
     """
     trainer_cfg = cfg.trainer
-    images = int(cfg.get("latency_images", 100))
-    warmup = int(cfg.get("latency_warmup", 10))
+    latency = latency_settings(cfg.get("latency"))
     fast = trainer_cfg.get("fast_dev_run")
     if fast:
         batches = 1 if fast is True else int(fast)
         trainer_cfg = OmegaConf.merge(trainer_cfg, {"limit_test_batches": batches})
-        images, warmup = min(images, 2), min(warmup, 1)
-    return trainer_cfg, images, warmup
+        latency = dataclasses.replace(
+            latency, num_images=min(latency.num_images, 2), warmup=min(latency.warmup, 1)
+        )
+    return trainer_cfg, latency
 
 
 def test_after_fit(
@@ -260,12 +263,8 @@ def test_after_fit(
         The results written to ``out_dir/results.json`` (`yoloz.tasks.test.run_test`).
     """
     resolved = to_plain(cfg)
-    test_trainer, images, warmup = after_fit_test_settings(cfg)
-    latency = LatencyCallback(
-        num_images=images,
-        warmup=warmup,
-        channels_last=bool(cfg.get("latency_channels_last", False)),
-    )
+    test_trainer, settings = after_fit_test_settings(cfg)
+    latency = LatencyCallback.from_settings(settings)
     return run_test(
         module,
         datamodule,

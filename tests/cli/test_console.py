@@ -15,6 +15,7 @@ import os
 import re
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import lightning as L
@@ -207,9 +208,9 @@ def test_a_misspelled_key_is_one_line_for_every_command(command, override, match
 # ------------------------------------------------------------------------ a fit's output
 
 
-def test_a_tiny_fit_prints_no_lightning_tips_or_expected_warnings(
-    run_command, tiny_overrides, recwarn
-):
+@pytest.fixture
+def lightning_messages() -> Iterator[list[str]]:
+    """The messages Lightning's info loggers emit while the test runs (a handler on each)."""
     seen: list[str] = []
 
     class Seen(logging.Handler):
@@ -219,19 +220,24 @@ def test_a_tiny_fit_prints_no_lightning_tips_or_expected_warnings(
     handler = Seen()
     for name in LIGHTNING_INFO_LOGGERS:
         logging.getLogger(name).addHandler(handler)
-    try:
-        status, out, err = run_command(
-            "yoloz-train",
-            *tiny_overrides,
-            "data.synthetic.num_images=40",
-            "trainer.max_epochs=1",
-            "trainer.enable_model_summary=true",
-            "latency.num_images=2",
-            "latency.warmup=1",
-        )
-    finally:
-        for name in LIGHTNING_INFO_LOGGERS:
-            logging.getLogger(name).removeHandler(handler)
+    yield seen
+    for name in LIGHTNING_INFO_LOGGERS:
+        logging.getLogger(name).removeHandler(handler)
+
+
+def test_a_tiny_fit_prints_no_lightning_tips_or_expected_warnings(
+    run_command, tiny_overrides, recwarn, lightning_messages
+):
+    status, out, err = run_command(
+        "yoloz-train",
+        *tiny_overrides,
+        "data.synthetic.num_images=40",
+        "trainer.max_epochs=1",
+        "trainer.enable_model_summary=true",
+        "latency.num_images=2",
+        "latency.warmup=1",
+    )
+    seen = lightning_messages
     assert status == 0, err
     assert any("`Trainer.fit` stopped" in message for message in seen)  # the handler listens
     noisy = [m for m in seen if NOISE.search(m)]
@@ -363,7 +369,7 @@ def test_plain_can_be_chosen_whatever_the_output(tmp_path, monkeypatch):
 
 
 def test_the_python_api_is_as_quiet_as_the_command_and_restores_the_filters(
-    tmp_path, tiny_overrides, capfd
+    tmp_path, tiny_overrides, capfd, lightning_messages
 ):
     import warnings
 
@@ -371,31 +377,19 @@ def test_the_python_api_is_as_quiet_as_the_command_and_restores_the_filters(
 
     filters = list(warnings.filters)
     logger_filters = {n: list(logging.getLogger(n).filters) for n in LIGHTNING_INFO_LOGGERS}
-    seen: list[str] = []
-
-    class Seen(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            seen.append(record.getMessage())
-
-    handler = Seen()
-    for name in LIGHTNING_INFO_LOGGERS:
-        logging.getLogger(name).addHandler(handler)
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            train_from_overrides(
-                [
-                    *tiny_overrides,
-                    "data.synthetic.num_images=40",
-                    "+trainer.max_steps=2",
-                    "trainer.limit_val_batches=1",
-                    "test_after_fit=false",
-                ],
-                output_dir=tmp_path / "run",
-            )
-    finally:
-        for name in LIGHTNING_INFO_LOGGERS:
-            logging.getLogger(name).removeHandler(handler)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train_from_overrides(
+            [
+                *tiny_overrides,
+                "data.synthetic.num_images=40",
+                "+trainer.max_steps=2",
+                "trainer.limit_val_batches=1",
+                "test_after_fit=false",
+            ],
+            output_dir=tmp_path / "run",
+        )
+    seen = lightning_messages
     out, err = capfd.readouterr()
     noisy = [m for m in seen if NOISE.search(m)]
     noisy += [line for line in (out + err).splitlines() if NOISE.search(line)]

@@ -1,9 +1,12 @@
 import contextlib
+import dataclasses
 import importlib.util
 import logging
 import os
+import subprocess
 import sys
-from collections.abc import Callable, Iterator
+import textwrap
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -11,7 +14,8 @@ from typing import Any
 import pytest
 import torch
 
-TOOLS = Path(__file__).resolve().parents[1] / "tools"
+ROOT = Path(__file__).resolve().parents[1]
+TOOLS = ROOT / "tools"
 
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 
@@ -220,3 +224,173 @@ def make_tiny_module() -> Callable[..., Any]:
         return YoloZModule(**{**args, **kwargs})
 
     return make
+
+
+# ------------------------------------------------------------------------ plugins
+
+#: The metric plugin's score threshold: the one-epoch test checkpoint (`trained_run`) scores its
+#: boxes between about 0.002 and 0.004, so the threshold splits its predictions.
+METRIC_THRESHOLD = 0.003
+
+FORMAT_PLUGIN = '''
+"""TorchScript without extras: the export format and backend ``tsplain``."""
+
+import warnings
+
+import torch
+
+from yoloz.export.formats import Backend, Format, register_backend, register_format
+from yoloz.export.runtime import RuntimeModel
+
+
+def write_tsplain(request):
+    """Traces the model on the example input and saves it at the request's path."""
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")  # the tracer's notes on shape checks
+        traced = torch.jit.trace(request.model, request.example, check_trace=False)
+    traced.save(str(request.path))
+
+
+class PlainTorchScript(RuntimeModel):
+    """Runs a ``model.tsplain`` file with torch.jit."""
+
+    backend = "tsplain"
+
+    def _open(self):
+        self.module = torch.jit.load(str(self.path), map_location=self.device).eval()
+
+    def forward(self, x):
+        with torch.no_grad():
+            return self.module(x.to(self.device))
+
+
+register_format(
+    Format("tsplain", "model.tsplain", "tsplain", writer=f"{__name__}:write_tsplain",
+           packages=("torch",))
+)
+register_backend(Backend("tsplain", ("tsplain",), "torch", "", runtime=PlainTorchScript))
+'''
+
+METRIC_PLUGIN = f'''
+"""Mean number of predictions per image scoring at least {METRIC_THRESHOLD}."""
+
+from yoloz.metrics.keys import MetricKey
+from yoloz.registry import METRICS
+
+THRESHOLD = {METRIC_THRESHOLD}
+
+
+@METRICS.register("boxes_per_image")
+class BoxesPerImage:
+    keys = (
+        MetricKey(
+            "boxes_per_image",
+            "mean number of predictions scoring at least {METRIC_THRESHOLD} per image",
+            header="boxes/img",
+            digits=4,
+        ),
+    )
+
+    def __init__(self, num_classes, class_names):
+        self.reset()
+
+    def reset(self):
+        self.boxes = 0
+        self.images = 0
+
+    def update(self, preds, target):
+        for pred in preds:
+            self.boxes += int((pred["scores"] >= THRESHOLD).sum())
+            self.images += 1
+
+    def compute(self):
+        return {{"boxes_per_image": self.boxes / max(self.images, 1)}}
+'''
+
+
+@dataclasses.dataclass(frozen=True)
+class PluginSources:
+    """The plugin modules the plugin tests write into throw-away packages.
+
+    Attributes:
+        export_format: Registers the export format and runtime backend ``tsplain`` (a plain
+            ``torch.jit.trace`` saved as ``model.tsplain``, run by a `RuntimeModel` subclass);
+            its writer is named by the module's own name, so any module name works.
+        metric: Registers the metric ``boxes_per_image`` (key ``boxes_per_image``, header
+            ``boxes/img``, 4 digits): predictions scoring at least ``metric_threshold`` per image.
+        metric_threshold: The metric's score threshold.
+    """
+
+    export_format: str = FORMAT_PLUGIN
+    metric: str = METRIC_PLUGIN
+    metric_threshold: float = METRIC_THRESHOLD
+
+
+@pytest.fixture(scope="session")
+def plugin_sources() -> PluginSources:
+    """`PluginSources`: the sources of the export format and metric plugin modules."""
+    return PluginSources()
+
+
+def _write_module(root: Path, dotted: str, source: str) -> Path:
+    """Writes module ``dotted`` (its packages' ``__init__.py`` too) under ``root``; its file."""
+    *packages, name = dotted.split(".")
+    folder = root.joinpath(*packages)
+    folder.mkdir(parents=True, exist_ok=True)
+    for depth in range(1, len(packages) + 1):
+        root.joinpath(*packages[:depth], "__init__.py").touch()
+    path = folder / f"{name}.py"
+    path.write_text(textwrap.dedent(source))
+    return path
+
+
+@pytest.fixture(scope="session")
+def write_module() -> Callable[[Path, str, str], Path]:
+    """``write_module(root, "mylab.fmt", source)``: a plugin module (and its packages) on disk."""
+    return _write_module
+
+
+def _console(
+    command: str,
+    args: Sequence[str],
+    cwd: Path,
+    path: Path | None = None,
+    timeout: int = 300,
+    importtime: bool = False,
+) -> subprocess.CompletedProcess:
+    """Runs ``yoloz-<command>`` (its module) in a fresh process, as the console script does.
+
+    The process sees ``path`` (a plugin's folder, if any) and then the yoloz under test on its
+    ``PYTHONPATH``, no other entry of this one; with ``importtime`` its stderr holds Python's
+    ``-X importtime`` lines (``| torch`` once torch is imported).
+    """
+    env = {k: v for k, v in os.environ.items() if k not in ("YOLOZ_TRACEBACK", "PYTHONPATH")}
+    env.update(PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join(str(p) for p in (path, ROOT) if p is not None)
+    flags = ["-X", "importtime"] if importtime else []
+    return subprocess.run(
+        [sys.executable, *flags, "-m", f"yoloz.cli.{command}", *args],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        check=False,
+    )
+
+
+@pytest.fixture(scope="session")
+def console() -> Callable[..., subprocess.CompletedProcess]:
+    """``console("train", args, cwd, path)``: a console script's run (`_console`)."""
+    return _console
+
+
+def _last_line(done: subprocess.CompletedProcess) -> str:
+    """The last line a command wrote to stderr (its one-line error)."""
+    return done.stderr.strip().splitlines()[-1]
+
+
+@pytest.fixture(scope="session")
+def last_line() -> Callable[[subprocess.CompletedProcess], str]:
+    """``last_line(done)``: the last line of a finished command's stderr."""
+    return _last_line

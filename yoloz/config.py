@@ -205,6 +205,8 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
     for a config group (``model=yolov5_q``, each value of a sweep ``model=a,b`` or a list
     ``callbacks=[a,b]``) must be one of the group's (`group_options`, the plugins' config
     packages and a given ``hydra.searchpath`` included); Hydra's message would be twenty lines.
+    A plugin's option that has the name of one of yoloz's is an error (`check_plugin_options`):
+    yoloz's tree comes first on the search path, so Hydra would silently use yoloz's file.
     Overrides Hydra cannot parse, other sweeps and interpolations are left to Hydra.
 
     Args:
@@ -215,7 +217,8 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
         ConfigError: ``unknown key hyp.mosiac; did you mean hyp.mosaic?``, or a value of the
             wrong type (``hyp.lr0=abc: Value 'abc' of type 'str' could not be converted ...``),
             or ``unknown key img_sise; did you mean img_size?``, or ``unknown option
-            model=yolov5_q; did you mean yolov5_n or yolov5_s? model has: yolov5_l, ...``.
+            model=yolov5_q; did you mean yolov5_n or yolov5_s? model has: yolov5_l, ...``,
+            or a plugin option shadowed by one of yoloz's.
     """
     nodes = _schema_nodes(name)
     from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -224,6 +227,7 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
 
     parser = OverridesParser.create()
     given = given_searchpath(overrides)
+    check_plugin_options(given)
     for text in overrides:
         try:
             override = parser.parse_override(text)
@@ -231,7 +235,8 @@ def check_overrides(name: str, overrides: Sequence[str]) -> None:
             continue
         key = override.key_or_group
         if override.package is None and override.type in (OverrideType.CHANGE, OverrideType.DEL):
-            _check_tree_key(name, key, text.partition("=")[2] if "=" in text else None)
+            value = text.partition("=")[2] if "=" in text else None
+            _check_tree_key(name, key, value, tuple(given))
         if not override.is_delete():
             _check_choice(key, override.get_key_element(), _chosen_options(override), given)
         if override.package is not None or key.partition(".")[0] not in nodes or "." not in key:
@@ -500,6 +505,58 @@ def group_options(group: str, extra_searchpath: Sequence[str] = ()) -> list[str]
     return sorted(repository.get_group_options(group, results_filter=ObjectType.CONFIG))
 
 
+def _plugin_sources(extra_searchpath: Sequence[str] = ()) -> list[Any]:
+    """Hydra's config sources of the plugins' config packages and of ``extra_searchpath``."""
+    sources = _repository(tuple(extra_searchpath)).get_sources()
+    return [source for source in sources if source.provider == PLUGIN_PROVIDER]
+
+
+def _source_options(source: Any, group: str = "") -> Iterator[str]:
+    """Every option of a config source below ``group``, as ``group/option`` (recursively)."""
+    from hydra.core.object_type import ObjectType
+
+    prefix = f"{group}/" if group else ""
+    for option in source.list(group, results_filter=ObjectType.CONFIG):
+        yield f"{prefix}{option}"
+    for child in source.list(group, results_filter=ObjectType.GROUP):
+        yield from _source_options(source, f"{prefix}{child}")
+
+
+@functools.cache
+def _shadowed_options(extra_searchpath: tuple[str, ...] = ()) -> tuple[tuple[str, str], ...]:
+    """``(plugin config package, group/option)`` for each plugin option yoloz also has."""
+    own = next(s for s in _repository(extra_searchpath).get_sources() if s.path == CONFIG_MODULE)
+    return tuple(
+        (f"{source.scheme()}://{source.path}", option)
+        for source in _plugin_sources(extra_searchpath)
+        for option in _source_options(source)
+        if own.is_config(option)
+    )
+
+
+def check_plugin_options(extra_searchpath: Sequence[str] = ()) -> None:
+    """Raises a one-line `ConfigError` when a plugin's option has the name of one of yoloz's.
+
+    yoloz's tree comes first on Hydra's search path (`PluginSearchPath`), so the plugin's file
+    would never be used, whatever the command line says; a plugin adds options, never replaces
+    one. The plugins' config packages and ``extra_searchpath`` (a command line's
+    ``hydra.searchpath``) are checked.
+
+    Raises:
+        ConfigError: ``the plugin config package pkg://mylab.conf has model/yolov5_n.yaml, the
+            name of yoloz's option model=yolov5_n (yoloz's comes first on the search path, so
+            the plugin's is never used): rename the plugin's file``.
+    """
+    for package, option in _shadowed_options(tuple(extra_searchpath)):
+        group, _, name = option.rpartition("/")
+        builtin = f"{group}={name}" if group else f"primary config {name}"
+        raise ConfigError(
+            f"the plugin config package {package} has {option}.yaml, the name of yoloz's "
+            f"option {builtin} (yoloz's comes first on the search path, so the plugin's is "
+            "never used): rename the plugin's file"
+        )
+
+
 #: Hydra's extra config search path (``hydra.searchpath=[pkg://mylab.conf]``).
 SEARCHPATH_KEY = "hydra.searchpath"
 #: The provider name of the plugins' search path entries (``--info searchpath`` shows it).
@@ -650,14 +707,39 @@ def _is_global(text: str) -> bool:
     return False
 
 
+def _option_values(group: str, extra_searchpath: tuple[str, ...]) -> Iterator[tuple[bool, dict]]:
+    """Each option file of ``group`` as ``(is a global overlay, its values)``.
+
+    yoloz's own files are read as plain YAML; the options of the plugins' config packages and
+    of ``extra_searchpath`` through Hydra's config sources (nothing of a plugin is imported).
+    """
+    from omegaconf import OmegaConf
+
+    for option in config_options(group):
+        path = resources.files(CONFIG_MODULE).joinpath(*group.split("/"), f"{option}.yaml")
+        text = path.read_text()
+        yield _is_global(text), yaml.safe_load(text) or {}
+    for source in _plugin_sources(extra_searchpath):
+        if not source.is_group(group):
+            continue
+        for option in _source_options(source, group):
+            if option.rpartition("/")[0] != group:
+                continue  # an option of a group below
+            result = source.load_config(option)
+            values = OmegaConf.to_container(result.config, resolve=False) or {}
+            yield result.header.get("package") == "_global_", values
+
+
 @functools.cache
-def _tree_keys(name: str) -> dict[str, frozenset[str]]:
+def _tree_keys(name: str, extra_searchpath: tuple[str, ...] = ()) -> dict[str, frozenset[str]]:
     """The keys a composed config ``name`` can have, read from the tree without composing.
 
     ``""`` holds the top-level keys: those of the primary file, its defaults groups and schema
     nodes, and the keys every ``# @package _global_`` option of those groups sets (the
     ``experiment``/``hparams_search`` overlays); each of `TREE_NODES` holds the keys of every
-    option of its group and those the global overlays set below it.
+    option of its group and those the global overlays set below it. The options of the
+    plugins' config packages and of ``extra_searchpath`` (a command line's
+    ``hydra.searchpath``) count as yoloz's do.
     """
     try:
         primary = read_config(name)
@@ -674,11 +756,8 @@ def _tree_keys(name: str) -> dict[str, frozenset[str]]:
             top.add(package.split(".")[0] if package else group.split("/")[0])
             groups.append(group)
     for group in groups:
-        for option in config_options(group):
-            path = resources.files(CONFIG_MODULE).joinpath(*group.split("/"), f"{option}.yaml")
-            text = path.read_text()
-            values = yaml.safe_load(text) or {}
-            if _is_global(text):
+        for is_global, values in _option_values(group, extra_searchpath):
+            if is_global:
                 top |= {str(k) for k in values if k != "defaults"}
                 for node in TREE_NODES:
                     if isinstance(values.get(node), dict):
@@ -724,13 +803,16 @@ def _init_arguments(source: Path, class_name: str) -> list[str] | None:
     return None
 
 
-def _check_tree_key(name: str, key: str, value: str | None = None) -> None:
+def _check_tree_key(
+    name: str, key: str, value: str | None = None, extra_searchpath: tuple[str, ...] = ()
+) -> None:
     """Raises a one-line `ConfigError` for an unknown top-level or `TREE_NODES` key.
 
     ``value`` (as written) completes the suggestion for a key of another trainer
-    (`alias_error`: ``epochs=2`` -> ``trainer.max_epochs=2``).
+    (`alias_error`: ``epochs=2`` -> ``trainer.max_epochs=2``); ``extra_searchpath`` holds the
+    command line's own ``hydra.searchpath`` entries, whose options' keys count too.
     """
-    known = _tree_keys(name)
+    known = _tree_keys(name, extra_searchpath)
     root, _, rest = key.partition(".")
     if not known or "/" in key or root == "hydra":
         return

@@ -81,7 +81,11 @@ class Registry:
 
         def decorator(obj: T) -> T:
             owner = _owner_of(obj)
-            if name in self._registered():
+            # yoloz's own registrations happen while its packages are imported, perhaps by an
+            # import that is no registry's first use: filling the registry then would import
+            # the plugins while those packages are incomplete (a plugin importing them fails)
+            known = self._items if is_builtin(owner) else self._registered()
+            if name in known:
                 raise RegistryError(
                     f"{self.kind} {name!r} is already registered by "
                     f"{_described(self._owners[name], self._items[name])}; "

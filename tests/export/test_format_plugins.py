@@ -1,27 +1,24 @@
 """A plugin's export format and backend: registered by one module, used by every command.
 
-`PLUGIN_SOURCE` is the module ``myfmt_plugin``: it registers the format ``tsplain`` (a plain
+The module is `plugin_sources`' ``export_format``: it registers the format ``tsplain`` (a plain
 ``torch.jit.trace`` saved as ``model.tsplain``) and the backend ``tsplain`` (a `RuntimeModel`
-subclass that loads it). The console-script test puts it on a subprocess's ``PYTHONPATH`` and
-names it with ``plugins=[myfmt_plugin]``; the in-process tests register rows of other names and
-undo them.
+subclass that loads it). Its export and detection through the console scripts are part of the
+plugin package's chain (``tests/test_plugins.py``); the console-script test here puts it on a
+subprocess's ``PYTHONPATH`` as ``myfmt_plugin`` and tests an export with ``backend=tsplain``. The
+in-process tests register rows of other names and undo them.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
-import textwrap
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
 
 import pytest
 import yaml
 
-import yoloz
 from yoloz import plugins
 from yoloz.data.synthetic import SyntheticConfig, generate_dataset
 from yoloz.errors import ConfigError
@@ -45,111 +42,35 @@ from yoloz.registry import RegistryError
 PLUGIN = "myfmt_plugin"
 PLUGINS = f"plugins=[{PLUGIN}]"
 
-PLUGIN_SOURCE = '''
-"""TorchScript without extras: the export format and backend ``tsplain``."""
-
-import warnings
-
-import torch
-
-from yoloz.export.formats import Backend, Format, register_backend, register_format
-from yoloz.export.runtime import RuntimeModel
-
-
-def write_tsplain(request):
-    """Traces the model on the example input and saves it at the request's path."""
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")  # the tracer's notes on shape checks
-        traced = torch.jit.trace(request.model, request.example, check_trace=False)
-    traced.save(str(request.path))
-
-
-class PlainTorchScript(RuntimeModel):
-    """Runs a ``model.tsplain`` file with torch.jit."""
-
-    backend = "tsplain"
-
-    def _open(self):
-        self.module = torch.jit.load(str(self.path), map_location=self.device).eval()
-
-    def forward(self, x):
-        with torch.no_grad():
-            return self.module(x.to(self.device))
-
-
-register_format(
-    Format("tsplain", "model.tsplain", "tsplain", writer="myfmt_plugin:write_tsplain",
-           packages=("torch",))
-)
-register_backend(Backend("tsplain", ("tsplain",), "torch", "", runtime=PlainTorchScript))
-'''
-
-
-def write_plugin(root: Path, name: str = PLUGIN, source: str = PLUGIN_SOURCE) -> Path:
-    """Writes the plugin module ``name`` under ``root``; returns ``root``."""
-    root.mkdir(parents=True, exist_ok=True)
-    (root / f"{name}.py").write_text(textwrap.dedent(source))
-    return root
-
-
-def yoloz_command(command: str, args: Sequence[str], cwd: Path, path: Path | None):
-    """Runs ``yoloz-<command>`` (its module) with ``path`` before this yoloz on PYTHONPATH."""
-    package_root = Path(yoloz.__file__).resolve().parents[1]  # the yoloz under test
-    env = {k: v for k, v in os.environ.items() if k not in ("YOLOZ_TRACEBACK", "PYTHONPATH")}
-    env.update(PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
-    env["PYTHONPATH"] = os.pathsep.join(str(p) for p in (path, package_root) if p is not None)
-    return subprocess.run(
-        [sys.executable, "-m", f"yoloz.cli.{command}", *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-
 
 # ------------------------------------------------------------------------ console scripts
 
 
 @pytest.fixture(scope="module")
-def plugin_export(tmp_path_factory) -> tuple[Path, Path, Path]:
+def plugin_export(tmp_path_factory, plugin_sources, write_module, console) -> tuple[Path, ...]:
     """``yoloz-export`` of an untrained yolov5_n in the plugin's format, at 64 px.
 
     Returns:
         ``(plugin folder, export folder, data.yaml of six synthetic images)``.
     """
     root = tmp_path_factory.mktemp("format_plugin")
-    site = write_plugin(root / "site")
+    site = root / "site"
+    write_module(site, PLUGIN, plugin_sources.export_format)
     folder = root / "tsp"
     args = ["model=yolov5_n", "format=tsplain", "img_size=64", f"out={folder}", PLUGINS]
-    done = yoloz_command("export", args, root, site)
+    done = console("export", args, root, site)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert f"-> {folder / 'model.tsplain'}" in done.stdout and "(passed)" in done.stdout
-    assert "yoloz-test backend=tsplain" in done.stdout  # the hint reads the plugin's row
+    meta = yaml.safe_load((folder / METADATA_FILE).read_text())
+    assert meta["plugin"] == PLUGIN and meta["input_shape"] == [None, 3, None, None]
+    assert meta["check"]["max_rel_diff"] <= 1e-4 and set(meta["versions"]) == {"yoloz", "torch"}
     config = SyntheticConfig(num_images=6, width=128, height=96, seed=3)
     return site, folder, generate_dataset(root / "data", config, 1, False)
 
 
-def test_a_plugin_format_is_exported_and_detected_through_the_commands(plugin_export, tmp_path):
-    site, folder, data_yaml = plugin_export
-    meta = yaml.safe_load((folder / METADATA_FILE).read_text())
-    assert meta["format"] == "tsplain" and meta["model_file"] == "model.tsplain"
-    assert meta["plugin"] == PLUGIN and meta["input_shape"] == [None, 3, None, None]
-    assert meta["check"]["passed"] is True and meta["check"]["max_rel_diff"] <= 1e-4
-    assert set(meta["versions"]) == {"yoloz", "torch"}
-    images = data_yaml.parent / "images" / "train"
-    out = tmp_path / "det"
-    args = [f"ckpt={folder}", f"source={images}", f"out_dir={out}", "device=cpu", PLUGINS]
-    done = yoloz_command("detect", [*args, f"hydra.run.dir={tmp_path / 'h'}"], tmp_path, site)
-    assert done.returncode == 0, done.stderr[-3000:]
-    records = json.loads((out / "detections.json").read_text())
-    assert records["checkpoint"] == str(folder)
-    assert len(records["images"]) == len(list(images.glob("*.jpg"))) >= 2
-
-
-@pytest.mark.slow  # two more commands, each a fresh process importing torch
-def test_a_plugin_backend_tests_an_export_and_a_missing_plugin_is_named(plugin_export, tmp_path):
+@pytest.mark.slow  # three commands, each a fresh process importing torch
+def test_a_plugin_backend_tests_an_export_and_a_missing_plugin_is_named(
+    plugin_export, console, last_line, tmp_path
+):
     site, folder, data_yaml = plugin_export
     out = tmp_path / "test"
     args = [
@@ -163,15 +84,15 @@ def test_a_plugin_backend_tests_an_export_and_a_missing_plugin_is_named(plugin_e
         f"paths.output_dir={out}",
         PLUGINS,
     ]
-    done = yoloz_command("test", args, tmp_path, site)
+    done = console("test", args, tmp_path, site)
     assert done.returncode == 0, done.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
     assert results["backend"] == "tsplain" and results["latency"]["backend"] == "tsplain"
 
     images = data_yaml.parent / "images" / "train"
     args = [f"ckpt={folder}", f"source={images}", f"hydra.run.dir={tmp_path / 'h'}"]
-    missing = yoloz_command("detect", args, tmp_path, site)  # the plugin is not named
-    line = missing.stderr.strip().splitlines()[-1]
+    missing = console("detect", args, tmp_path, site)  # the plugin is not named
+    line = last_line(missing)
     assert missing.returncode == 2 and line.startswith("error: "), missing.stderr[-3000:]
     assert "unknown format 'tsplain'" in line
     assert f"registered by the plugin {PLUGIN}: import it with plugins=[{PLUGIN}]" in line
@@ -194,8 +115,10 @@ def plugin_path(tmp_path, monkeypatch) -> Iterator[Path]:
             del sys.modules[name]
 
 
-def test_a_plugin_row_counts_everywhere_the_tables_are_read(plugin_path):
-    write_plugin(plugin_path, "tfmt_plain", PLUGIN_SOURCE.replace(PLUGIN, "tfmt_plain"))
+def test_a_plugin_row_counts_everywhere_the_tables_are_read(
+    plugin_path, plugin_sources, write_module
+):
+    write_module(plugin_path, "tfmt_plain", plugin_sources.export_format)
     import_plugin("tfmt_plain")
     assert FORMATS.owner("tsplain") == BACKENDS.owner("tsplain") == "tfmt_plain"
     assert ".tsplain" in model_suffixes() and all_backends()[-1] == "tsplain"
@@ -210,8 +133,10 @@ def test_a_plugin_row_counts_everywhere_the_tables_are_read(plugin_path):
         export(model="yolov5_n", format="tsplain", int8=True, calib="x", out=plugin_path / "q")
 
 
-def test_an_entry_point_plugin_joins_the_tables_on_their_first_read(plugin_path, monkeypatch):
-    write_plugin(plugin_path, "tfmt_entry", PLUGIN_SOURCE.replace(PLUGIN, "tfmt_entry"))
+def test_an_entry_point_plugin_joins_the_tables_on_their_first_read(
+    plugin_path, plugin_sources, write_module, monkeypatch
+):
+    write_module(plugin_path, "tfmt_entry", plugin_sources.export_format)
     entry = metadata.EntryPoint("tfmt", "tfmt_entry", plugins.ENTRY_POINT_GROUP)
     monkeypatch.setattr(plugins, "_entry_points", {plugins.ENTRY_POINT_GROUP: [entry]}.get)
     monkeypatch.setattr(plugins, "_entry_points_loaded", False)
@@ -221,9 +146,9 @@ def test_an_entry_point_plugin_joins_the_tables_on_their_first_read(plugin_path,
     assert BACKENDS["tsplain"].formats == ("tsplain",)
 
 
-def test_a_name_registered_twice_names_both_owners(plugin_path):
-    write_plugin(plugin_path, "tfmt_first", PLUGIN_SOURCE.replace(PLUGIN, "tfmt_first"))
-    write_plugin(plugin_path, "tfmt_second", PLUGIN_SOURCE.replace(PLUGIN, "tfmt_second"))
+def test_a_name_registered_twice_names_both_owners(plugin_path, plugin_sources, write_module):
+    write_module(plugin_path, "tfmt_first", plugin_sources.export_format)
+    write_module(plugin_path, "tfmt_second", plugin_sources.export_format)
     import_plugin("tfmt_first")
     with pytest.raises(RegistryError) as caught:
         import_plugin("tfmt_second")
@@ -243,8 +168,8 @@ def test_a_name_registered_twice_names_both_owners(plugin_path):
         register_backend(Backend("torch", ("onnx",), "torch", "", runtime="tfmt_x:Runtime"))
 
 
-def test_an_unknown_format_lists_the_plugins_formats(plugin_path):
-    write_plugin(plugin_path, "tfmt_listed", PLUGIN_SOURCE.replace(PLUGIN, "tfmt_listed"))
+def test_an_unknown_format_lists_the_plugins_formats(plugin_path, plugin_sources, write_module):
+    write_module(plugin_path, "tfmt_listed", plugin_sources.export_format)
     import_plugin("tfmt_listed")
     with pytest.raises(ConfigError) as caught:
         export(model="yolov5_n", format="tflite", out=plugin_path / "x")

@@ -1,18 +1,18 @@
 """A team's metric and test callbacks: one plugin module each, read by every consumer.
 
-The plugin package ``tmlab`` is written into a temporary folder: ``tmlab.metrics`` registers
-the metric ``boxes_per_image`` (with its key beside it), ``tmlab.callbacks`` a Lightning
-callback that writes a file when testing ends (used by ``_target_`` and by registered name).
+The plugin package ``tmlab`` is written into a temporary folder: ``tmlab.metrics`` (the
+`plugin_sources`' metric) registers the metric ``boxes_per_image`` (with its key beside it),
+``tmlab.callbacks`` a Lightning callback that writes a file when testing ends (used by
+``_target_`` and by registered name). The metric's run through ``yoloz-test`` is part of the
+plugin package's chain (``tests/test_plugins.py``); the console-script test here runs the
+callbacks.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
-import subprocess
 import sys
-import textwrap
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -33,48 +33,6 @@ from yoloz.report.collect import read_run
 from yoloz.report.table import aggregate, results_csv, scale_table, summary_csv
 from yoloz.tasks.build import instantiate_group
 
-#: The plugin's score threshold: the test recomputes the figure with it from predictions.json.
-#: The one-epoch test checkpoint scores its boxes between about 0.002 and 0.004.
-THRESHOLD = 0.003
-#: predictions.json rounds scores to 5 decimals: a true score lies within this of the file's.
-ROUNDING = 5e-6
-
-METRIC_MODULE = f'''
-"""Mean number of predictions per image scoring at least {THRESHOLD}."""
-
-from yoloz.metrics.keys import MetricKey
-from yoloz.registry import METRICS
-
-THRESHOLD = {THRESHOLD}
-
-
-@METRICS.register("boxes_per_image")
-class BoxesPerImage:
-    keys = (
-        MetricKey(
-            "boxes_per_image",
-            "mean number of predictions scoring at least {THRESHOLD} per image",
-            header="boxes/img",
-            digits=4,
-        ),
-    )
-
-    def __init__(self, num_classes, class_names):
-        self.reset()
-
-    def reset(self):
-        self.boxes = 0
-        self.images = 0
-
-    def update(self, preds, target):
-        for pred in preds:
-            self.boxes += int((pred["scores"] >= THRESHOLD).sum())
-            self.images += 1
-
-    def compute(self):
-        return {{"boxes_per_image": self.boxes / max(self.images, 1)}}
-'''
-
 CALLBACK_MODULE = """
 from pathlib import Path
 
@@ -94,22 +52,11 @@ class MarkTest(L.Callback):
 """
 
 
-def write_module(root: Path, dotted: str, source: str) -> None:
-    """Writes ``dotted`` (and its packages' ``__init__.py``) under ``root``."""
-    *packages, name = dotted.split(".")
-    folder = root
-    for package in packages:
-        folder = folder / package
-        folder.mkdir(exist_ok=True)
-        (folder / "__init__.py").touch()
-    (folder / f"{name}.py").write_text(textwrap.dedent(source))
-
-
 @pytest.fixture(scope="module")
-def plugin_root(tmp_path_factory) -> Path:
+def plugin_root(tmp_path_factory, plugin_sources, write_module) -> Path:
     """A folder holding the ``tmlab`` plugin package, also on this process's path."""
     root = tmp_path_factory.mktemp("tmlab_site")
-    write_module(root, "tmlab.metrics", METRIC_MODULE)
+    write_module(root, "tmlab.metrics", plugin_sources.metric)
     write_module(root, "tmlab.callbacks", CALLBACK_MODULE)
     sys.path.insert(0, str(root))
     import_plugin("tmlab.metrics")
@@ -121,72 +68,27 @@ def plugin_root(tmp_path_factory) -> Path:
 # --------------------------------------------------------------------------- the command
 
 
-def yoloz_test(args: list[str], cwd: Path, site: Path) -> subprocess.CompletedProcess:
-    """Runs ``yoloz-test`` (its module) with the plugin folder first on ``PYTHONPATH``."""
-    env = {k: v for k, v in os.environ.items() if k != "YOLOZ_TRACEBACK"}
-    path = [str(site), env.get("PYTHONPATH", "")]
-    env.update(PYTHONPATH=os.pathsep.join(p for p in path if p), OMP_NUM_THREADS="1")
-    env.update(PYTHONWARNINGS="ignore")
-    return subprocess.run(
-        [sys.executable, "-m", "yoloz.cli.test", *args],
-        cwd=cwd,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=300,
-        check=False,
-    )
-
-
-def boxes_per_image_bounds(predictions: list[dict], num_images: int) -> tuple[float, float]:
-    """The plugin's figure recomputed from ``predictions.json``: the least and most it can be.
-
-    A rounded score within `ROUNDING` of the threshold may lie on either side of it.
-    """
-    surely = sum(p["score"] - ROUNDING >= THRESHOLD for p in predictions)
-    maybe = sum(p["score"] + ROUNDING >= THRESHOLD for p in predictions)
-    return surely / num_images, maybe / num_images
-
-
 @pytest.mark.slow
-def test_yoloz_test_runs_a_plugin_metric_and_callbacks_from_the_command_line(
-    trained_run, plugin_root, tmp_path
+def test_yoloz_test_runs_plugin_callbacks_from_the_command_line(
+    trained_run, plugin_root, console, tmp_path
 ):
-    out = tmp_path / "out"
     marks = tmp_path / "target.txt", tmp_path / "named.txt"
-    done = yoloz_test(
-        [
-            f"ckpt={trained_run / 'best.ckpt'}",
-            "plugins=[tmlab.metrics,tmlab.callbacks]",
-            "metrics=[boxes_per_image]",
-            "+callbacks.mark._target_=tmlab.callbacks.MarkTest",
-            f"+callbacks.mark.path={marks[0]}",
-            "+callbacks.named.name=tm_marker",
-            f"+callbacks.named.path={marks[1]}",
-            "+callbacks.named.text=named",
-            f"hydra.run.dir={out}",
-            "latency.num_images=2",
-            "latency.warmup=1",
-            "workers=0",
-            "plots=false",
-        ],
-        tmp_path,
-        plugin_root,
-    )
+    args = [
+        f"ckpt={trained_run / 'best.ckpt'}",
+        "plugins=[tmlab.callbacks]",
+        "+callbacks.mark._target_=tmlab.callbacks.MarkTest",
+        f"+callbacks.mark.path={marks[0]}",
+        "+callbacks.named.name=tm_marker",
+        f"+callbacks.named.path={marks[1]}",
+        "+callbacks.named.text=named",
+        f"hydra.run.dir={tmp_path / 'out'}",
+        "latency.num_images=2",
+        "latency.warmup=1",
+        "workers=0",
+        "plots=false",
+    ]
+    done = console("test", args, tmp_path, plugin_root)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    results = json.loads((out / "results.json").read_text())
-    predictions = json.loads((out / "predictions.json").read_text())
-    least, most = boxes_per_image_bounds(predictions, results["num_images"])
-    assert least > 0 and most < len(predictions) / results["num_images"]  # the threshold counts
-    value = results["metrics"]["boxes_per_image"]
-    assert least <= value <= most
-    assert results[METRIC_KEYS]["boxes_per_image"]["header"] == "boxes/img"
-    lines = [line.split() for line in done.stdout.splitlines()]
-    header = next(line for line in lines if "mAP50-95" in line)
-    first = next(line for line in lines if line[:1] == ["all"])
-    assert header[-1] == "boxes/img" and first[-1] == f"{value:.4f}"
-    csv_header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
-    assert csv_header[-1] == "boxes_per_image"
     # one test batch (the run's two test images): each callback ran at the end of the test
     assert marks[0].read_text() == "tested 1" and marks[1].read_text() == "named 1"
 
@@ -202,8 +104,11 @@ def test_an_unknown_callback_name_lists_the_close_matches(plugin_root):
 # --------------------------------------------------------------------------- registry
 
 
-def test_a_metric_name_registered_twice_names_both_owners(plugin_root):
-    write_module(plugin_root, "tmlab.again", METRIC_MODULE.replace("BoxesPerImage", "Again"))
+def test_a_metric_name_registered_twice_names_both_owners(
+    plugin_root, plugin_sources, write_module
+):
+    again = plugin_sources.metric.replace("BoxesPerImage", "Again")
+    write_module(plugin_root, "tmlab.again", again)
     with pytest.raises(RegistryError) as caught:
         import_plugin("tmlab.again")
     assert str(caught.value) == (
@@ -223,7 +128,7 @@ def test_an_unknown_metric_name_lists_the_close_matches(plugin_root):
         metric_names(["boxes_per_image", "boxes_per_image"])
 
 
-def test_a_metric_must_compute_exactly_the_keys_it_publishes(plugin_root, tmp_path):
+def test_a_metric_must_compute_exactly_the_keys_it_publishes(plugin_root, write_module, tmp_path):
     write_module(
         plugin_root,
         "tmlab.sloppy",
@@ -303,22 +208,23 @@ def trainer(callbacks: list, tmp_path: Path) -> L.Trainer:
     )
 
 
-def expected_boxes_per_image(images: int = 4) -> float:
-    """What the plugin computes on `FixedDetections`: scores >= THRESHOLD over the images."""
+def expected_boxes_per_image(threshold: float, images: int = 4) -> float:
+    """What the plugin computes on `FixedDetections`: scores >= ``threshold`` over the images."""
     counts = []
     for i in range(images):
         n = i + 1
         scores = torch.linspace(0.9, 0.0, n) if n > 1 else torch.tensor([0.9])
-        counts.append(int((scores >= THRESHOLD).sum()))
+        counts.append(int((scores >= threshold).sum()))
     return sum(counts) / images
 
 
 def test_a_metrics_keys_reach_the_table_the_csv_and_the_logged_metrics(
-    plugin_root, tmp_path, capsys
+    plugin_root, plugin_sources, tmp_path, capsys
 ):
+    threshold = plugin_sources.metric_threshold
     callback = SizeBinnedMAPCallback(metrics=["boxes_per_image"], both_frames=False)
     logged = trainer([callback], tmp_path).test(FixedDetections(), loader(), verbose=False)[0]
-    expected = expected_boxes_per_image()
+    expected = expected_boxes_per_image(threshold)
     assert expected != int(expected)  # not a count that a wrong divisor could give
     assert logged["test/boxes_per_image"] == pytest.approx(expected)
     results, details = callback.results["test"], callback.details["test"]
@@ -332,7 +238,7 @@ def test_a_metrics_keys_reach_the_table_the_csv_and_the_logged_metrics(
     assert callback.plain_results("test")["boxes_per_image"] == pytest.approx(expected)
     assert callback.published_keys() == {
         "boxes_per_image": {
-            "meaning": f"mean number of predictions scoring at least {THRESHOLD} per image",
+            "meaning": f"mean number of predictions scoring at least {threshold} per image",
             "header": "boxes/img",
             "digits": 4,
         }
@@ -341,7 +247,10 @@ def test_a_metrics_keys_reach_the_table_the_csv_and_the_logged_metrics(
     assert "boxes/img" not in plain_table  # the column comes from the published keys alone
 
 
-def test_validation_writes_the_metrics_column_into_results_csv(plugin_root, tmp_path):
+def test_validation_writes_the_metrics_column_into_results_csv(
+    plugin_root, plugin_sources, tmp_path
+):
+    expected = expected_boxes_per_image(plugin_sources.metric_threshold)
     callback = SizeBinnedMAPCallback(metrics=["boxes_per_image"], both_frames=False)
     fit = trainer([callback], tmp_path)
     fit.validate(FixedDetections(), loader(), verbose=False)
@@ -351,9 +260,9 @@ def test_validation_writes_the_metrics_column_into_results_csv(plugin_root, tmp_
         callback_metrics=fit.callback_metrics, current_epoch=0, optimizers=[], callbacks=[callback]
     )
     row = ResultsCallback(tmp_path).epoch_row(fake)
-    assert row["boxes_per_image"] == round(expected_boxes_per_image(), 6)
+    assert row["boxes_per_image"] == round(expected, 6)
     line = format_epoch_line(row, 10, keys)
-    assert line.endswith(f", boxes/img {expected_boxes_per_image():.4f}")
+    assert line.endswith(f", boxes/img {expected:.4f}")
 
 
 def write_results(folder: Path, seed: int, figure: float, published: bool = True) -> Path:

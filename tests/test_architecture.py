@@ -1,6 +1,8 @@
 """The layout's rules, checked on the source and its import graph (every import counts)."""
 
 import ast
+import dataclasses
+import re
 from pathlib import Path
 
 import pytest
@@ -174,3 +176,112 @@ def test_hydra_is_imported_by_config_and_the_task_builder_only():
         modules |= {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
         if any(m == "hydra" or m.startswith("hydra.") for m in modules):
             assert name in allowed, name
+
+
+# ------------------------------------------------------------------------ the layout table
+
+ARCHITECTURE = ROOT / "docs" / "architecture.md"
+CONFTEST = ROOT / "tests" / "conftest.py"
+#: The config tree, installed as ``yoloz.conf``: the ``conf/`` row of the table names it.
+CONFIG_PACKAGE = "yoloz.conf"
+CODE = re.compile(r"`([^`]+)`")
+
+
+@dataclasses.dataclass(frozen=True)
+class LayoutRow:
+    """One row of the "Package layout" table: the paths it names and what it says of them."""
+
+    paths: tuple[str, ...]
+    text: str
+
+    @property
+    def code(self) -> set[str]:
+        """The words the row's text puts in backticks (``formats``, ``backbones/``, ...)."""
+        return set(CODE.findall(self.text))
+
+
+def layout_rows() -> list[LayoutRow]:
+    """The rows of the table below ``## Package layout`` in ``docs/architecture.md``."""
+    section = ARCHITECTURE.read_text().split("\n## Package layout\n", 1)[1].split("\n## ", 1)[0]
+    lines = [line for line in section.splitlines() if line.startswith("|")]
+    rows = []
+    for line in lines[2:]:  # after the header and the separator
+        cells = line.strip().strip("|").split(" | ")
+        assert len(cells) == 2, line
+        rows.append(LayoutRow(tuple(CODE.findall(cells[0])), cells[1]))
+    return rows
+
+
+def named_modules(row: LayoutRow) -> list[str]:
+    """The package modules a row names (see `test_the_layout_table_names_every_module_once`)."""
+    named = []
+    for path in row.paths:
+        target = ROOT / path
+        if path.endswith(".py"):
+            named.append(module_name(target))
+        elif path.startswith("yoloz/") and path.endswith("/"):
+            named.append(module_name(target / "__init__.py"))
+            for file in sorted(target.glob("*.py")):
+                if file.stem != "__init__" and (file.stem in row.code or file.name in row.code):
+                    named.append(module_name(file))
+            for folder in sorted(p for p in target.iterdir() if (p / "__init__.py").is_file()):
+                if f"{folder.name}/" in row.code:
+                    named.extend(module_name(file) for file in python_files(folder))
+    return named
+
+
+LAYOUT = layout_rows()
+
+
+def test_the_layout_table_names_every_module_once():
+    """Every ``.py`` file under ``yoloz/`` is named by exactly one row of the layout table.
+
+    A row names a module by its path (``yoloz/export/formats.py``), or names a folder
+    (``yoloz/export/``): then the folder's ``__init__.py``, each module of the folder whose stem
+    (or file name) the row's text puts in backticks (`` `formats` ``, `` `common.py` ``), and every
+    module below a subfolder it puts in backticks with a slash (`` `backbones/` ``). The config
+    tree (``yoloz.conf``) is the ``conf/`` row's.
+    """
+    named = [module for row in LAYOUT for module in named_modules(row)]
+    twice = sorted({module for module in named if named.count(module) > 1})
+    assert not twice, f"named by more than one row: {twice}"
+    missing = sorted(set(PACKAGE_FILES) - set(named) - {CONFIG_PACKAGE})
+    assert not missing, f"modules the layout table does not name: {missing}"
+
+
+def test_every_path_and_folder_the_layout_table_names_exists():
+    for row in LAYOUT:
+        for path in row.paths:
+            assert (ROOT / path).exists(), path
+            if path.startswith("yoloz/") and path.endswith("/"):
+                subfolders = [
+                    word for word in row.code if word.endswith("/") and word.count("/") == 1
+                ]
+                for folder in subfolders:
+                    assert (ROOT / path / folder / "__init__.py").is_file(), (path, folder)
+    assert any("conf/" in row.paths for row in LAYOUT)
+
+
+def test_the_fixtures_the_layout_table_names_are_the_conftests():
+    """The names in backticks of the ``tests/`` row are fixtures of ``tests/conftest.py``."""
+    fixtures = {
+        node.name
+        for node in ast.parse(CONFTEST.read_text()).body
+        if isinstance(node, ast.FunctionDef)
+        and any("fixture" in ast.unparse(decorator) for decorator in node.decorator_list)
+    }
+    (tests_row,) = [row for row in LAYOUT if "tests/" in row.paths]
+    named = {word for word in tests_row.code if word.isidentifier()}
+    assert named and named <= fixtures, named - fixtures
+
+
+def test_the_layout_table_is_in_floor_order():
+    """A row's modules import nothing named by a row below it (the floors go up the table)."""
+    floor = {module: index for index, row in enumerate(LAYOUT) for module in named_modules(row)}
+    upward = sorted(
+        (module, imported)
+        for module, index in floor.items()
+        for imported in IMPORTS[module]
+        if floor.get(imported, -1) > index
+    )
+    assert not upward, f"modules importing a row below theirs: {upward}"

@@ -12,6 +12,7 @@ from omegaconf import open_dict
 from yoloz.config import compose
 from yoloz.loss import YoloLoss
 from yoloz.models import build_model
+from yoloz.schema import hyp_defaults
 from yoloz.tasks.build import build_trainer
 
 #: A study-sized training step (16 images of synthetic cones at 256 px after mosaic).
@@ -56,7 +57,8 @@ def crowded_targets(num_images: int = 2, num_targets: int = 6000) -> torch.Tenso
 
 def loss_gradients(repeats: int) -> list[torch.Tensor]:
     model = build_model("yolov5_n", 4)
-    loss_fn = YoloLoss.from_hyp({}, 4, model.head.anchors.clone(), list(model.strides), 256)
+    anchors, strides = model.head.anchors.clone(), list(model.strides)
+    loss_fn = YoloLoss.from_hyp(hyp_defaults(), 4, anchors, strides, 256)
     g = torch.Generator().manual_seed(1)
     preds = [torch.randn(2, 3, s, s, 9, generator=g) for s in (32, 16, 8)]
     targets = crowded_targets()

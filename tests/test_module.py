@@ -471,8 +471,8 @@ def test_validation_nms_follows_yolov5_val(monkeypatch, make_tiny_module):
     assert {k: test_cfg[k] for k in expected} == expected
     seen = {}
 
-    def spy(pred, **kwargs):
-        seen.update(kwargs)
+    def spy(pred, settings):
+        seen.update(settings.thresholds())
         return [pred.new_zeros((0, 6)) for _ in pred]
 
     monkeypatch.setattr(yoloz.ops, "non_max_suppression", spy)

@@ -142,6 +142,28 @@ def untrained_checkpoint() -> Callable[..., Path]:
     return _untrained_checkpoint
 
 
+def _quiet_trainer(callbacks: Sequence[Any], tmp_path: Path) -> Any:
+    """A CPU Trainer without loggers, checkpoints, bars or summary, running ``callbacks``."""
+    import lightning as L
+
+    return L.Trainer(
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=list(callbacks),
+        default_root_dir=tmp_path,
+    )
+
+
+@pytest.fixture
+def quiet_trainer() -> Callable[[Sequence[Any], Path], Any]:
+    """`_quiet_trainer`: ``quiet_trainer([callback], tmp_path).test(module, loader)``."""
+    return _quiet_trainer
+
+
 @pytest.fixture
 def run_command(monkeypatch, capsys, tmp_path) -> Callable[..., tuple[int, str, str]]:
     """Runs a command's ``main`` in this process, from ``tmp_path``: (status, stdout, stderr).

@@ -1,6 +1,5 @@
 import json
 
-import lightning as L
 import pytest
 import torch
 
@@ -10,19 +9,6 @@ from yoloz.metrics import SizeBinnedMAP, keys
 from yoloz.metrics.size_binned_map import COCO_MAX_DETECTIONS
 from yoloz.ops import boxes_to_input
 from yoloz.settings import DETECT
-
-
-def trainer(callbacks, tmp_path) -> L.Trainer:
-    return L.Trainer(
-        accelerator="cpu",
-        devices=1,
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        callbacks=callbacks,
-        default_root_dir=tmp_path,
-    )
 
 
 @pytest.fixture()
@@ -42,10 +28,10 @@ def expected(tiny_loader, fake_predictions):
     return compute
 
 
-def test_validate_logs_val_keys(tmp_path, tiny_module_class, tiny_loader, expected):
+def test_validate_logs_val_keys(tmp_path, tiny_module_class, tiny_loader, expected, quiet_trainer):
     cb = SizeBinnedMAPCallback(class_subset=["blue"])
     module = tiny_module_class()
-    logged = trainer([cb], tmp_path).validate(module, tiny_loader(12), verbose=False)[0]
+    logged = quiet_trainer([cb], tmp_path).validate(module, tiny_loader(12), verbose=False)[0]
     ref = expected(12, class_subset=["blue"])
     assert logged["val/map50"] == pytest.approx(float(ref["map50"]), abs=1e-6)
     assert logged["val/map50_small"] == pytest.approx(float(ref["map50_small"]), abs=1e-6)
@@ -57,10 +43,11 @@ def test_validate_logs_val_keys(tmp_path, tiny_module_class, tiny_loader, expect
 
 
 def test_test_prints_table_writes_plots_and_plain_results(
-    tmp_path, capsys, tiny_module_class, tiny_loader
+    tmp_path, capsys, tiny_module_class, tiny_loader, quiet_trainer
 ):
     cb = SizeBinnedMAPCallback(class_subset=["yellow", "blue"], plot_dir=tmp_path / "plots")
-    logged = trainer([cb], tmp_path).test(tiny_module_class(), tiny_loader(8), verbose=False)[0]
+    fit = quiet_trainer([cb], tmp_path)
+    logged = fit.test(tiny_module_class(), tiny_loader(8), verbose=False)[0]
     assert "test/map50" in logged and "test/map50_large" in logged
     out = capsys.readouterr()
     assert "small/medium/large: mAP50 by size" in out.out + out.err
@@ -78,11 +65,11 @@ def test_test_prints_table_writes_plots_and_plain_results(
 
 
 def test_input_frame_changes_only_binning(
-    tmp_path, tiny_module_class, tiny_loader, fake_predictions, expected
+    tmp_path, tiny_module_class, tiny_loader, fake_predictions, expected, quiet_trainer
 ):
     cb = SizeBinnedMAPCallback(frame="input")
     module = tiny_module_class()
-    logged = trainer([cb], tmp_path).validate(module, tiny_loader(12), verbose=False)[0]
+    logged = quiet_trainer([cb], tmp_path).validate(module, tiny_loader(12), verbose=False)[0]
     # The same detections evaluated by hand in input pixels.
     metric = SizeBinnedMAP(2, class_names=["yellow", "blue"])
     for batch in tiny_loader(12):
@@ -101,13 +88,13 @@ def test_input_frame_changes_only_binning(
 
 
 def test_test_results_carry_the_bins_of_both_frames(
-    tmp_path, tiny_module_class, tiny_loader, expected
+    tmp_path, tiny_module_class, tiny_loader, expected, quiet_trainer
 ):
     edges = {"class_subset": ["blue"], "area_edges": (64.0, 256.0)}  # boxes are 3-23 px
     both = SizeBinnedMAPCallback(**edges, print_table=False)
-    trainer([both], tmp_path).test(tiny_module_class(), tiny_loader(12), verbose=False)
+    quiet_trainer([both], tmp_path).test(tiny_module_class(), tiny_loader(12), verbose=False)
     inp = SizeBinnedMAPCallback(**edges, frame="input", print_table=False)
-    trainer([inp], tmp_path).test(tiny_module_class(), tiny_loader(12), verbose=False)
+    quiet_trainer([inp], tmp_path).test(tiny_module_class(), tiny_loader(12), verbose=False)
     got, ref_input = both.plain_results("test"), inp.plain_results("test")
     ref_original = expected(12, **edges)
     bin_keys = [k for k in ref_original if {"small", "medium", "large"} & set(k.split("_"))]
@@ -122,13 +109,13 @@ def test_test_results_carry_the_bins_of_both_frames(
     assert not any(k.endswith("_input") for k in both.plain_results("val"))
 
 
-def test_missing_outputs_raise_clear_error(tmp_path, tiny_module_class, tiny_loader):
+def test_missing_outputs_raise_clear_error(tmp_path, tiny_module_class, tiny_loader, quiet_trainer):
     class Silent(tiny_module_class):
         def validation_step(self, batch, batch_idx):
             return None
 
     with pytest.raises(TypeError, match="validation_step to return a dict with 'preds'"):
-        trainer([SizeBinnedMAPCallback()], tmp_path).validate(
+        quiet_trainer([SizeBinnedMAPCallback()], tmp_path).validate(
             Silent(), tiny_loader(4), verbose=False
         )
 

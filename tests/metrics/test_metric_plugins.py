@@ -128,7 +128,9 @@ def test_an_unknown_metric_name_lists_the_close_matches(plugin_root):
         metric_names(["boxes_per_image", "boxes_per_image"])
 
 
-def test_a_metric_must_compute_exactly_the_keys_it_publishes(plugin_root, write_module, tmp_path):
+def test_a_metric_must_compute_exactly_the_keys_it_publishes(
+    plugin_root, write_module, tmp_path, quiet_trainer
+):
     write_module(
         plugin_root,
         "tmlab.sloppy",
@@ -164,7 +166,7 @@ def test_a_metric_must_compute_exactly_the_keys_it_publishes(plugin_root, write_
         SizeBinnedMAPCallback(metrics=["tm_silent"])
     callback = SizeBinnedMAPCallback(metrics=["tm_sloppy"], both_frames=False)
     with pytest.raises(MetricError, match=r"computed unpublished keys \['tm_extra'\]"):
-        trainer([callback], tmp_path).test(FixedDetections(), loader(), verbose=False)
+        quiet_trainer([callback], tmp_path).test(FixedDetections(), loader(), verbose=False)
 
 
 # ------------------------------------------------------------------ the metric's readers
@@ -196,18 +198,6 @@ def loader(images: int = 4) -> torch.utils.data.DataLoader:
     return torch.utils.data.DataLoader(list(range(images)), batch_size=2, collate_fn=list)
 
 
-def trainer(callbacks: list, tmp_path: Path) -> L.Trainer:
-    return L.Trainer(
-        accelerator="cpu",
-        logger=False,
-        enable_checkpointing=False,
-        enable_progress_bar=False,
-        enable_model_summary=False,
-        callbacks=callbacks,
-        default_root_dir=tmp_path,
-    )
-
-
 def expected_boxes_per_image(threshold: float, images: int = 4) -> float:
     """What the plugin computes on `FixedDetections`: scores >= ``threshold`` over the images."""
     counts = []
@@ -219,11 +209,11 @@ def expected_boxes_per_image(threshold: float, images: int = 4) -> float:
 
 
 def test_a_metrics_keys_reach_the_table_the_csv_and_the_logged_metrics(
-    plugin_root, plugin_sources, tmp_path, capsys
+    plugin_root, plugin_sources, tmp_path, capsys, quiet_trainer
 ):
     threshold = plugin_sources.metric_threshold
     callback = SizeBinnedMAPCallback(metrics=["boxes_per_image"], both_frames=False)
-    logged = trainer([callback], tmp_path).test(FixedDetections(), loader(), verbose=False)[0]
+    logged = quiet_trainer([callback], tmp_path).test(FixedDetections(), loader(), verbose=False)[0]
     expected = expected_boxes_per_image(threshold)
     assert expected != int(expected)  # not a count that a wrong divisor could give
     assert logged["test/boxes_per_image"] == pytest.approx(expected)
@@ -248,11 +238,11 @@ def test_a_metrics_keys_reach_the_table_the_csv_and_the_logged_metrics(
 
 
 def test_validation_writes_the_metrics_column_into_results_csv(
-    plugin_root, plugin_sources, tmp_path
+    plugin_root, plugin_sources, tmp_path, quiet_trainer
 ):
     expected = expected_boxes_per_image(plugin_sources.metric_threshold)
     callback = SizeBinnedMAPCallback(metrics=["boxes_per_image"], both_frames=False)
-    fit = trainer([callback], tmp_path)
+    fit = quiet_trainer([callback], tmp_path)
     fit.validate(FixedDetections(), loader(), verbose=False)
     keys = validated_metric_keys(fit)
     assert [key.name for key in keys] == ["boxes_per_image"]

@@ -166,6 +166,22 @@ DETECT = NMSSettings(conf_thres=0.25, iou_thres=0.45, max_det=1000, multi_label=
 GRAPH = dataclasses.replace(DETECT, max_det=300)
 
 
+def _node_values(node: Mapping[str, Any], allowed: Sequence[str], prefix: str) -> dict[str, Any]:
+    """A config node's values as plain ones, every key checked against ``allowed``.
+
+    Raises:
+        ConfigError: For an unknown key: ``unknown key <prefix>.<key>``, its close match and
+            the keys there are.
+    """
+    values = {str(k): to_plain(v) for k, v in node.items()}
+    for key in values:
+        if key not in allowed:
+            close = difflib.get_close_matches(key, allowed, n=1)
+            hint = f"; did you mean {prefix}.{close[0]}?" if close else ""
+            raise ConfigError(f"unknown key {prefix}.{key}{hint} (keys: {', '.join(allowed)})")
+    return values
+
+
 # ------------------------------------------------------------------------------ slicing
 
 #: The switch of the config node (``slice.enabled``); not a field of `SliceOptions`.
@@ -265,13 +281,7 @@ def slice_options(value: SliceOptions | Mapping[str, Any] | bool | None) -> Slic
         raise ConfigError(
             f"slice must be true, false or a mapping of {_field_names()}, got {value!r}"
         )
-    items = {str(k): to_plain(v) for k, v in value.items()}
-    allowed = [*_field_names(), ENABLED_KEY]
-    for key in items:
-        if key not in allowed:
-            close = difflib.get_close_matches(key, allowed, n=1)
-            hint = f"; did you mean slice.{close[0]}?" if close else ""
-            raise ConfigError(f"unknown key slice.{key}{hint} (keys: {', '.join(allowed)})")
+    items = _node_values(value, [*_field_names(), ENABLED_KEY], "slice")
     enabled = items.pop(ENABLED_KEY, True)
     if not isinstance(enabled, bool):
         raise ConfigError(f"slice.enabled must be true or false, got {enabled!r}")
@@ -331,11 +341,5 @@ def latency_settings(node: LatencySettings | Mapping[str, Any] | None) -> Latenc
     """
     if isinstance(node, LatencySettings):
         return node
-    values = {str(k): to_plain(v) for k, v in (node or {}).items()}
-    allowed = [f.name for f in fields(LatencySettings)]
-    for key in values:
-        if key not in allowed:
-            close = difflib.get_close_matches(key, allowed, n=1)
-            hint = f"; did you mean latency.{close[0]}?" if close else ""
-            raise ConfigError(f"unknown key latency.{key}{hint} (keys: {', '.join(allowed)})")
+    values = _node_values(node or {}, [f.name for f in fields(LatencySettings)], "latency")
     return dataclasses.replace(LATENCY, **values)

@@ -108,11 +108,8 @@ class LatencyCallback(L.Callback):
             raise ValueError(f"when must be one of {WHEN}, got {when!r}")
         #: The protocol (validated: `yoloz.settings.LatencySettings`).
         self.settings = LatencySettings(num_images, warmup, half, channels_last)
-        self.num_images = self.settings.num_images
-        self.warmup = self.settings.warmup
         self.when = when
         self.use_ema = use_ema
-        self.half = self.settings.half
         self.fuse = fuse
         self.memory_format = (
             torch.channels_last if self.settings.channels_last else torch.contiguous_format
@@ -120,6 +117,21 @@ class LatencyCallback(L.Callback):
         self.nms = nms
         self.log = log
         self.results: dict[str, Any] = {}
+
+    @property
+    def num_images(self) -> int:
+        """Timed images (`settings`)."""
+        return self.settings.num_images
+
+    @property
+    def warmup(self) -> int:
+        """Untimed images first (`settings`)."""
+        return self.settings.warmup
+
+    @property
+    def half(self) -> bool:
+        """fp16 on CUDA devices (`settings`)."""
+        return self.settings.half
 
     @classmethod
     def from_settings(cls, settings: LatencySettings, **kwargs: Any) -> LatencyCallback:

@@ -12,6 +12,9 @@ defaults:
   # data=synthetic_cones, data=yolo data.path=X or data=X/data.yaml choose another one.
   - data: null
   - trainer: default
+  # The test's Lightning callbacks (conf/test_callbacks/default.yaml): mAP, latency, test files
+  # and batch plots, configured by the keys below.
+  - test_callbacks@callbacks: default
   - hydra: default
 
 task_name: test
@@ -61,14 +64,15 @@ latency:
   half: true  # fp16 on a GPU (ignored on the CPU)
   channels_last: false  # channels-last memory format (faster CPU convolutions)
 
+# The mAP callback's plots and the val_batch mosaics (false: none).
 plots: true
 
-# Lightning callbacks added to the test's own (mAP, latency, test files and batch plots, which
-# the keys above configure), in order: each entry a Hydra `_target_` node, as in train's
-# conf/callbacks/, or `name:` of a callback registered with @CALLBACKS.register(...):
+# The callbacks node (conf/test_callbacks/default.yaml) takes more Lightning callbacks, in order:
+# a Hydra `_target_` node, as in train's conf/callbacks/, or `name:` of a callback registered
+# with @CALLBACKS.register(...); ~callbacks.<entry> drops one of the test's own:
 #   yoloz-test ckpt=best.ckpt +callbacks.timer._target_=lightning.pytorch.callbacks.Timer
 #   yoloz-test ckpt=best.ckpt plugins=[mylab.callbacks] +callbacks.mine.name=mine
-callbacks: {}
+#   yoloz-test ckpt=best.ckpt ~callbacks.latency
 
 # Sliced inference (yoloz.slicing) on each test image at its full resolution: tiles of `size`
 # original pixels sharing `overlap` of their side, each letterboxed to img_size, plus the whole

@@ -395,3 +395,21 @@ def test_yoloz_test_sliced_errors_are_one_line(tiny_run, tmp_path, capsys):
     lines = [line for line in err.splitlines() if line.startswith("error")]
     assert exit_info.value.code == 2 and len(lines) == 1 and "Traceback" not in err
     assert "slice.size must be at least 1 pixel" in lines[0]
+
+
+def test_the_sliced_test_times_the_configs_latency_protocol_sliced():
+
+    from yoloz.callbacks import LatencyCallback, TestBatchPlot
+    from yoloz.settings import EVAL
+    from yoloz.tasks.sliced_test import SlicedLatencyCallback, sliced_latency
+
+    options = slice_options({"enabled": True, "size": 128})
+    nms = dataclasses.replace(EVAL, max_det=9)
+    plain = LatencyCallback(num_images=7, warmup=2, when="start", channels_last=True, nms=nms)
+    sliced = sliced_latency(plain, options)
+    assert type(sliced) is SlicedLatencyCallback and sliced.options == options
+    assert (sliced.num_images, sliced.warmup, sliced.when) == (7, 2, "start")
+    assert sliced.settings == plain.settings and sliced.nms is nms
+    assert sliced_latency(sliced, options) is sliced
+    mosaics = TestBatchPlot("unused")
+    assert sliced_latency(mosaics, options) is mosaics

@@ -66,6 +66,12 @@ def _on_gpu(gpu_value: Any, cpu_value: Any) -> Any:
     return gpu_value if cuda_available() else cpu_value
 
 
+def _if(condition: Any, then_value: Any, else_value: Any) -> Any:
+    if not isinstance(condition, bool):
+        raise ValueError(f"yoloz.if needs true or false first, got {condition!r}")
+    return then_value if condition else else_value
+
+
 def register_resolvers() -> None:
     """Registers yoloz's OmegaConf resolvers and Hydra schemas (idempotent).
 
@@ -74,12 +80,15 @@ def register_resolvers() -> None:
     ``${yoloz.on_gpu:A,B}`` is ``A`` when a CUDA device is present, else ``B``; configs use it for
     values that follow the machine (loader workers, precision, cuDNN benchmark), never in a
     defaults list: choices of config files are made by the commands, which print them.
+    ``${yoloz.if:C,A,B}`` is ``A`` when ``C`` is true, else ``B`` (``C`` a boolean, e.g.
+    ``${plots}``): a value that follows a switch of the command.
     """
     from omegaconf import OmegaConf
 
-    name = f"{RESOLVER_NAMESPACE}.on_gpu"
-    if not OmegaConf.has_resolver(name):
-        OmegaConf.register_new_resolver(name, _on_gpu)
+    for short, resolver in (("on_gpu", _on_gpu), ("if", _if)):
+        name = f"{RESOLVER_NAMESPACE}.{short}"
+        if not OmegaConf.has_resolver(name):
+            OmegaConf.register_new_resolver(name, resolver)
     register_schemas()
     register_plugin_searchpath()
 
@@ -734,6 +743,26 @@ def _option_values(group: str, extra_searchpath: tuple[str, ...]) -> Iterator[tu
 
 
 @functools.cache
+def _packaged_groups(name: str) -> dict[str, str]:
+    """The groups of ``name``'s defaults list placed at another node, by group.
+
+    ``{"test_callbacks": "test_callbacks@callbacks"}`` for ``test``: Hydra names such a group
+    with its package in an override.
+    """
+    try:
+        primary = read_config(name)
+    except FileNotFoundError:
+        return {}
+    found = {}
+    for entry in primary.get("defaults") or []:
+        for spec in entry if isinstance(entry, dict) else ():
+            group, _, package = str(spec).removeprefix("override ").partition("@")
+            if package:
+                found[group] = f"{group}@{package}"
+    return found
+
+
+@functools.cache
 def _tree_keys(name: str, extra_searchpath: tuple[str, ...] = ()) -> dict[str, frozenset[str]]:
     """The keys a composed config ``name`` can have, read from the tree without composing.
 
@@ -820,6 +849,9 @@ def _check_tree_key(
     if not known or "/" in key or root == "hydra":
         return
     if root not in known[""]:
+        packaged = _packaged_groups(name).get(key)
+        if packaged is not None:
+            raise ConfigError(f"{key} is a group placed at a node: choose it as {packaged}=OPTION")
         raise alias_error(name, key, value) or unknown_key_error("", root, sorted(known[""]))
     if root not in known or not rest:
         return

@@ -119,3 +119,31 @@ def test_gflops_scale_exactly_with_the_pixels_at_stride_multiples(name):
     assert gflops_at_shape(square, (256, 256), (160, 256)) == pytest.approx(rect, rel=1e-9)
     assert exported_shape({"export_shape": [1, 3, 256, 320], "img_size": 320}) == (256, 320)
     assert exported_shape({"img_size": 320}) == (320, 320)
+
+
+def test_the_timed_nms_is_the_tested_modules_unless_given(
+    tmp_path, tiny_module_class, tiny_loader, quiet_trainer, monkeypatch
+):
+    import dataclasses
+
+    from yoloz.callbacks import latency
+    from yoloz.settings import EVAL
+
+    timed = []
+    real_nms = latency.non_max_suppression
+    monkeypatch.setattr(
+        latency, "non_max_suppression", lambda out, s: timed.append(s) or real_nms(out, s)
+    )
+    module = tiny_module_class()
+    assert latency.evaluation_settings(module) is EVAL  # a module without eval_settings
+    module.eval_settings = dataclasses.replace(EVAL, conf_thres=0.3, max_det=7)
+    quiet_trainer([LatencyCallback(num_images=2, warmup=0)], tmp_path).test(
+        module, tiny_loader(4), verbose=False
+    )
+    assert timed == [module.eval_settings] * 2
+    given = dataclasses.replace(EVAL, iou_thres=0.5)
+    timed.clear()
+    quiet_trainer([LatencyCallback(num_images=1, warmup=0, nms=given)], tmp_path).test(
+        module, tiny_loader(4), verbose=False
+    )
+    assert timed == [given]

@@ -148,3 +148,35 @@ def test_defaults_are_read_from_their_tables():
     assert COCO_MAX_DETECTIONS == SizeBinnedMAP(1).max_detections == 100
     assert callback.confusion_settings is DETECT
     assert TestBatchPlot("unused").conf == DETECT.conf_thres == 0.25
+
+
+def test_an_auto_subset_is_resolved_against_the_modules_classes(
+    tmp_path, tiny_module_class, tiny_loader, expected, quiet_trainer
+):
+    cb = SizeBinnedMAPCallback(class_subset="auto")
+    assert cb.class_subset is None and cb.subset_request == "auto"
+    trainer = quiet_trainer([cb], tmp_path)
+    logged = trainer.validate(tiny_module_class(), tiny_loader(8), verbose=False)[0]
+    assert cb.class_subset == ["yellow", "blue"]
+    ref = expected(8, class_subset=["yellow", "blue"])
+    assert logged["val/map50_subset"] == pytest.approx(float(ref["map50_subset"]), abs=1e-6)
+    # the same callback on a module without both study classes: no subset keys
+    logged = trainer.validate(
+        tiny_module_class(class_names=("cone", "sign")), tiny_loader(8), verbose=False
+    )[0]
+    assert cb.class_subset is None and "val/map50_subset" not in logged
+
+
+def test_the_confusion_thresholds_may_come_as_a_config_node():
+    from omegaconf import OmegaConf
+
+    from yoloz.errors import ConfigError
+
+    node = OmegaConf.create({"conf_thres": 0.4, "iou_thres": 0.5})
+    settings = SizeBinnedMAPCallback(confusion=node).confusion_settings
+    assert (settings.conf_thres, settings.iou_thres) == (0.4, 0.5)
+    assert (settings.max_det, settings.multi_label) == (DETECT.max_det, DETECT.multi_label)
+    with pytest.raises(ConfigError, match="confusion: unknown key 'iou'"):
+        SizeBinnedMAPCallback(confusion={"iou": 0.5})
+    with pytest.raises(ConfigError, match="conf_thres"):
+        SizeBinnedMAPCallback(confusion={"conf_thres": 1.5})

@@ -1,5 +1,6 @@
 import csv
 import json
+import re
 import shutil
 import subprocess
 
@@ -20,9 +21,9 @@ CONE_NAMES = list(CONE_CLASSES)
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def make_cfg(**values):
+def make_cfg(*overrides, **values):
     register_resolvers()
-    overrides = [f"{k}={v}" for k, v in values.items()]
+    overrides = [*overrides, *(f"{k}={v}" for k, v in values.items())]
     with initialize_config_module("yoloz.conf", version_base=None):
         return compose(config_name="test", overrides=overrides)
 
@@ -94,7 +95,7 @@ def test_yoloz_test_writes_every_file(trained_run, tmp_path, capsys):
     cfg = make_cfg(ckpt=trained_run / "best.ckpt", **{"paths.output_dir": out}, **FAST)
     results = evaluate(cfg)
     printed = capsys.readouterr()
-    assert "yolov5_n: mAP@0.5" in printed.out
+    assert "yolov5_n: map_cb@0.5" in printed.out
 
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk["model"] == "yolov5_n" and on_disk["img_size"] == 64
@@ -234,7 +235,7 @@ def test_user_errors_are_one_line(trained_run, tmp_path, capsys):
 
 
 def test_predictions_match_pycocotools(trained_run, tmp_path, monkeypatch):
-    """predictions.json holds what was evaluated: pycocotools on it gives the reported mAP.
+    """predictions.json holds what was evaluated: pycocotools on it gives the reported map_cb.
 
     The model's test step is replaced by a near-perfect detector (each ground-truth box
     shifted by one pixel, plus a low-scoring false alarm) so the numbers are not all zero.
@@ -352,3 +353,90 @@ def test_a_standalone_test_shows_the_trainings_kind_of_bar(trained_run, tmp_path
     )
     evaluate(cfg)
     assert bars[1] is None
+
+
+def test_the_tests_callbacks_come_from_its_config():
+    from yoloz.callbacks import (
+        LatencyCallback,
+        SizeBinnedMAPCallback,
+        TestBatchPlot,
+        TestOutputsCallback,
+    )
+    from yoloz.registry import CALLBACKS
+    from yoloz.tasks.build import instantiate_group
+
+    cfg = make_cfg(
+        **{"paths.output_dir": "/tmp/out", "latency.warmup": 4, "class_subset": "[blue]"}
+    )
+    built = instantiate_group(cfg.callbacks, CALLBACKS)
+    assert [type(c) for c in built] == [
+        SizeBinnedMAPCallback,
+        LatencyCallback,
+        TestOutputsCallback,
+        TestBatchPlot,
+    ]
+    map_cb, latency, outputs, mosaics = built
+    assert map_cb.class_subset == ["blue"] and map_cb.area_edges == (1024.0, 9216.0)
+    assert str(map_cb.plot_dir) == "/tmp/out" and map_cb.confusion_settings.conf_thres == 0.25
+    assert (latency.warmup, latency.num_images, latency.nms) == (4, 100, None)
+    assert str(outputs.out_dir) == str(mosaics.dirpath) == "/tmp/out"
+    assert mosaics.num_batches == 3
+    quiet = make_cfg(**{"paths.output_dir": "/tmp/out", "plots": False})
+    map_cb, *_, mosaics = instantiate_group(quiet.callbacks, CALLBACKS)
+    assert map_cb.plot_dir is None and mosaics.num_batches == 0
+
+
+def test_a_test_callback_is_dropped_or_added_from_the_command_line(
+    trained_run, tmp_path, monkeypatch
+):
+    import lightning as L
+    from lightning.pytorch.callbacks import Timer
+
+    from yoloz.callbacks import LatencyCallback, TestBatchPlot
+    from yoloz.tasks import test as test_task
+
+    seen = []
+
+    class RecordingTrainer(L.Trainer):
+        def __init__(self, **kwargs):
+            super().__init__(**kwargs)
+            seen.extend(type(c) for c in self.callbacks)
+
+    monkeypatch.setattr(test_task.L, "Trainer", RecordingTrainer)
+    out = tmp_path / "out"
+    cfg = make_cfg(
+        "~callbacks.latency",
+        "~callbacks.test_batch_plot",
+        "+callbacks.timer._target_=lightning.pytorch.callbacks.Timer",
+        ckpt=trained_run / "best.ckpt",
+        **{"paths.output_dir": out, "workers": 0},
+    )
+    results = evaluate(cfg)
+    assert Timer in seen and LatencyCallback not in seen and TestBatchPlot not in seen
+    assert results["latency"] == {} and results["latency_ms"] is None
+    assert not list(out.glob("val_batch*"))
+    assert {"results.json", "predictions.json", "metrics.csv"} <= set(results["files"])
+    assert "pr_curves.png" in results["files"]
+
+
+def test_a_test_without_its_map_callback_is_a_one_line_error(trained_run, tmp_path, capsys):
+    cfg = make_cfg(
+        "~callbacks.size_binned_map",
+        ckpt=trained_run / "best.ckpt",
+        **{"paths.output_dir": tmp_path / "o"},
+    )
+    code, line = _reported(cfg, capsys)
+    assert code == 2 and "callbacks.size_binned_map" in line
+
+
+def test_the_callbacks_group_is_named_with_its_node(run_command):
+    from yoloz.config import compose as compose_command
+    from yoloz.errors import ConfigError
+
+    common = ["ckpt=x", "paths.output_dir=/tmp/out"]
+    cfg = compose_command("test", [*common, "test_callbacks@callbacks=default"])
+    assert list(cfg.callbacks) == ["size_binned_map", "latency", "test_outputs", "test_batch_plot"]
+    with pytest.raises(ConfigError, match=re.escape("choose it as test_callbacks@callbacks=")):
+        compose_command("test", [*common, "test_callbacks=default"])
+    status, _, err = run_command("yoloz-test", "ckpt=x", "callbacks.latency.num_imags=3")
+    assert status == 2 and "did you mean callbacks.latency.num_images?" in err

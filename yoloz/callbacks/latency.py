@@ -68,7 +68,8 @@ class LatencyCallback(L.Callback):
     - preprocess: uint8 ``[3, H, W]`` to the device, to float (or half), ``/ 255``, add batch
       (and, with ``channels_last``, to that memory format);
     - inference: the model's forward pass to decoded ``[1, N, 5 + nc]``;
-    - nms: :func:`yoloz.ops.non_max_suppression` (evaluation settings by default);
+    - nms: :func:`yoloz.ops.non_max_suppression` with the tested module's evaluation settings
+      (its ``eval_settings``; `yoloz.settings.EVAL` without) unless ``nms`` is given;
     - total: the sum of the three.
 
     Median, 90th percentile and mean of each, FPS (1000 / median total), parameters (of the
@@ -87,7 +88,7 @@ class LatencyCallback(L.Callback):
         channels_last: run model and input in channels-last memory format (on the 2-core CPU
             1.1-1.34x faster for yolov5_s and yoloz_s; off by default, as YOLOv5 measures in
             the contiguous layout).
-        nms: The timed NMS (`yoloz.settings.EVAL`, the test's).
+        nms: The timed NMS; None: the tested module's (`evaluation_settings`).
         log: log the numbers through the module (off for use outside a Trainer).
     """
 
@@ -100,7 +101,7 @@ class LatencyCallback(L.Callback):
         half: bool = LATENCY.half,
         fuse: bool = True,
         channels_last: bool = LATENCY.channels_last,
-        nms: NMSSettings = EVAL,
+        nms: NMSSettings | None = None,
         log: bool = True,
     ) -> None:
         super().__init__()
@@ -167,7 +168,8 @@ class LatencyCallback(L.Callback):
         if loader is None:
             raise RuntimeError("LatencyCallback needs a test dataloader to draw images from")
         source = self.model_to_time(pl_module)
-        self.results = self.measure(source, _images_of(loader), pl_module.device)
+        nms = self.nms or evaluation_settings(pl_module)
+        self.results = self.measure(source, _images_of(loader), pl_module.device, nms)
         print(format_latency(self.results))
         if self.log:
             numbers = {
@@ -204,6 +206,7 @@ class LatencyCallback(L.Callback):
         model: nn.Module | RuntimeModel,
         images: Iterator[Tensor],
         device: torch.device | str,
+        nms: NMSSettings | None = None,
     ) -> dict[str, Any]:
         """Runs the protocol on a model and an endless stream of uint8 ``[3, H, W]`` images.
 
@@ -212,12 +215,14 @@ class LatencyCallback(L.Callback):
                 `yoloz.export.runtime.RuntimeModel` (timed as it is, in its own precision).
             images: uint8 images, letterboxed to the test size.
             device: where to run.
+            nms: the timed NMS (default: the callback's ``nms``, else `yoloz.settings.EVAL`).
 
         Returns:
             The flat results dict (ms figures, fps, params, gflops, device, precision,
             backend, ...).
         """
         device = torch.device(device)
+        nms = nms or self.nms or EVAL
         on_gpu = device.type == "cuda"
         if isinstance(model, RuntimeModel):
             timed, half = model, model.precision == "fp16"
@@ -249,7 +254,7 @@ class LatencyCallback(L.Callback):
         pool = list(itertools.islice(_chain_first(first, images), self.warmup + self.num_images))
         with torch.no_grad(), HostLoad() as load:
             for i, image in enumerate(pool):
-                times = self._time_one(timed, image, device, dtype, sync)
+                times = self._time_one(timed, image, device, dtype, sync, nms)
                 if i >= self.warmup:
                     for phase, value in zip(PHASES, times, strict=True):
                         samples[phase].append(value)
@@ -288,6 +293,7 @@ class LatencyCallback(L.Callback):
         device: torch.device,
         dtype: torch.dtype,
         sync: Callable[[], None],
+        nms: NMSSettings,
     ) -> tuple[float, float, float, float]:
         """Milliseconds of pre-processing, inference, NMS and their sum for one image."""
         sync()
@@ -304,7 +310,7 @@ class LatencyCallback(L.Callback):
             )
         sync()
         t2 = time.perf_counter()
-        non_max_suppression(out, self.nms)
+        non_max_suppression(out, nms)
         sync()
         t3 = time.perf_counter()
         pre, inf, nms = (t1 - t0) * 1e3, (t2 - t1) * 1e3, (t3 - t2) * 1e3
@@ -347,6 +353,16 @@ class LatencyCallback(L.Callback):
             }
         )
         return out
+
+
+def evaluation_settings(pl_module: Any) -> NMSSettings:
+    """The evaluation NMS of a tested module (its ``eval_settings``; `yoloz.settings.EVAL`).
+
+    `yoloz.module.YoloZModule`, `yoloz.export.runtime.RuntimeModule` and the sliced test's
+    module keep theirs there, so latency times the NMS that the mAP was computed with.
+    """
+    settings = getattr(pl_module, "eval_settings", None)
+    return settings if isinstance(settings, NMSSettings) else EVAL
 
 
 def _no_op() -> None:

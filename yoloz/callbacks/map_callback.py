@@ -16,6 +16,7 @@ import torch
 from torch import Tensor
 
 from yoloz.checkpoint import to_plain
+from yoloz.classes import resolve_class_subset
 from yoloz.metrics import DetectionConfusionMatrix, SizeBinnedMAP
 from yoloz.metrics.base import (
     MetricError,
@@ -88,7 +89,9 @@ class SizeBinnedMAPCallback(L.Callback):
     scalars printed in the table's ``all`` row (keys with a ``header``).
 
     Args:
-        class_subset: class names or indices averaged again into the ``*_subset`` keys.
+        class_subset: class names or indices averaged again into the ``*_subset`` keys, or
+            ``"auto"``: the study's yellow and blue when the module's classes have both
+            (`yoloz.classes.default_class_subset`, resolved when a stage starts).
         max_detections: last entry of COCO's maxDets.
         area_edges: size-bin edges in squared pixels (default `yoloz.metrics.keys.AREA_EDGES`).
         bin_names: names of the bins (default small/medium/large).
@@ -97,7 +100,8 @@ class SizeBinnedMAPCallback(L.Callback):
         both_frames: also bin the test results in the other frame (keys ``*_<frame>``).
         plot_dir: folder for the test plots; None writes none.
         confusion: the confusion matrix's score and match thresholds (``conf_thres``,
-            ``iou_thres``; default detection's, `yoloz.settings.DETECT`).
+            ``iou_thres``; default detection's, `yoloz.settings.DETECT`), as settings or
+            as a mapping of those keys (a config node) replacing `~yoloz.settings.DETECT`'s.
         print_table: print the results table after testing.
         log_per_class: also log AP@0.5 of each class.
         metrics: names of registered metrics to run beside the size-binned mAP (default none).
@@ -109,14 +113,14 @@ class SizeBinnedMAPCallback(L.Callback):
 
     def __init__(
         self,
-        class_subset: Sequence[str | int] | None = None,
+        class_subset: str | Sequence[str | int] | None = None,
         max_detections: int = COCO_MAX_DETECTIONS,
         area_edges: Sequence[float] = AREA_EDGES,
         bin_names: Sequence[str] | None = None,
         frame: str = ORIGINAL_FRAME,
         both_frames: bool = True,
         plot_dir: str | Path | None = None,
-        confusion: NMSSettings = DETECT,
+        confusion: NMSSettings | Mapping[str, Any] = DETECT,
         print_table: bool = True,
         log_per_class: bool = True,
         metrics: Sequence[str] | None = None,
@@ -124,14 +128,20 @@ class SizeBinnedMAPCallback(L.Callback):
         super().__init__()
         if frame not in FRAMES:
             raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
-        self.class_subset = list(class_subset) if class_subset else None
+        #: A ``class_subset`` to resolve against the module's classes (``"auto"``), or None.
+        self.subset_request = class_subset if isinstance(class_subset, str) else None
+        self.class_subset = list(class_subset) if class_subset and not self.subset_request else None
         self.max_detections = int(max_detections)
         self.area_edges = tuple(float(e) for e in area_edges)
         self.bin_names = tuple(bin_names) if bin_names else None
         self.frame = frame
         self.other_frame = next(f for f in FRAMES if f != frame) if both_frames else None
         self.plot_dir = Path(plot_dir) if plot_dir is not None else None
-        self.confusion_settings = confusion
+        self.confusion_settings = (
+            confusion
+            if isinstance(confusion, NMSSettings)
+            else NMSSettings.from_mapping(to_plain(confusion), DETECT, "confusion")
+        )
         self.print_table = print_table
         self.log_per_class = log_per_class
         self.metric_names = metric_names(metrics)
@@ -166,7 +176,11 @@ class SizeBinnedMAPCallback(L.Callback):
     def _start(self, stage: str, pl_module: L.LightningModule) -> None:
         num_classes, class_names = _classes_of(pl_module)
         metric = self._metrics.get(stage)
-        if metric is None or metric.num_classes != num_classes:
+        subset = self.class_subset
+        if self.subset_request is not None:
+            names = class_names or [str(k) for k in range(num_classes)]
+            self.class_subset = resolve_class_subset(self.subset_request, names)
+        if metric is None or metric.num_classes != num_classes or self.class_subset != subset:
             self._metrics[stage] = self._new_metric(num_classes, class_names)
             self._confusions[stage] = DetectionConfusionMatrix(num_classes, self.confusion_settings)
             other = self._other_frame_key(stage)

@@ -8,7 +8,7 @@ from typing import Any
 import lightning as L
 import torch
 
-from yoloz.callbacks.map_callback import results_rows
+from yoloz.callbacks.map_callback import SizeBinnedMAPCallback, results_rows
 from yoloz.outputs import (
     METRICS_FILE,
     PREDICTIONS_FILE,
@@ -25,15 +25,23 @@ class TestOutputsCallback(L.Callback):
     table, the logged metrics, the plots and the CSV).
 
     Args:
-        out_dir: Folder receiving ``predictions.json`` and ``metrics.csv``.
-        map_callback: The `yoloz.callbacks.SizeBinnedMAPCallback` of the same test run.
+        dirpath: Folder receiving ``predictions.json`` and ``metrics.csv``.
+        map_callback: The `yoloz.callbacks.SizeBinnedMAPCallback` of the same test run; None:
+            the Trainer's (the first of its callbacks; without one, no ``metrics.csv``).
     """
 
-    def __init__(self, out_dir: str | Path, map_callback: Any) -> None:
+    def __init__(self, dirpath: str | Path, map_callback: Any = None) -> None:
         super().__init__()
-        self.out_dir = Path(out_dir)
+        self.out_dir = Path(dirpath)
         self.map_callback = map_callback
         self.records: list[dict[str, Any]] = []
+
+    def setup(self, trainer: L.Trainer, pl_module: L.LightningModule, stage: str) -> None:
+        """Finds the Trainer's size-binned mAP callback when none was given."""
+        if self.map_callback is None:
+            self.map_callback = next(
+                (c for c in trainer.callbacks if isinstance(c, SizeBinnedMAPCallback)), None
+            )
 
     def on_test_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """Forgets predictions of an earlier test run."""

@@ -423,7 +423,7 @@ class RuntimeModule(L.LightningModule):
         super().__init__()
         self.runtime = runtime
         #: The NMS of `test_step` (its values are stored as ``eval_cfg``, as a checkpoint's).
-        self.nms = nms
+        self.eval_settings = nms
         self.save_hyperparameters(
             {
                 "class_names": list(runtime.class_names),
@@ -462,4 +462,4 @@ class RuntimeModule(L.LightningModule):
             ``{"preds": [{"boxes", "scores", "labels"}], "target": [{"boxes", "labels"}]}``.
         """
         decoded = self.runtime(batch["images"].float() / 255.0)
-        return evaluation_outputs(decoded, batch["meta"], self.nms)
+        return evaluation_outputs(decoded, batch["meta"], self.eval_settings)

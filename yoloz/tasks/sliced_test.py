@@ -31,7 +31,7 @@ from yoloz.errors import ConfigError
 from yoloz.export.runtime import is_runtime
 from yoloz.inference import Predictor
 from yoloz.ops import targets_from_meta
-from yoloz.settings import NMSSettings, SliceOptions, latency_settings, slice_options
+from yoloz.settings import NMSSettings, SliceOptions, slice_options
 from yoloz.slicing import describe, tile_windows
 from yoloz.sources import read_image_bgr
 from yoloz.tasks.test import finish_test, prepare_test
@@ -71,7 +71,8 @@ class SlicedEvalModule(L.LightningModule):
         #: The detector (an ``nn.Module``, or an export's `yoloz.export.runtime.RuntimeModel`).
         self.detector: Any = module.eval_model
         self.options = options
-        self.nms = nms
+        #: The NMS of every pass (`yoloz.settings.EVAL` with the test's values).
+        self.eval_settings = nms
         self.batch_size = int(batch_size)
         self._predictor: Any = None
 
@@ -93,7 +94,7 @@ class SlicedEvalModule(L.LightningModule):
             device=getattr(model, "device", None) if is_runtime(model) else self.device,
             batch_size=self.batch_size,
             slice=self.options,
-            nms=self.nms,
+            nms=self.eval_settings,
         )
 
     def on_test_start(self) -> None:
@@ -257,10 +258,29 @@ def evaluate_sliced(cfg: DictConfig) -> dict[str, Any]:
     setup = prepare_test(cfg)  # a checkpoint, or an export's runtime
     log.info("testing %s on %s, %s", setup.ckpt, setup.origin, describe(options))
     print(f"yoloz-test: {describe(options)}")
-    nms = setup.nms
-    sliced = SlicedEvalModule(setup.module, options, nms, batch_size=int(cfg.batch_size))
-    latency = latency_settings(cfg.get("latency"))
-    latency_callback = SlicedLatencyCallback(
-        options, num_images=latency.num_images, warmup=latency.warmup, half=latency.half, nms=nms
+    sliced = SlicedEvalModule(setup.module, options, setup.nms, batch_size=int(cfg.batch_size))
+    setup.callbacks = [sliced_latency(c, options) for c in setup.callbacks]
+    return finish_test(cfg, setup, sliced, extra={"slice": options.to_dict()})
+
+
+def sliced_latency(callback: Any, options: SliceOptions) -> Any:
+    """A test callback for the sliced test: a plain `LatencyCallback` becomes its sliced twin.
+
+    The `SlicedLatencyCallback` keeps the protocol of the config's ``callbacks.latency`` entry
+    (images, warm-up, precision, ...); every other callback (a subclass of the latency
+    callback included) is returned as it is.
+    """
+    if type(callback) is not LatencyCallback:
+        return callback
+    return SlicedLatencyCallback(
+        options,
+        num_images=callback.num_images,
+        warmup=callback.warmup,
+        when=callback.when,
+        use_ema=callback.use_ema,
+        half=callback.half,
+        fuse=callback.fuse,
+        channels_last=callback.settings.channels_last,
+        nms=callback.nms,
+        log=callback.log,
     )
-    return finish_test(cfg, setup, sliced, latency_callback, extra={"slice": options.to_dict()})

@@ -19,12 +19,7 @@ import lightning as L
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
-from yoloz.callbacks import (
-    LatencyCallback,
-    SizeBinnedMAPCallback,
-    TestBatchPlot,
-    TestOutputsCallback,
-)
+from yoloz.callbacks import LatencyCallback, SizeBinnedMAPCallback, TestBatchPlot
 from yoloz.callbacks.progress import add_default_progress_bar
 from yoloz.checkpoint import to_plain
 from yoloz.classes import CONE_CLASSES, default_class_subset, resolve_class_subset
@@ -58,17 +53,19 @@ def default_test_callbacks(
     module: Any,
     out_dir: str | os.PathLike | None = None,
     metrics: Sequence[str] | None = None,
+    latency: LatencyCallback | None = None,
 ) -> list[Any]:
-    """The size-binned mAP (table, plots in ``out_dir``) and batch-1 latency callbacks.
+    """The after-fit test's callbacks: size-binned mAP, batch-1 latency and the batch plots.
 
-    With ``out_dir``, also `~yoloz.callbacks.TestBatchPlot`: the first three test batches'
-    ``val_batch*_labels.jpg`` / ``val_batch*_pred.jpg``. The study's class subset (yellow and
-    blue) is reported when the dataset has both classes; ``metrics`` names the registered
-    metrics the mAP callback runs beside its own.
+    ``yoloz-train`` tests its best checkpoint with these (``yoloz-test`` composes its own from
+    ``conf/test_callbacks/``): the mAP callback (the study's class subset, yellow and blue,
+    when the dataset has both; plots in ``out_dir``; ``metrics`` the registered metrics it runs
+    beside its own), ``latency`` (default `~yoloz.callbacks.LatencyCallback`) and, with
+    ``out_dir``, `~yoloz.callbacks.TestBatchPlot`'s ``val_batch*_labels.jpg`` / ``_pred.jpg``.
     """
     subset = default_class_subset(list(module.hparams.class_names))
     map_callback = SizeBinnedMAPCallback(class_subset=subset, plot_dir=out_dir, metrics=metrics)
-    callbacks = [map_callback, LatencyCallback()]
+    callbacks = [map_callback, latency or LatencyCallback()]
     if out_dir is not None:
         callbacks.append(TestBatchPlot(out_dir))
     return callbacks
@@ -90,9 +87,9 @@ def run_test(
     ``yoloz-train`` calls it after fit with the best checkpoint, ``yoloz-test`` for a given
     checkpoint. The Trainer is built from ``trainer_cfg`` (checkpointing off, no loggers unless
     given, `~yoloz.callbacks.EpochProgressBar` unless the bar is off or another is given).
-    ``callbacks`` are added to `default_test_callbacks`; a given
-    `~yoloz.callbacks.SizeBinnedMAPCallback` or `~yoloz.callbacks.LatencyCallback` replaces the
-    default one of its type.
+    The callbacks are ``callbacks``, or `default_test_callbacks` when None; one of them is a
+    `~yoloz.callbacks.SizeBinnedMAPCallback` (the results come from it), the first
+    `~yoloz.callbacks.LatencyCallback` gives ``latency``.
 
     Args:
         module: A `yoloz.module.YoloZModule` (its EMA/eval model is tested).
@@ -100,11 +97,15 @@ def run_test(
         trainer_cfg: The ``trainer`` config node or a mapping of Trainer arguments.
         out_dir: Folder receiving ``results.json`` (and the default callbacks' plots).
         config: Resolved config stored under ``"config"`` in the results.
-        callbacks: Extra or replacement callbacks.
+        callbacks: The test's callbacks (None: `default_test_callbacks`).
         loggers: Loggers for the test Trainer (False: none).
         training_config: The resolved config the model was trained with (its fingerprint goes
             into ``provenance``); None when unknown.
-        metrics: Registered metrics of the default mAP callback (a given one has its own).
+        metrics: Registered metrics of the default mAP callback (given callbacks have their
+            own).
+
+    Raises:
+        ConfigError: If no callback is a `~yoloz.callbacks.SizeBinnedMAPCallback`.
 
     Returns:
         The results written to ``results.json``: ``model``, ``params``, ``gflops``,
@@ -117,12 +118,10 @@ def run_test(
         library versions, the training fingerprint and seed).
     """
     out = Path(out_dir)
-    given = list(callbacks or [])
-    chosen = [
-        c
-        for c in default_test_callbacks(module, out, metrics)
-        if not any(isinstance(g, type(c)) for g in given)
-    ] + given
+    chosen = (
+        list(callbacks) if callbacks is not None else default_test_callbacks(module, out, metrics)
+    )
+    map_cb = map_callback_of(chosen)
     kwargs = trainer_kwargs(trainer_cfg)
     for key in ("max_epochs", "sync_batchnorm", "fast_dev_run", "limit_train_batches"):
         kwargs.pop(key, None)
@@ -135,7 +134,6 @@ def run_test(
     )
     trainer = L.Trainer(**kwargs)
     trainer.test(module, datamodule=datamodule, verbose=False)
-    map_cb = next(c for c in chosen if isinstance(c, SizeBinnedMAPCallback))
     latency_cb = next((c for c in chosen if isinstance(c, LatencyCallback)), None)
     metrics = map_cb.plain_results("test")
     for key, value in trainer.callback_metrics.items():
@@ -175,6 +173,21 @@ def run_test(
         out.mkdir(parents=True, exist_ok=True)
         (out / RESULTS_FILE).write_text(json.dumps(results, indent=2))
     return results
+
+
+def map_callback_of(callbacks: Sequence[Any]) -> SizeBinnedMAPCallback:
+    """The size-binned mAP callback among a test's callbacks (the first).
+
+    Raises:
+        ConfigError: If there is none (``results.json`` is built from it).
+    """
+    found = next((c for c in callbacks if isinstance(c, SizeBinnedMAPCallback)), None)
+    if found is None:
+        raise ConfigError(
+            "the test needs a size-binned mAP callback (callbacks.size_binned_map of "
+            "conf/test_callbacks/default.yaml): results.json is built from it"
+        )
+    return found
 
 
 def _subset_names(
@@ -252,10 +265,7 @@ def evaluate(cfg: DictConfig) -> dict[str, Any]:
         )
     setup = prepare_test(cfg)
     log.info("testing %s on %s", setup.ckpt, setup.origin)
-    latency_callback = LatencyCallback.from_settings(
-        latency_settings(cfg.get("latency")), nms=setup.nms
-    )
-    return finish_test(cfg, setup, setup.module, latency_callback)
+    return finish_test(cfg, setup, setup.module)
 
 
 @dataclass
@@ -272,7 +282,9 @@ class TestSetup:
         origin: Where that config came from (for the log).
         datamodule: The prepared data module.
         out_dir: The output folder.
-        map_callback: The size-binned mAP callback of the run.
+        callbacks: The test's callbacks, from the config's ``callbacks`` node
+            (``conf/test_callbacks/default.yaml`` and the command's additions), in order.
+        map_callback: Their size-binned mAP callback.
     """
 
     module: Any
@@ -284,11 +296,12 @@ class TestSetup:
     origin: str
     datamodule: Any
     out_dir: Path
+    callbacks: list[Any]
     map_callback: Any
 
 
 def prepare_test(cfg: DictConfig) -> TestSetup:
-    """Checks the thresholds, loads the tested module, builds its data and the mAP callback.
+    """Checks the thresholds, loads the tested module, builds its data and the callbacks.
 
     Raises:
         CheckpointError: If the checkpoint is missing, unsafe or not a yoloz checkpoint.
@@ -296,7 +309,10 @@ def prepare_test(cfg: DictConfig) -> TestSetup:
         DatasetError: If the dataset cannot be used.
     """
     nms = NMSSettings.from_mapping({key: cfg[key] for key in EVAL.thresholds()}, EVAL)
-    confusion = confusion_settings(cfg)
+    confusion_settings(cfg)
+    latency_settings(cfg.get("latency"))
+    callbacks = instantiate_group(cfg.get("callbacks"), CALLBACKS)
+    map_callback = map_callback_of(callbacks)
     module, ckpt = tested_module(cfg, nms)
     class_names = list(module.hparams.class_names)
     img_size = int(module.eval_img_size)
@@ -313,15 +329,18 @@ def prepare_test(cfg: DictConfig) -> TestSetup:
             f"checkpoint's {class_names} ({ckpt})"
         )
     out_dir = Path(str(cfg.paths.output_dir))
-    map_callback = SizeBinnedMAPCallback(
-        class_subset=subset,
-        area_edges=tuple(float(e) for e in cfg.area_edges),
-        plot_dir=out_dir if cfg.plots else None,
-        confusion=confusion,
-        metrics=to_plain(cfg.get("metrics")),
-    )
     return TestSetup(
-        module, ckpt, nms, img_size, subset, node, origin, datamodule, out_dir, map_callback
+        module,
+        ckpt,
+        nms,
+        img_size,
+        subset,
+        node,
+        origin,
+        datamodule,
+        out_dir,
+        callbacks,
+        map_callback,
     )
 
 
@@ -340,28 +359,20 @@ def finish_test(
     cfg: DictConfig,
     setup: TestSetup,
     tested: Any,
-    latency_callback: Any,
     extra: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Tests ``tested`` with the setup's data and callbacks, writes every file, prints a line.
 
-    The callbacks: the setup's mAP callback, the latency callback, the test files and batch
-    plots, then those of the config's ``callbacks`` node (`instantiate_group`: ``_target_``
-    entries, or ``name:`` of `yoloz.registry.CALLBACKS`), in its order.
-
     Args:
         cfg: The composed ``conf/test.yaml``.
-        setup: What `prepare_test` resolved.
+        setup: What `prepare_test` resolved (its ``callbacks`` are the test's).
         tested: The LightningModule to test (the setup's module, or a wrapper of it).
-        latency_callback: The latency callback of the run.
         extra: Keys added to ``results.json`` (e.g. the slicing options).
 
     Returns:
         The results written to ``results.json``.
     """
     out_dir = setup.out_dir
-    outputs = TestOutputsCallback(out_dir, setup.map_callback)
-    batch_plot = TestBatchPlot(out_dir, num_batches=3 if cfg.plots else 0)
     resolved = OmegaConf.to_container(cfg, resolve=True)
     resolved["data"] = {
         **setup.node,
@@ -375,18 +386,12 @@ def finish_test(
         cfg.trainer,
         out_dir,
         config=resolved,
-        callbacks=[
-            setup.map_callback,
-            latency_callback,
-            outputs,
-            batch_plot,
-            *instantiate_group(cfg.get("callbacks"), CALLBACKS),
-        ],
+        callbacks=setup.callbacks,
         training_config=run_config_of(setup.ckpt),
     )
     results.update(extra or {})
-    names = [p.name for p in batch_plot.paths]
-    results = add_test_details(results, outputs, setup.ckpt, out_dir, names)
+    mosaics = [p.name for c in setup.callbacks if isinstance(c, TestBatchPlot) for p in c.paths]
+    results = add_test_details(results, setup.map_callback, setup.ckpt, out_dir, mosaics)
     print(summary_line(results, out_dir))
     return results
 
@@ -440,18 +445,17 @@ def _runtime_module(
 
 def add_test_details(
     results: dict[str, Any],
-    outputs: TestOutputsCallback,
+    callback: SizeBinnedMAPCallback,
     ckpt: Path,
     out_dir: Path,
     extra_files: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Adds the checkpoint, image count and file list to ``results.json``.
 
-    The file list: ``results.json``, ``predictions.json``, ``metrics.csv``, the mAP
-    callback's plots (PR, F1/P/R-confidence curves, mAP by size, confusion matrix) and
-    ``extra_files`` (the ``val_batch*`` mosaics), those that exist.
+    The file list: ``results.json``, ``predictions.json``, ``metrics.csv``, the plots of
+    ``callback`` (the test's mAP callback: PR, F1/P/R-confidence curves, mAP by size, confusion
+    matrix) and ``extra_files`` (the ``val_batch*`` mosaics), those that exist.
     """
-    callback = outputs.map_callback
     results["checkpoint"] = str(ckpt)
     if "test" in callback.details:
         results["num_images"] = int(callback.details["test"]["num_images"])
@@ -473,6 +477,6 @@ def summary_line(results: Mapping[str, Any], out_dir: Path) -> str:
         parts.append(f"small {metrics['map50_small']:.4f}")
     if "map50_subset" in metrics:
         parts.append(f"subset {metrics['map50_subset']:.4f}")
-    if "latency_ms" in results:
+    if results.get("latency_ms") is not None:
         parts.append(f"latency {results['latency_ms']:.1f} ms")
     return ", ".join(parts) + f" -> {out_dir}"

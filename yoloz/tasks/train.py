@@ -44,7 +44,7 @@ from yoloz.tasks.build import (
     instantiate_group,
     per_device_batch,
 )
-from yoloz.tasks.test import run_test
+from yoloz.tasks.test import default_test_callbacks, run_test
 
 log = logging.getLogger(__name__)
 
@@ -265,15 +265,15 @@ def test_after_fit(
     resolved = to_plain(cfg)
     test_trainer, settings = after_fit_test_settings(cfg)
     latency = LatencyCallback.from_settings(settings)
+    callbacks = default_test_callbacks(module, out_dir, cfg.get("metrics"), latency)
     return run_test(
         module,
         datamodule,
         test_trainer,
         out_dir,
         config=resolved,
-        callbacks=[latency],
+        callbacks=callbacks,
         training_config=resolved,
-        metrics=cfg.get("metrics"),
     )
 
 

@@ -384,6 +384,11 @@ def test_the_tests_callbacks_come_from_its_config():
     quiet = make_cfg(**{"paths.output_dir": "/tmp/out", "plots": False})
     map_cb, *_, mosaics = instantiate_group(quiet.callbacks, CALLBACKS)
     assert map_cb.plot_dir is None and mosaics.num_batches == 0
+    from yoloz.errors import ConfigError
+
+    unclear = make_cfg(**{"paths.output_dir": "/tmp/out", "plots": "maybe"})
+    with pytest.raises(ConfigError, match="'size_binned_map'.*true or false first, got 'maybe'"):
+        instantiate_group(unclear.callbacks, CALLBACKS)
 
 
 def test_a_test_callback_is_dropped_or_added_from_the_command_line(

@@ -17,6 +17,7 @@ import hydra
 import lightning as L
 from lightning.pytorch.callbacks import ModelCheckpoint
 from omegaconf import DictConfig, open_dict
+from omegaconf.errors import InterpolationResolutionError
 
 from yoloz.errors import USER_ERRORS, ConfigError
 from yoloz.models import init_from, size_divisibility
@@ -54,6 +55,9 @@ def instantiate_group(node: Any, registry: Registry | None = None) -> list[Any]:
                 raise ConfigError(
                     f"cannot build {name!r} ({entry['_target_']}): {_cause(exc)}"
                 ) from None
+            except InterpolationResolutionError as exc:
+                cause = exc.__cause__ or exc
+                raise ConfigError(f"cannot build {name!r} ({entry['_target_']}): {cause}") from None
         elif registry is not None and "name" in entry:
             objects.append(_build_registered(registry, str(name), to_plain(entry)))
     return objects

@@ -147,3 +147,15 @@ def test_the_timed_nms_is_the_tested_modules_unless_given(
         module, tiny_loader(4), verbose=False
     )
     assert timed == [given]
+
+
+def test_the_arguments_rebuild_the_callback():
+    from yoloz.settings import DETECT, LatencySettings
+
+    callback = LatencyCallback(
+        num_images=3, warmup=0, when="start", use_ema=False, half=False, fuse=False, nms=DETECT
+    )
+    again = LatencyCallback(**callback.arguments())
+    assert again.arguments() == callback.arguments()
+    assert again.settings == LatencySettings(3, 0, False, False) and again.nms is DETECT
+    assert LatencyCallback.from_settings(again.settings).settings == again.settings

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import logging
 import time
@@ -134,6 +135,17 @@ class LatencyCallback(L.Callback):
         """fp16 on CUDA devices (`settings`)."""
         return self.settings.half
 
+    def arguments(self) -> dict[str, Any]:
+        """The constructor's arguments that rebuild this callback (e.g. as a subclass)."""
+        return {
+            **dataclasses.asdict(self.settings),
+            "when": self.when,
+            "use_ema": self.use_ema,
+            "fuse": self.fuse,
+            "nms": self.nms,
+            "log": self.log,
+        }
+
     @classmethod
     def from_settings(cls, settings: LatencySettings, **kwargs: Any) -> LatencyCallback:
         """The callback of a command's ``latency`` node (`yoloz.settings.latency_settings`).
@@ -142,13 +154,7 @@ class LatencyCallback(L.Callback):
             settings: The protocol.
             **kwargs: The other arguments (``nms``, ``when``, ...).
         """
-        return cls(
-            num_images=settings.num_images,
-            warmup=settings.warmup,
-            half=settings.half,
-            channels_last=settings.channels_last,
-            **kwargs,
-        )
+        return cls(**dataclasses.asdict(settings), **kwargs)
 
     def on_test_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
         """Measures here when ``when="start"``."""

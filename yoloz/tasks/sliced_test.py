@@ -272,15 +272,4 @@ def sliced_latency(callback: Any, options: SliceOptions) -> Any:
     """
     if type(callback) is not LatencyCallback:
         return callback
-    return SlicedLatencyCallback(
-        options,
-        num_images=callback.num_images,
-        warmup=callback.warmup,
-        when=callback.when,
-        use_ema=callback.use_ema,
-        half=callback.half,
-        fuse=callback.fuse,
-        channels_last=callback.settings.channels_last,
-        nms=callback.nms,
-        log=callback.log,
-    )
+    return SlicedLatencyCallback(options, **callback.arguments())

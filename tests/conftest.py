@@ -366,6 +366,31 @@ def _write_module(root: Path, dotted: str, source: str) -> Path:
     return path
 
 
+@pytest.fixture
+def plugin_folder(tmp_path, monkeypatch) -> Iterator[Callable[..., Path]]:
+    """``plugin_folder("tplab", NECKS, ...)``: ``tmp_path`` on ``sys.path`` for plugin modules.
+
+    The registries' entries (filled first) are restored after the test, and the modules whose
+    names start with the prefix are forgotten.
+    """
+    prefixes: list[str] = []
+    before = set(sys.modules)
+
+    def isolate(prefix: str, *registries: Any) -> Path:
+        for registry in registries:
+            registry.names()  # filled before the snapshot
+            monkeypatch.setattr(registry, "_items", dict(registry._items))
+            monkeypatch.setattr(registry, "_owners", dict(registry._owners))
+        monkeypatch.syspath_prepend(str(tmp_path))
+        prefixes.append(prefix)
+        return tmp_path
+
+    yield isolate
+    for name in set(sys.modules) - before:
+        if name.startswith(tuple(prefixes)):
+            del sys.modules[name]
+
+
 @pytest.fixture(scope="session")
 def write_module() -> Callable[[Path, str, str], Path]:
     """``write_module(root, "mylab.fmt", source)``: a plugin module (and its packages) on disk."""

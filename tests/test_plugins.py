@@ -16,7 +16,7 @@ import importlib.util
 import json
 import subprocess
 import sys
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from importlib import metadata
 from pathlib import Path
 from typing import Any
@@ -341,18 +341,9 @@ def test_help_and_checks_see_the_plugin_presets_without_torch(tmp_path, installe
 
 
 @pytest.fixture
-def plugin_path(tmp_path, monkeypatch) -> Iterator[Path]:
+def plugin_path(plugin_folder) -> Path:
     """A folder on ``sys.path``; the registrations and modules of its plugins are undone."""
-    for registry in (BACKBONES, NECKS):
-        registry.names()  # filled before the snapshot
-        monkeypatch.setattr(registry, "_items", dict(registry._items))
-        monkeypatch.setattr(registry, "_owners", dict(registry._owners))
-    monkeypatch.syspath_prepend(str(tmp_path))
-    before = set(sys.modules)
-    yield tmp_path
-    for name in set(sys.modules) - before:
-        if name.startswith("tplab"):
-            del sys.modules[name]
+    return plugin_folder("tplab", BACKBONES, NECKS)
 
 
 def test_a_module_that_fails_is_one_line_naming_it_and_the_cause(plugin_path, write_module):

@@ -80,22 +80,29 @@ class Registry:
         """
 
         def decorator(obj: T) -> T:
-            owner = _owner_of(obj)
-            # yoloz's own registrations happen while its packages are imported, perhaps by an
-            # import that is no registry's first use: filling the registry then would import
-            # the plugins while those packages are incomplete (a plugin importing them fails)
-            known = self._items if is_builtin(owner) else self._registered()
-            if name in known:
-                raise RegistryError(
-                    f"{self.kind} {name!r} is already registered by "
-                    f"{_described(self._owners[name], self._items[name])}; "
-                    f"{_described(owner, obj)} registers it again"
-                )
-            self._items[name] = obj  # type: ignore[assignment]
-            self._owners[name] = owner
-            return obj
+            return self.add(name, obj, _owner_of(obj))
 
         return decorator
+
+    def add(self, name: str, obj: T, owner: str) -> T:
+        """Registers ``obj`` under ``name``, owned by ``owner`` (a module name); returns it.
+
+        Raises:
+            RegistryError: If ``name`` is already registered (naming both owners).
+        """
+        # yoloz's own registrations happen while its packages are imported, perhaps by an
+        # import that is no registry's first use: filling the registry then would import
+        # the plugins while those packages are incomplete (a plugin importing them fails)
+        known = self._items if is_builtin(owner) else self._registered()
+        if name in known:
+            raise RegistryError(
+                f"{self.kind} {name!r} is already registered by "
+                f"{_described(self._owners[name], self._items[name])}; "
+                f"{_described(owner, obj)} registers it again"
+            )
+        self._items[name] = obj  # type: ignore[assignment]
+        self._owners[name] = owner
+        return obj
 
     def get(self, name: str) -> Callable[..., Any]:
         """Returns the constructor registered under ``name``.
@@ -125,6 +132,10 @@ class Registry:
         """Returns the registered names, sorted."""
         return sorted(self._registered())
 
+    def in_order(self) -> list[str]:
+        """Returns the registered names in the order they were registered."""
+        return list(self._registered())
+
     def _unknown_message(self, name: str) -> str:
         close = difflib.get_close_matches(str(name), self._registered(), n=3, cutoff=0.5)
         hint = f" Did you mean {', '.join(map(repr, close))}?" if close else ""
@@ -151,7 +162,12 @@ def _owner_of(obj: object) -> str:
 
 
 def _described(owner: str, obj: object) -> str:
-    """``mylab.necks (mylab.blocks.MyNet)``; the class alone when it lives in its owner."""
+    """``mylab.necks (mylab.blocks.MyNet)``; the class alone when it lives in its owner.
+
+    An object without a name of its own (a table's row) is described by its owner alone.
+    """
+    if not hasattr(obj, "__qualname__"):
+        return owner
     qualified = f"{getattr(obj, '__module__', '?')}.{getattr(obj, '__qualname__', '?')}"
     return qualified if qualified.rpartition(".")[0] == owner else f"{owner} ({qualified})"
 

@@ -95,7 +95,7 @@ def test_yoloz_test_writes_every_file(trained_run, tmp_path, capsys):
     cfg = make_cfg(ckpt=trained_run / "best.ckpt", **{"paths.output_dir": out}, **FAST)
     results = evaluate(cfg)
     printed = capsys.readouterr()
-    assert "yolov5_n: map_cb@0.5" in printed.out
+    assert "yolov5_n: mAP@0.5" in printed.out
 
     on_disk = json.loads((out / "results.json").read_text())
     assert on_disk["model"] == "yolov5_n" and on_disk["img_size"] == 64
@@ -235,7 +235,7 @@ def test_user_errors_are_one_line(trained_run, tmp_path, capsys):
 
 
 def test_predictions_match_pycocotools(trained_run, tmp_path, monkeypatch):
-    """predictions.json holds what was evaluated: pycocotools on it gives the reported map_cb.
+    """predictions.json holds what was evaluated: pycocotools on it gives the reported mAP.
 
     The model's test step is replaced by a near-perfect detector (each ground-truth box
     shifted by one pixel, plus a low-scoring false alarm) so the numbers are not all zero.

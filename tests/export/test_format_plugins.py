@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Iterator
 from importlib import metadata
 from pathlib import Path
 
@@ -102,17 +101,9 @@ def test_a_plugin_backend_tests_an_export_and_a_missing_plugin_is_named(
 
 
 @pytest.fixture
-def plugin_path(tmp_path, monkeypatch) -> Iterator[Path]:
+def plugin_path(plugin_folder) -> Path:
     """A folder on ``sys.path``; the rows and modules its plugins register are undone."""
-    for table in (FORMATS, BACKENDS):
-        monkeypatch.setattr(table, "_rows", dict(table._filled()))
-        monkeypatch.setattr(table, "_owners", dict(table._owners))
-    monkeypatch.syspath_prepend(str(tmp_path))
-    before = set(sys.modules)
-    yield tmp_path
-    for name in set(sys.modules) - before:
-        if name.startswith("tfmt"):
-            del sys.modules[name]
+    return plugin_folder("tfmt", FORMATS.registry, BACKENDS.registry)
 
 
 def test_a_plugin_row_counts_everywhere_the_tables_are_read(
@@ -141,6 +132,8 @@ def test_an_entry_point_plugin_joins_the_tables_on_their_first_read(
     monkeypatch.setattr(plugins, "_entry_points", {plugins.ENTRY_POINT_GROUP: [entry]}.get)
     monkeypatch.setattr(plugins, "_entry_points_loaded", False)
     monkeypatch.setattr(plugins, "_entry_point_error", None)
+    for table in (FORMATS, BACKENDS):  # as in a fresh process: not read yet
+        monkeypatch.setattr(table.registry, "_filled", False)
     assert "tfmt_entry" not in sys.modules
     assert "tsplain" in FORMATS and FORMATS.owner("tsplain") == "tfmt_entry"
     assert BACKENDS["tsplain"].formats == ("tsplain",)

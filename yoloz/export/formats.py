@@ -32,8 +32,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 from yoloz.errors import ConfigError
-from yoloz.plugins import importing, load_entry_points
-from yoloz.registry import RegistryError
+from yoloz.plugins import importing
+from yoloz.registry import Registry, RegistryError
 
 if TYPE_CHECKING:
     from torch import Tensor, nn
@@ -264,11 +264,12 @@ Row = TypeVar("Row", Format, Backend)
 
 
 class Table(Mapping[str, Row], Generic[Row]):
-    """Rows by name, each with its owner; the plugins' rows join on the first read.
+    """Rows by name, in their order, each with its owner: a `yoloz.registry.Registry` of rows.
 
     Reading a table imports the ``yoloz.plugins`` entry points first
     (`yoloz.plugins.load_entry_points`, once per process), so their rows are in it wherever it
-    is read.
+    is read; an unknown name is a `yoloz.registry.RegistryError` (a ``KeyError``) naming the
+    close matches, a name added twice names both owners.
 
     Args:
         kind: What a row is, for errors (``export format``).
@@ -277,32 +278,26 @@ class Table(Mapping[str, Row], Generic[Row]):
 
     def __init__(self, kind: str, rows: Iterable[Row]) -> None:
         self.kind = kind
-        self._rows: dict[str, Row] = {}
-        self._owners: dict[str, str] = {}
+        #: The rows' registry (the table reads and adds through it).
+        self.registry = Registry(kind, BUILTIN_OWNER)
         for row in rows:
-            self._rows[row.name] = row
-            self._owners[row.name] = BUILTIN_OWNER
-
-    def _filled(self) -> dict[str, Row]:
-        load_entry_points()
-        return self._rows
+            self.registry.add(row.name, row, BUILTIN_OWNER)
 
     def __getitem__(self, name: str) -> Row:
-        return self._filled()[name]
+        return self.registry.get(name)
 
     def __iter__(self) -> Iterator[str]:
-        return iter(self._filled())
+        return iter(self.registry.in_order())
 
     def __len__(self) -> int:
-        return len(self._filled())
+        return len(self.registry)
 
     def __repr__(self) -> str:
         return f"Table({self.kind!r}, {list(self)})"
 
     def owner(self, name: str) -> str:
         """The module that registered ``name``: a plugin module, or `BUILTIN_OWNER`."""
-        self[name]
-        return self._owners[name]
+        return self.registry.owner(name)
 
     def add(self, row: Row, owner: str) -> Row:
         """Adds ``row`` owned by ``owner``.
@@ -310,15 +305,7 @@ class Table(Mapping[str, Row], Generic[Row]):
         Raises:
             RegistryError: If its name is registered already (naming both owners).
         """
-        rows = self._filled()
-        if row.name in rows:
-            raise RegistryError(
-                f"{self.kind} {row.name!r} is already registered by "
-                f"{self._owners[row.name]}; {owner} registers it again"
-            )
-        rows[row.name] = row
-        self._owners[row.name] = owner
-        return row
+        return self.registry.add(row.name, row, owner)
 
 
 def _owner(reference: Reference) -> str:

@@ -14,19 +14,8 @@ from yoloz.module import NonFiniteLossError, YoloZModule
 from yoloz.plain import to_plain
 from yoloz.schema import complete_hyp
 
-HYP = {
-    "lr0": 0.01,
-    "lrf": 0.01,
-    "momentum": 0.937,
-    "weight_decay": 0.0005,
-    "warmup_epochs": 3.0,
-    "warmup_momentum": 0.8,
-    "warmup_bias_lr": 0.1,
-    "box": 0.05,
-    "cls": 0.5,
-    "obj": 1.0,
-    "anchor_t": 4.0,
-}
+#: The default recipe (YOLOv5's hyp.scratch-low, checked in tests/data/test_datamodule.py).
+HYP = complete_hyp({})
 
 
 # ------------------------------------------------------------------------------ module basics

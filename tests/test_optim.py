@@ -28,17 +28,8 @@ from yoloz.schema import complete_hyp
 #: Floating-point results: `.ci/run` repeats these under a second CPU instruction set.
 pytestmark = pytest.mark.numerics
 
-HYP = complete_hyp(
-    {
-        "lr0": 0.01,
-        "lrf": 0.01,
-        "momentum": 0.937,
-        "weight_decay": 0.0005,
-        "warmup_epochs": 3.0,
-        "warmup_momentum": 0.8,
-        "warmup_bias_lr": 0.1,
-    }
-)
+#: The default recipe (YOLOv5's hyp.scratch-low, checked in tests/data/test_datamodule.py).
+HYP = complete_hyp({})
 
 
 class Tiny(nn.Module):

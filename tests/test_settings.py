@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 import subprocess
 import sys
 
@@ -90,9 +91,12 @@ def test_from_mapping_fills_from_its_base_and_names_a_close_match():
     settings = NMSSettings.from_mapping({"conf_thres": 0.3}, DETECT)
     assert settings == dataclasses.replace(DETECT, conf_thres=0.3)
     assert NMSSettings.from_mapping(None, EVAL) is EVAL
-    with pytest.raises(ConfigError, match="yoloz-test: unknown key 'iou_thresh'; did you mean"):
-        NMSSettings.from_mapping({"iou_thresh": 0.5}, EVAL, "yoloz-test")
-    with pytest.raises(ConfigError, match="unknown key 'zzz'; one of conf_thres"):
+    with pytest.raises(ConfigError, match="^unknown key iou_thresh; did you mean iou_thres?"):
+        NMSSettings.from_mapping({"iou_thresh": 0.5}, EVAL)
+    message = "unknown key module.eval_cfg.iou; did you mean module.eval_cfg.iou_thres?"
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        NMSSettings.from_mapping({"iou": 0.5}, EVAL, "module.eval_cfg")
+    with pytest.raises(ConfigError, match="unknown key zzz; the config has: agnostic, classes"):
         NMSSettings.from_mapping({"zzz": 1}, EVAL)
 
 

@@ -35,7 +35,7 @@ import yaml
 from hydra.core.config_search_path import ConfigSearchPath
 from hydra.plugins.search_path_plugin import SearchPathPlugin
 
-from yoloz.errors import ConfigError, report_errors
+from yoloz.errors import ConfigError, report_errors, unknown_key_error
 from yoloz.plugins import CONFIG_KEY as PLUGINS_KEY
 from yoloz.plugins import import_plugins, searchpath
 from yoloz.schema import (
@@ -45,7 +45,6 @@ from yoloz.schema import (
     hyp_schema,
     module_schema,
     read_config,
-    unknown_key_error,
 )
 
 #: The config tree's package (`yoloz.schema.CONFIG_MODULE`) as a Hydra search path.

@@ -7,10 +7,11 @@ and is reported as such. Subclasses elsewhere: `yoloz.data.DatasetError` (also a
 
 from __future__ import annotations
 
+import difflib
 import functools
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, TypeVar
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -96,3 +97,21 @@ def report_errors(fn: F) -> F:
             sys.exit(2 if user_error else 1)
 
     return wrapper  # type: ignore[return-value]
+
+
+def unknown_key_error(path: str, key: str, choices: Sequence[str]) -> ConfigError:
+    """``unknown key hyp.mosiac; did you mean hyp.mosaic?`` (or the list of keys).
+
+    Close matches are difflib's, then the keys ``key`` begins (``iou`` -> ``iou_thres``).
+    An empty ``path`` is the top level of the config (``unknown key img_sise; did you mean
+    img_size?``).
+    """
+    close = difflib.get_close_matches(key, choices, n=3)
+    prefixed = [c for c in choices if len(key) > 1 and c.startswith(key) and c not in close]
+    prefix = f"{path}." if path else ""
+    matches = [f"{prefix}{m}" for m in [*close, *prefixed][:3]]
+    if matches:
+        hint = matches[0] if len(matches) == 1 else f"{', '.join(matches[:-1])} or {matches[-1]}"
+        return ConfigError(f"unknown key {prefix}{key}; did you mean {hint}?")
+    where = path or "the config"
+    return ConfigError(f"unknown key {prefix}{key}; {where} has: {', '.join(sorted(choices))}")

@@ -219,7 +219,9 @@ class YoloZModule(L.LightningModule):
         self._nonfinite_in_a_row = 0
         #: NMS settings of validation and test (``eval_cfg`` unless `set_evaluation` changed
         #: them for a test); the stored hyperparameters keep what the model was trained with.
-        self.eval_settings: NMSSettings = NMSSettings.from_mapping(eval_cfg, EVAL, "eval_cfg")
+        self.eval_settings: NMSSettings = NMSSettings.from_mapping(
+            eval_cfg, EVAL, "module.eval_cfg"
+        )
         #: Long side of the test input (the training image size unless `set_evaluation`).
         self.eval_img_size = int(img_size)
 
@@ -241,7 +243,9 @@ class YoloZModule(L.LightningModule):
         if isinstance(eval_cfg, NMSSettings):
             self.eval_settings = eval_cfg
         elif eval_cfg:
-            self.eval_settings = NMSSettings.from_mapping(eval_cfg, self.eval_settings, "eval_cfg")
+            self.eval_settings = NMSSettings.from_mapping(
+                eval_cfg, self.eval_settings, "module.eval_cfg"
+            )
         if img_size is not None:
             self.eval_img_size = int(img_size)
 

@@ -26,17 +26,16 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import functools
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from typing import Any
 
 import yaml
 
-from yoloz.errors import ConfigError
+from yoloz.errors import ConfigError, unknown_key_error
 from yoloz.plain import to_plain
 
 #: The package holding the config tree ``conf/`` (installed as ``yoloz.conf``; pyproject.toml).
@@ -167,24 +166,6 @@ def _schema_at(path: str) -> type:
 def keys(path: str) -> list[str]:
     """The keys of a schema node (``keys("hyp")``, ``keys("module.eval_cfg")``)."""
     return list(_field_types(_schema_at(path)))
-
-
-def unknown_key_error(path: str, key: str, choices: Sequence[str]) -> ConfigError:
-    """``unknown key hyp.mosiac; did you mean hyp.mosaic?`` (or the list of keys).
-
-    Close matches are difflib's, then the keys ``key`` begins (``iou`` -> ``iou_thres``).
-    An empty ``path`` is the top level of the config (``unknown key img_sise; did you mean
-    img_size?``).
-    """
-    close = difflib.get_close_matches(key, choices, n=3)
-    prefixed = [c for c in choices if len(key) > 1 and c.startswith(key) and c not in close]
-    prefix = f"{path}." if path else ""
-    matches = [f"{prefix}{m}" for m in [*close, *prefixed][:3]]
-    if matches:
-        hint = matches[0] if len(matches) == 1 else f"{', '.join(matches[:-1])} or {matches[-1]}"
-        return ConfigError(f"unknown key {prefix}{key}; did you mean {hint}?")
-    where = path or "the config"
-    return ConfigError(f"unknown key {prefix}{key}; {where} has: {', '.join(sorted(choices))}")
 
 
 def check_key(dotted: str) -> None:

@@ -21,13 +21,12 @@ any model loads.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import numbers
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any
 
-from yoloz.errors import ConfigError
+from yoloz.errors import ConfigError, unknown_key_error
 from yoloz.plain import to_plain
 
 __all__ = [
@@ -117,7 +116,7 @@ class NMSSettings:
 
     @classmethod
     def from_mapping(
-        cls, values: Mapping[str, Any] | None, base: NMSSettings, where: str = "NMS settings"
+        cls, values: Mapping[str, Any] | None, base: NMSSettings, path: str = ""
     ) -> NMSSettings:
         """``base`` with the keys of ``values`` replaced, validated.
 
@@ -125,7 +124,8 @@ class NMSSettings:
             values: Some of the fields by name (a config node or a checkpoint's stored
                 ``eval_cfg``); None: ``base`` itself.
             base: The settings the missing keys come from (`EVAL`, `DETECT`, ...).
-            where: What the values are, for the error of an unknown key.
+            path: The config node the values are (``module.eval_cfg``; empty: a command's
+                top-level keys), for the error of an unknown key.
 
         Returns:
             The settings.
@@ -138,9 +138,7 @@ class NMSSettings:
             return base
         unknown = [key for key in given if key not in NMS_KEYS]
         if unknown:
-            close = difflib.get_close_matches(unknown[0], NMS_KEYS, n=1)
-            hint = f"; did you mean {close[0]}?" if close else f"; one of {', '.join(NMS_KEYS)}"
-            raise ConfigError(f"{where}: unknown key {unknown[0]!r}{hint}")
+            raise unknown_key_error(path, unknown[0], NMS_KEYS)
         return dataclasses.replace(base, **given)
 
     def as_dict(self) -> dict[str, Any]:
@@ -170,15 +168,13 @@ def _node_values(node: Mapping[str, Any], allowed: Sequence[str], prefix: str) -
     """A config node's values as plain ones, every key checked against ``allowed``.
 
     Raises:
-        ConfigError: For an unknown key: ``unknown key <prefix>.<key>``, its close match and
-            the keys there are.
+        ConfigError: For an unknown key (`yoloz.errors.unknown_key_error`: its close matches,
+            else the keys there are).
     """
     values = {str(k): to_plain(v) for k, v in node.items()}
     for key in values:
         if key not in allowed:
-            close = difflib.get_close_matches(key, allowed, n=1)
-            hint = f"; did you mean {prefix}.{close[0]}?" if close else ""
-            raise ConfigError(f"unknown key {prefix}.{key}{hint} (keys: {', '.join(allowed)})")
+            raise unknown_key_error(prefix, key, allowed)
     return values
 
 

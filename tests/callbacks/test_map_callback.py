@@ -176,7 +176,9 @@ def test_the_confusion_thresholds_may_come_as_a_config_node():
     settings = SizeBinnedMAPCallback(confusion=node).confusion_settings
     assert (settings.conf_thres, settings.iou_thres) == (0.4, 0.5)
     assert (settings.max_det, settings.multi_label) == (DETECT.max_det, DETECT.multi_label)
-    with pytest.raises(ConfigError, match="confusion: unknown key 'iou'"):
+    with pytest.raises(
+        ConfigError, match="unknown key confusion.iou; did you mean confusion.iou_thres?"
+    ):
         SizeBinnedMAPCallback(confusion={"iou": 0.5})
     with pytest.raises(ConfigError, match="conf_thres"):
         SizeBinnedMAPCallback(confusion={"conf_thres": 1.5})

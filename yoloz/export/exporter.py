@@ -179,7 +179,7 @@ def export(
     net = _prepare(source.model, target, traced_in_half)
     given = {"conf_thres": conf_thres, "iou_thres": iou_thres, "max_det": max_det}
     graph_nms = NMSSettings.from_mapping(
-        {key: value for key, value in given.items() if value is not None}, GRAPH, "yoloz-export"
+        {key: value for key, value in given.items() if value is not None}, GRAPH
     )
     nms_settings = None
     if nms:

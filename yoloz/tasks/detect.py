@@ -340,4 +340,4 @@ def detection_settings(cfg: DictConfig) -> NMSSettings:
         "agnostic": cfg.agnostic_nms,
         "classes": to_plain(cfg.get("classes")),
     }
-    return NMSSettings.from_mapping(values, DETECT, "yoloz-detect")
+    return NMSSettings.from_mapping(values, DETECT)

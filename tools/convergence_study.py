@@ -262,9 +262,29 @@ def provenance_commit(run: Path) -> str:
     return f"{code.get('commit') or '?'}{' (dirty)' if code.get('dirty') else ''}"
 
 
+AMENDMENTS = "\n## Amendments\n"
+
+
 def protocol_text(report: Path = REPORT) -> str | None:
     path = report / "PROTOCOL.md"
     return path.read_text() if path.is_file() else None
+
+
+def protocol_body(text: str | None) -> str | None:
+    """The protocol before its ``## Amendments`` section (amendments only add to it)."""
+    return None if text is None else text.split(AMENDMENTS, 1)[0]
+
+
+def same_protocol(ran_with: str | None, current: str | None) -> bool:
+    """Whether a run made under ``ran_with`` stands under ``current``.
+
+    The body must be the same, and ``current``'s amendments must start with those ``ran_with``
+    had (amendments are appended, never edited); a ``None yet.`` placeholder counts as none.
+    """
+    if ran_with is None or current is None or protocol_body(ran_with) != protocol_body(current):
+        return False
+    before = ran_with.partition(AMENDMENTS)[2].replace("None yet.", "").strip()
+    return current.partition(AMENDMENTS)[2].strip().startswith(before)
 
 
 def protocol_at(commit: str, report: Path = REPORT) -> str | None:
@@ -434,14 +454,17 @@ def write_report(runs: Path = REPORT_RUNS, out: Path = REPORT) -> Path:
         "",
         "## Runs and their code",
         "",
-        "Each run's provenance commit, and whether `PROTOCOL.md` at that commit is the one here.",
+        "Each run's provenance commit, and whether `PROTOCOL.md` at that commit is the one here "
+        "(the same text before its amendments, which are only appended).",
         "",
         "| run | commit | protocol unchanged |",
         "|---|---|---|",
     ]
     for run in sorted(p for p in runs.iterdir() if (p / "results.json").is_file()):
         commit = provenance_commit(run)
-        same = "yes" if protocol_at(commit.split()[0]) == protocol_text(out) else "**no**"
+        same = (
+            "yes" if same_protocol(protocol_at(commit.split()[0]), protocol_text(out)) else "**no**"
+        )
         lines.append(f"| {run.name} | {commit} | {same} |")
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")

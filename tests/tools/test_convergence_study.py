@@ -160,3 +160,17 @@ def test_a_job_gets_the_key_names_of_the_checkout_it_runs_from(study, tmp_path):
         command = study.job_command(job, tmp_path / "work", code)
         assert [a for a in command if a.startswith("latency")] == expected
         assert len(command) == len(job.overrides()) + 3  # -m, the module, hydra.run.dir
+
+
+def test_runs_stand_under_appended_amendments_only(study):
+    body = "# Protocol\n\nrules\n"
+    original = body + "\n## Amendments\n\nNone yet.\n"
+    amended = body + "\n## Amendments\n\n**1**: stage F exact.\n"
+    twice = amended + "\n**2**: stage G exact.\n"
+    assert study.same_protocol(original, original)
+    assert study.same_protocol(original, amended)
+    assert study.same_protocol(amended, twice)
+    assert not study.same_protocol(twice, amended)  # an amendment taken back
+    assert not study.same_protocol(amended, body + "\n## Amendments\n\n**1**: edited.\n")
+    assert not study.same_protocol("# Protocol\n\nother rules\n" + amended[len(body) :], amended)
+    assert not study.same_protocol(None, amended)

@@ -13,6 +13,13 @@ from its own model YAML for every ``yolov5_<scale>`` in the run, fused with its 
 and timed in the same rounds, so the ``yolov5_<scale>`` rows also show their ratio to the
 reference measured on the same machine at the same moment.
 
+With ``--ultralytics yolo26n-p2.yaml`` (run by an interpreter that has the ``ultralytics``
+package, e.g. the virtualenv of ``tools/ultralytics_study.py``), Ultralytics' model of that
+config is built with ``--num-classes`` classes, fused with its own ``fuse()`` and timed in the
+same rounds; its row gives the median of the paired ratios to ``yolov5_<--scale>``. Its eval
+forward is its whole inference (YOLO26's end-to-end head selects its boxes inside it), while
+yoloz's rows stop before NMS.
+
 With ``--backend onnxruntime openvino`` (and ``torchscript``) each model is also exported by
 `yoloz.export.export` (the same fused weights, fixed 1x3xSxS input, self-checked) and timed
 through `yoloz.export.runtime` in the same rounds; ``--int8`` adds the static int8 export of
@@ -27,6 +34,8 @@ Example::
     python tools/bench_latency.py study --runs 30   # every study_* variant against yolov5_s
     python tools/bench_latency.py study --scale n --img-size 256   # the variants at N
     python tools/bench_latency.py yolov5_s --backend onnxruntime openvino --int8 --runs 30
+    ../venv-ultra/bin/python tools/bench_latency.py yolov5_n yoloz_n --scale n --img-size 256 \
+        --threads 1 --num-classes 4 --ultralytics yolo26n-p2.yaml --runs 60
 """
 
 from __future__ import annotations
@@ -108,6 +117,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         action="store_true",
         help="also time the upstream YOLOv5 v7.0 models (needs `pip install yolov5`) for every "
         "yolov5_<scale> in the run",
+    )
+    parser.add_argument(
+        "--ultralytics",
+        nargs="+",
+        default=[],
+        metavar="CONFIG",
+        help="also time Ultralytics' model of these configs (e.g. yolo26n-p2.yaml; needs "
+        "`pip install ultralytics`) against yolov5_<--scale>",
     )
     parser.add_argument(
         "--backend",
@@ -296,6 +313,35 @@ def prepare_reference(
     return model, params
 
 
+ULTRALYTICS_PREFIX = "ultralytics "
+
+
+def ultralytics_row(config: str) -> str:
+    """Row name of an Ultralytics model: ``ultralytics yolo26n-p2``."""
+    return ULTRALYTICS_PREFIX + Path(config).stem
+
+
+def prepare_ultralytics(
+    config: str, num_classes: int, device: torch.device, memory_format: torch.memory_format
+) -> tuple[nn.Module, int]:
+    """Builds Ultralytics' detection model of ``config``, fused, in eval mode.
+
+    Raises:
+        SystemExit: When the ``ultralytics`` package is not installed.
+    """
+    try:
+        from ultralytics.nn.tasks import DetectionModel
+    except ImportError:
+        raise SystemExit(
+            f"bench_latency: --ultralytics needs the ultralytics package, which {sys.executable} "
+            "lacks (pip install ultralytics, in a virtualenv of its own)"
+        ) from None
+    model = DetectionModel(config, ch=3, nc=num_classes, verbose=False)
+    params = count_parameters(model)
+    model = model.to(device).eval().fuse(verbose=False).to(memory_format=memory_format)
+    return model, params
+
+
 @torch.inference_mode()
 def time_round_robin(
     models: dict[str, nn.Module], image: torch.Tensor, warmup: int, runs: int
@@ -356,6 +402,12 @@ def benchmark(args: argparse.Namespace) -> list[LatencyRow]:
                 name, args.num_classes, device, memory_format
             )
             gflops[ref] = count_gflops(models[ref], args.img_size)
+    for config in args.ultralytics:
+        row = ultralytics_row(config)
+        models[row], params[row] = prepare_ultralytics(
+            config, args.num_classes, device, memory_format
+        )
+        gflops[row] = count_gflops(models[row], args.img_size)
     runtime_of: dict[str, tuple[str, str, bool]] = {}  # row -> (model name, backend, int8)
     with tempfile.TemporaryDirectory() as tmp:  # the exports live while they are timed
         for name in names:
@@ -391,6 +443,9 @@ def _timed_rows(
             row.torch_ratio = paired_ratio(times, row.model, name)
             if int8:
                 row.fp32_ratio = paired_ratio(times, row.model, backend_row(name, backend))
+        if row.model.startswith(ULTRALYTICS_PREFIX):
+            row.baseline = f"yolov5_{args.scale}"
+            row.ratio = paired_ratio(times, row.model, row.baseline)
         rows.append(row)
     return rows
 

@@ -76,3 +76,33 @@ def test_reference_rows_are_timed_beside_the_baseline(bench, capsys):
     assert bench.main(argv) == 0
     table = capsys.readouterr().out
     assert "| reference yolov5_n | 1,872,157 |" in table
+
+
+def test_ultralytics_without_its_package_says_how_to_get_it(bench, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ultralytics", None)
+    with pytest.raises(SystemExit, match="--ultralytics needs the ultralytics package"):
+        bench.prepare_ultralytics(
+            "yolo26n-p2.yaml", 4, bench.torch.device("cpu"), bench.torch.contiguous_format
+        )
+
+
+def test_an_ultralytics_row_is_a_paired_ratio_to_the_scale_s_baseline(bench, monkeypatch):
+    def stand_in(config, num_classes, device, memory_format):  # any model: the timing is tested
+        return bench.prepare("yoloz_n", num_classes, device, memory_format, "n")
+
+    monkeypatch.setattr(bench, "prepare_ultralytics", stand_in)
+    argv = ["yolov5_n", "--scale", "n", "--img-size", "64", "--runs", "3", "--threads", "1"]
+    args = bench.parse_args([*argv, "--num-classes", "4", "--ultralytics", "cfg/yolo26n-p2.yaml"])
+    times = {}
+    real_round_robin = bench.time_round_robin
+
+    def keep_times(models, image, warmup, runs):
+        times.update(real_round_robin(models, image, warmup, runs))
+        return times
+
+    monkeypatch.setattr(bench, "time_round_robin", keep_times)
+    rows = {row.model: row for row in bench.benchmark(args)}
+    row = rows["ultralytics yolo26n-p2"]
+    assert row.baseline == "yolov5_n"
+    assert row.ratio == bench.paired_ratio(times, "ultralytics yolo26n-p2", "yolov5_n")
+    assert row.params == 207_969  # the stand-in yoloz_n

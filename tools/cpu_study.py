@@ -97,8 +97,9 @@ VARIANTS = (
 )
 HEADLINE = ("yolov5", "yoloz")
 SEEDS = (0, 1, 2)
-#: Input sizes of the headline pair's dose-response curve, and the seeds at each.
-CURVE = {256: SEEDS, 416: SEEDS, 640: (0,)}
+#: Input sizes of the headline pair's dose-response curve, and the seeds at each (640 px's
+#: seeds 1 and 2 are stage E of reports/cpu_study/convergence/PROTOCOL.md).
+CURVE = {256: SEEDS, 416: SEEDS, 640: SEEDS}
 #: The headline pair again at S (same protocol, 256 px).
 SECOND_SCALE = "s"
 #: The ablation runs at 256 px unless the headline pair's gain at this size shows 256 px to be

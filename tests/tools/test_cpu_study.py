@@ -15,7 +15,7 @@ def test_plan_picks_lr0_then_draws_the_input_size_curve_then_the_ablation(cpu_st
     assert names[:2] == ["study_lr005-seed0", "study_yolov5-seed0"]
     curve = [f"study_{v}-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
     curve += [f"study_{v}-416-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
-    curve += ["study_yolov5-640-seed0", "study_yoloz-640-seed0"]
+    curve += [f"study_{v}-640-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
     assert [n for n in names[2:] if n in curve or n == "study_yolov5-seed0"] == curve[1:]
     assert names[-6:] == [f"study_{v}_s-seed{s}" for s in (0, 1, 2) for v in ("yolov5", "yoloz")]
     ablation = set(cpu_study.VARIANTS) - {"yolov5", "yoloz", "deep", "wide"}

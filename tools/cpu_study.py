@@ -285,14 +285,16 @@ def run_job(job: Job, work: Path) -> int:
     return code
 
 
-def keep_small_files(run_dir: Path, job: Job, runs: Path = REPORT_RUNS) -> Path:
-    """Copies a finished run's `KEPT_FILES` into ``runs/<job>``; returns that folder.
+def keep_small_files(
+    run_dir: Path, job: Job, runs: Path = REPORT_RUNS, names: Sequence[str] = KEPT_FILES
+) -> Path:
+    """Copies a finished run's small files (``names``) into ``runs/<job>``; returns that folder.
 
-    ``job`` is any study's job with a ``name`` (the convergence study's too).
+    ``job`` is any study's job with a ``name`` (the convergence study's and stage F's too).
     """
     target = runs / job.name
     target.mkdir(parents=True, exist_ok=True)
-    for name in KEPT_FILES:
+    for name in names:
         if (run_dir / name).is_file():
             shutil.copy2(run_dir / name, target / name)
     return target

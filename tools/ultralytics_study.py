@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from cpu_study import keep_small_files
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORT_RUNS = ROOT / "reports" / "cpu_study" / "convergence" / "runs"
@@ -289,15 +290,6 @@ def job_results(
     }
 
 
-def keep_small_files(job: UltraJob, run_dir: Path, runs: Path = REPORT_RUNS) -> Path:
-    target = runs / job.name
-    target.mkdir(parents=True, exist_ok=True)
-    for name in KEPT_FILES:
-        if (run_dir / name).is_file():
-            shutil.copy2(run_dir / name, target / name)
-    return target
-
-
 def run_one(job: UltraJob, work: Path, runs: Path = REPORT_RUNS) -> Path:
     """Trains, tests and keeps one job; returns its report folder."""
     dataset = study_dataset()
@@ -312,7 +304,7 @@ def run_one(job: UltraJob, work: Path, runs: Path = REPORT_RUNS) -> Path:
     params = model_parameters(run_dir / "weights" / "best.pt")
     results = job_results(job, run_dir, data_yaml, metrics, params)
     (run_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    return keep_small_files(job, run_dir, runs)
+    return keep_small_files(run_dir, job, runs, KEPT_FILES)
 
 
 # ------------------------------------------------------------------ driver

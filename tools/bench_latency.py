@@ -61,6 +61,7 @@ from torch import nn
 import yoloz
 from yoloz.config import compose, config_options
 from yoloz.export.formats import BACKENDS, FORMATS
+from yoloz.host import HostLoad
 from yoloz.models import model_config, size_divisibility
 from yoloz.models.builder import build_model_from_config
 from yoloz.models.summary import count_gflops, count_parameters
@@ -515,13 +516,25 @@ def format_table(rows: Sequence[LatencyRow], args: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
+def host_record(load: HostLoad, threads: int) -> dict:
+    """The machine beside a timing: CPU model, cores, load and torch's CPU instruction set."""
+    return {**load.describe(threads), "cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    rows = benchmark(args)
+    with HostLoad() as load:
+        rows = benchmark(args)
+    host = host_record(load, args.threads)
     print(format_table(rows, args))
+    print(
+        f"\n{host['cpu_model']} ({host['cpu_count']} cores, torch {host['cpu_capability']}); "
+        f"other processes used {host['host_other_share']} of the cores while timing"
+    )
     if args.json_path:
+        record = {"setup": vars(args), "host": host, "rows": [asdict(row) for row in rows]}
         with open(args.json_path, "w", encoding="utf-8") as file:
-            json.dump({"setup": vars(args), "rows": [asdict(row) for row in rows]}, file, indent=2)
+            json.dump(record, file, indent=2)
     return 0
 
 

@@ -4,6 +4,8 @@ import sys
 
 import pytest
 
+from yoloz.host import cpu_model
+
 
 @pytest.fixture(scope="module")
 def bench(load_tool):
@@ -33,6 +35,10 @@ def test_small_run_prints_a_table_and_writes_json(bench, tmp_path, capsys):
     base, variant = rows["yolov5_n"], rows["yoloz_n"]
     assert math.isclose(variant["ratio"], variant["median_ms"] / base["median_ms"])
     assert variant["p90_ms"] >= variant["median_ms"] > 0
+    host = json.loads(out.read_text())["host"]
+    assert host["cpu_model"] == cpu_model() and host["threads"] == 1
+    assert host["cpu_capability"] == bench.torch.backends.cpu.get_cpu_capability()
+    assert f"{cpu_model()} ({host['cpu_count']} cores, torch " in table
 
 
 def test_bad_image_size_is_rejected(bench):

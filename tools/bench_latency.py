@@ -459,7 +459,11 @@ def _torch_rows(
     medians: dict[str, float],
     args: argparse.Namespace,
 ) -> list[LatencyRow]:
-    """One row per timed model, ratios of medians to the baseline and the reference."""
+    """One row per timed model, with its ratios to the baseline and the reference.
+
+    The ratios are medians over rounds of the paired ratios (`paired_ratio`), so a change of
+    the machine's load between rounds cancels.
+    """
     return [
         LatencyRow(
             model=name,
@@ -469,12 +473,8 @@ def _torch_rows(
             p90_ms=float(np.percentile(times[name], 90)),
             min_ms=min(times[name]),
             baseline=baseline_of(name, args.scale),
-            ratio=medians[name] / medians[baseline_of(name, args.scale)]
-            if baseline_of(name, args.scale) in medians
-            else float("nan"),
-            reference_ratio=medians[name] / medians[reference_name(name)]
-            if reference_name(name) in medians
-            else float("nan"),
+            ratio=paired_ratio(times, name, baseline_of(name, args.scale)),
+            reference_ratio=paired_ratio(times, name, reference_name(name)),
         )
         for name in models
     ]
@@ -488,12 +488,10 @@ def format_table(rows: Sequence[LatencyRow], args: argparse.Namespace) -> str:
         f"device {args.device}, {args.warmup} warm-up + {args.runs} timed runs per model, "
         f"torch {torch.__version__}; 2048^3 fp32 matmul {args.matmul_gflops:.0f} GFLOP/s"
     )
-    columns = (
-        "| model | params | GFLOPs | median ms | p90 ms | min ms | ratio to baseline (median) |"
-    )
+    columns = "| model | params | GFLOPs | median ms | p90 ms | min ms | paired ratio to baseline |"
     rule = "|---|---:|---:|---:|---:|---:|---|"
     if args.reference:
-        columns += " ratio to reference (median) |"
+        columns += " paired ratio to reference |"
         rule += "---:|"
     runtimes = any(row.backend != "torch" for row in rows)
     if runtimes:

@@ -400,6 +400,112 @@ def _reader(key: str) -> Callable[[Path], float]:
     return lambda run: outcome(run, key)
 
 
+#: Stage F's runs: ``ultra_<model>-e<epochs>-seed<seed>`` (``tools/ultralytics_study.py``).
+STAGE_F_PREFIX = "ultra_"
+#: Stage F's latency runs (``tools/bench_latency.py --json``), beside ``report.md``.
+LATENCY_FOLDER = "latency"
+
+
+def stage_f_runs(runs: Path, budget: int) -> dict[str, list[Path]]:
+    """Stage F's finished runs at ``budget``, by model (``yolo26n-p2``)."""
+    found: dict[str, list[Path]] = {}
+    for run in sorted(runs.glob(f"{STAGE_F_PREFIX}*-e{budget}-seed*")):
+        if (run / "results.json").is_file():
+            model = run.name[len(STAGE_F_PREFIX) :].rsplit(f"-e{budget}-seed", 1)[0]
+            found.setdefault(model, []).append(run)
+    return found
+
+
+def beside_the_pair_lines(
+    others: dict[str, list[Path]], row: dict[str, object], figures: dict[str, str] = OUTCOMES
+) -> list[str]:
+    """Rows comparing other models' seeds with each arm of the pair at one budget (test)."""
+    lines = []
+    for model, model_runs in others.items():
+        for key, label in figures.items():
+            values = [outcome(r, key) for r in model_runs]
+            cells = []
+            for arm in PAIR:
+                arm_values = [outcome(r, key) for r in row["runs"][arm]]
+                cells.append(_comparison_cells(welch(arm_values, values)))
+            lines.append(
+                f"| {row['budget']} | {model} | test {label} | {_mean_sd(values)} | "
+                + " | ".join(cells)
+                + " |"
+            )
+    return lines
+
+
+BESIDE_HEADER = [
+    "| budget | model | figure | model | − yolov5 | t | df | p | verdict "
+    "| − yoloz | t | df | p | verdict |",
+    "|---:|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---|",
+]
+
+
+def stage_d_lines(runs: Path) -> list[str]:
+    rows = budget_rows(runs)
+    if not rows:
+        return ["Waits for stage B."]
+    longest = rows[-1]
+    lr0 = longest["lrs"]["yolov5"]
+    done = [
+        r for s in SEEDS if (r := finished(Job("xs_exclusive", longest["budget"], lr0, s), runs))
+    ]
+    if not done:
+        return [f"`xs_exclusive` at {longest['budget']} epochs, lr0 {lr0:g}: to run."]
+    return [
+        f"`study_xs_exclusive` (YOLOv5's backbone and neck, P2-P4) at the longest budget, the "
+        f"baseline's lr0 {lr0:g}; model − arm, Welch over seeds.",
+        "",
+        *BESIDE_HEADER,
+        *beside_the_pair_lines({"xs_exclusive": done}, longest),
+    ]
+
+
+def latency_lines(folder: Path) -> list[str]:
+    """Each stage-F latency run: its rows' paired ratios to their baseline and the machine."""
+    lines = []
+    for path in sorted(folder.glob("*.json")):
+        record = json.loads(path.read_text())
+        host = record.get("host", {})
+        cells = ", ".join(
+            f"{row['model']} x{row['ratio']:.2f} {row['baseline']}"
+            for row in record["rows"]
+            if row["model"] != row["baseline"]
+        )
+        machine = host.get("cpu_model", "CPU not recorded")
+        if host:
+            machine += f", {host['cpu_count']} cores, {host['cpu_capability']}"
+        setup = record["setup"]
+        lines.append(
+            f"- `{path.name}`: {cells} (batch 1, {setup['img_size']} px, {setup['threads']} "
+            f"thread(s), {setup['runs']} rounds; {machine})"
+        )
+    return lines
+
+
+def stage_f_lines(runs: Path, report: Path) -> list[str]:
+    rows = {row["budget"]: row for row in budget_rows(runs)}
+    lines = [
+        "Ultralytics' model trained by its own recipe (amendment 1), its `best.pt` scored by "
+        "yoloz's evaluator; model − arm, Welch over seeds (two seeds: not settled by the rule).",
+        "",
+        *BESIDE_HEADER,
+    ]
+    found = False
+    for budget, row in rows.items():
+        others = stage_f_runs(runs, budget)
+        found |= bool(others)
+        lines += beside_the_pair_lines(others, row)
+    if not found:
+        lines = ["No stage-F run has finished yet."]
+    latency = latency_lines(report / LATENCY_FOLDER)
+    if latency:
+        lines += ["", "Latency (median over rounds of the paired ratio):", "", *latency]
+    return lines
+
+
 def plot_budget_curve(runs: Path, path: Path) -> bool:
     """The test gain (y+b mAP@0.5) against the budget with Welch error bars; False if no data."""
     points = []
@@ -450,6 +556,9 @@ def write_report(runs: Path = REPORT_RUNS, out: Path = REPORT) -> Path:
     ]
     if plot_budget_curve(runs, out / "budget_curve.png"):
         lines += ["", "![gain against budget](budget_curve.png)"]
+    lines += ["", "## Stage D: the P2 map alone at the longest budget", "", *stage_d_lines(runs)]
+    lines += ["", "## Stage F: Ultralytics' P2 model beside the pair", ""]
+    lines += stage_f_lines(runs, out)
     lines += [
         "",
         "## Runs and their code",

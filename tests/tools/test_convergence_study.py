@@ -174,3 +174,42 @@ def test_runs_stand_under_appended_amendments_only(study):
     assert not study.same_protocol(amended, body + "\n## Amendments\n\n**1**: edited.\n")
     assert not study.same_protocol("# Protocol\n\nother rules\n" + amended[len(body) :], amended)
     assert not study.same_protocol(None, amended)
+
+
+def test_other_models_are_compared_with_each_arm_of_the_pair(study, tmp_path):
+    runs = tmp_path / "runs"
+    pair = {
+        arm: [write_run(runs, f"{arm}{s}", [0.5], test=base + 0.01 * s) for s in range(3)]
+        for arm, base in (("yolov5", 0.70), ("yoloz", 0.80))
+    }
+    for seed, value in enumerate((0.85, 0.87)):
+        write_run(runs, f"ultra_yolo26n-p2-e125-seed{seed}", [0.0], test=value)
+    write_run(runs, "ultra_yolo26n-p2-e20-seed0", [0.0], test=0.1)
+    others = study.stage_f_runs(runs, 125)
+    assert list(others) == ["yolo26n-p2"] and len(others["yolo26n-p2"]) == 2
+    lines = study.beside_the_pair_lines(
+        others, {"budget": 125, "runs": pair}, {"map50_subset": "m"}
+    )
+    (line,) = lines
+    versus_yolov5 = study.welch([0.70, 0.71, 0.72], [0.85, 0.87])
+    versus_yoloz = study.welch([0.80, 0.81, 0.82], [0.85, 0.87])
+    assert line.startswith("| 125 | yolo26n-p2 | test m | 0.860 ± 0.014 | +0.150 ± ")
+    assert f"| {versus_yolov5.t:.2f} | {versus_yolov5.df:.1f} |" in line
+    assert f"+{versus_yoloz.diff:.3f} ± {versus_yoloz.se:.3f}" in line
+    assert line.count("not settled") == 2  # two seeds: not settled, whatever the t
+
+
+def test_latency_lines_name_the_machine(study, tmp_path):
+    record = {
+        "setup": {"img_size": 256, "threads": 1, "runs": 60},
+        "host": {"cpu_model": "Some CPU", "cpu_count": 2, "cpu_capability": "AVX2"},
+        "rows": [
+            {"model": "yolov5_n", "baseline": "yolov5_n", "ratio": 1.0},
+            {"model": "ultralytics yolo26n-p2", "baseline": "yolov5_n", "ratio": 1.914},
+        ],
+    }
+    (tmp_path / "a.json").write_text(json.dumps(record))
+    assert study.latency_lines(tmp_path) == [
+        "- `a.json`: ultralytics yolo26n-p2 x1.91 yolov5_n (batch 1, 256 px, 1 thread(s), "
+        "60 rounds; Some CPU, 2 cores, AVX2)"
+    ]

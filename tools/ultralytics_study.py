@@ -136,11 +136,14 @@ def ultralytics_data_yaml(dataset: Path, work: Path) -> Path:
     return path
 
 
-def split_targets(dataset: Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
-    """The test split's targets by image stem, and the class names, as yoloz reads them.
+def split_targets(
+    dataset: Path, split: str = "test"
+) -> tuple[dict[str, dict[str, Any]], list[str]]:
+    """A split's targets by image stem, and the class names, as yoloz reads them.
 
-    Built by the test loader yoloz's own test uses (letterboxed rect 256 px batches), so the
-    boxes are exactly those both arms are scored against: original-image pixels.
+    Built by the loader yoloz's own test (``split="test"``) or validation (``"val"``) uses
+    (letterboxed rect 256 px batches), so the boxes are exactly those both arms are scored
+    against: original-image pixels.
     """
     from yoloz.data.datamodule import YoloDataModule
     from yoloz.ops import targets_from_meta
@@ -154,9 +157,10 @@ def split_targets(dataset: Path) -> tuple[dict[str, dict[str, Any]], list[str]]:
         stride=32,
         progress=False,
     )
-    module.setup("test")
+    module.setup("test" if split == "test" else "validate")
+    loader = module.test_dataloader() if split == "test" else module.val_dataloader()
     targets: dict[str, dict[str, Any]] = {}
-    for batch in module.test_dataloader():
+    for batch in loader:
         for meta, target in zip(batch["meta"], targets_from_meta(batch["meta"]), strict=True):
             targets[Path(meta["path"]).stem] = target
     return targets, list(module.class_names)
@@ -202,8 +206,12 @@ def score_predictions(
     }
 
 
-def predict_test_split(weights: Path, images: Sequence[Path]) -> dict[str, dict[str, Any]]:
-    """Ultralytics' predictions of ``images`` by ``weights``: xyxy original pixels, by stem."""
+def predict_images(weights: Path, images: Sequence[Path]) -> dict[str, dict[str, Any]]:
+    """Ultralytics' predictions of ``images`` by ``weights``: xyxy original pixels, by stem.
+
+    One image per call, at the study's input size (its letterbox, rect), confidence `CONF`
+    and at most `MAX_DET` boxes.
+    """
     import torch
     from ultralytics import YOLO
 
@@ -290,19 +298,28 @@ def job_results(
     }
 
 
+def score_split(weights: Path, dataset: Path, copy: Path, split: str) -> dict[str, Any]:
+    """The evaluator's figures for ``weights``' predictions of one split (images in ``copy``)."""
+    targets, names = split_targets(dataset, split)
+    images = sorted((copy / "images" / split).iterdir())
+    return score_predictions(predict_images(weights, images), targets, names)
+
+
 def run_one(job: UltraJob, work: Path, runs: Path = REPORT_RUNS) -> Path:
-    """Trains, tests and keeps one job; returns its report folder."""
+    """Trains (unless done), tests and keeps one job; returns its report folder.
+
+    ``results.json`` holds the test split's figures (the outcome) and, as a check of the
+    evaluation against Ultralytics' own validation printed at the end of training, the
+    validation split's (``val_metrics``).
+    """
     dataset = study_dataset()
     data_yaml = ultralytics_data_yaml(dataset, work)
     run_dir = train_job(job, data_yaml, work)
-    targets, names = split_targets(dataset)
+    weights = run_dir / "weights" / "best.pt"
     copy = data_yaml.with_suffix("")
-    images = sorted((copy / "images" / "test").iterdir())
-    metrics = score_predictions(
-        predict_test_split(run_dir / "weights" / "best.pt", images), targets, names
-    )
-    params = model_parameters(run_dir / "weights" / "best.pt")
-    results = job_results(job, run_dir, data_yaml, metrics, params)
+    metrics = score_split(weights, dataset, copy, "test")
+    results = job_results(job, run_dir, data_yaml, metrics, model_parameters(weights))
+    results["val_metrics"] = score_split(weights, dataset, copy, "val")
     (run_dir / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     return keep_small_files(run_dir, job, runs, KEPT_FILES)
 

@@ -70,6 +70,8 @@ def test_scoring_is_yoloz_s_metric_on_its_test_targets(small_study):
     targets, names = small_study.split_targets(dataset)
     test_images = sorted((dataset / "images" / "test").iterdir())
     assert sorted(targets) == sorted(p.stem for p in test_images)
+    val_targets, _ = small_study.split_targets(dataset, "val")
+    assert sorted(val_targets) == sorted(p.stem for p in (dataset / "images" / "val").iterdir())
     perfect = {stem: {**t, "scores": torch.ones(len(t["labels"]))} for stem, t in targets.items()}
     figures = small_study.score_predictions(perfect, targets, names)
     assert figures["map50"] == pytest.approx(1.0)

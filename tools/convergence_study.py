@@ -211,6 +211,8 @@ OUTCOMES = {
 }
 #: The paper's gain (yellow+blue mAP@0.5, YOLO-Z S against YOLOv5 S, its Table 2).
 PAPER_GAIN = 0.029
+#: The paper's baseline (YOLOv5 S, yellow+blue mAP@0.5), for the share of its miss removed.
+PAPER_BASELINE = 0.926
 SETTLED_P = 0.05
 MIN_SEEDS = 3
 
@@ -507,13 +509,17 @@ def stage_f_lines(runs: Path, report: Path) -> list[str]:
 
 
 def plot_budget_curve(runs: Path, path: Path) -> bool:
-    """The test gain (y+b mAP@0.5) against the budget with Welch error bars; False if no data."""
+    """Plots the test gain (y+b mAP@0.5) and the share of the miss removed against the budget.
+
+    Welch error bars, the paper's figures beside them; False without data.
+    """
     points = []
     for row in budget_rows(runs):
         values = {arm: [outcome(r, "map50_subset") for r in row["runs"][arm]] for arm in PAIR}
         found = welch(values["yolov5"], values["yoloz"])
         if found is not None:
-            points.append((row["budget"], found.diff, found.se))
+            miss = 1 - sum(values["yolov5"]) / len(values["yolov5"])
+            points.append((row["budget"], found.diff, found.se, miss))
     if not points:
         return False
     import matplotlib
@@ -521,16 +527,27 @@ def plot_budget_curve(runs: Path, path: Path) -> bool:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
-    xs, ys, errs = zip(*points, strict=True)
-    ax.errorbar(xs, ys, yerr=errs, marker="o", capsize=4, label="yoloz − yolov5 (N, 256 px)")
-    ax.axhline(PAPER_GAIN, color="grey", linestyle="--", label=f"paper (S): +{PAPER_GAIN}")
-    ax.axhline(0, color="black", linewidth=0.5)
-    ax.set_xscale("log")
-    ax.set_xticks(list(xs), [str(x) for x in xs])
-    ax.set_xlabel("training budget (epochs)")
-    ax.set_ylabel("test yellow+blue mAP@0.5 gain")
-    ax.legend()
+    fig, (gain_ax, share_ax) = plt.subplots(1, 2, figsize=(10, 4), dpi=100)
+    xs, gains, errs, misses = zip(*points, strict=True)
+    label = "yoloz − yolov5 (N, 256 px)"
+    gain_ax.errorbar(xs, gains, yerr=errs, marker="o", capsize=4, label=label)
+    gain_ax.axhline(PAPER_GAIN, color="grey", linestyle="--", label=f"paper (S): +{PAPER_GAIN}")
+    gain_ax.set_ylabel("test yellow+blue mAP@0.5 gain")
+    shares = [g / m for g, m in zip(gains, misses, strict=True)]
+    share_errs = [e / m for e, m in zip(errs, misses, strict=True)]
+    share_ax.errorbar(xs, shares, yerr=share_errs, marker="o", capsize=4, label=label)
+    paper_share = PAPER_GAIN / (1 - PAPER_BASELINE)
+    share_ax.axhline(
+        paper_share, color="grey", linestyle="--", label=f"paper (S): {paper_share:.2f}"
+    )
+    share_ax.set_ylabel("share of the baseline's miss removed")
+    for ax in (gain_ax, share_ax):
+        ax.axhline(0, color="black", linewidth=0.5)
+        ax.set_xscale("log")
+        ax.minorticks_off()
+        ax.set_xticks(list(xs), [str(x) for x in xs])
+        ax.set_xlabel("training budget (epochs)")
+        ax.legend(loc="lower left")
     fig.tight_layout()
     fig.savefig(path, metadata={"Software": None})
     plt.close(fig)

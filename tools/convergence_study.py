@@ -479,6 +479,8 @@ def latency_lines(folder: Path) -> list[str]:
         machine = host.get("cpu_model", "CPU not recorded")
         if host:
             machine += f", {host['cpu_count']} cores, {host['cpu_capability']}"
+            if host.get("host_other_share") is not None:
+                machine += f", other processes using {host['host_other_share']:.0%} of the cores"
         setup = record["setup"]
         lines.append(
             f"- `{path.name}`: {cells} (batch 1, {setup['img_size']} px, {setup['threads']} "

@@ -202,7 +202,12 @@ def test_other_models_are_compared_with_each_arm_of_the_pair(study, tmp_path):
 def test_latency_lines_name_the_machine(study, tmp_path):
     record = {
         "setup": {"img_size": 256, "threads": 1, "runs": 60},
-        "host": {"cpu_model": "Some CPU", "cpu_count": 2, "cpu_capability": "AVX2"},
+        "host": {
+            "cpu_model": "Some CPU",
+            "cpu_count": 2,
+            "cpu_capability": "AVX2",
+            "host_other_share": 0.512,
+        },
         "rows": [
             {"model": "yolov5_n", "baseline": "yolov5_n", "ratio": 1.0},
             {"model": "ultralytics yolo26n-p2", "baseline": "yolov5_n", "ratio": 1.914},
@@ -211,5 +216,5 @@ def test_latency_lines_name_the_machine(study, tmp_path):
     (tmp_path / "a.json").write_text(json.dumps(record))
     assert study.latency_lines(tmp_path) == [
         "- `a.json`: ultralytics yolo26n-p2 x1.91 yolov5_n (batch 1, 256 px, 1 thread(s), "
-        "60 rounds; Some CPU, 2 cores, AVX2)"
+        "60 rounds; Some CPU, 2 cores, AVX2, other processes using 51% of the cores)"
     ]

@@ -193,7 +193,9 @@ def score_predictions(
     if set(predictions) != set(targets):
         missing = sorted(set(targets) - set(predictions))[:3]
         extra = sorted(set(predictions) - set(targets))[:3]
-        raise ValueError(f"predictions and test images differ: missing {missing}, extra {extra}")
+        raise ValueError(
+            f"predictions and the split's images differ: missing {missing}, extra {extra}"
+        )
     metric = SizeBinnedMAP(
         num_classes=len(class_names), class_names=class_names, class_subset=SUBSET
     )

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
-from cpu_study import IMG_SIZE, PROTOCOL, SCALE, keep_small_files
+from cpu_study import IMG_SIZE, KEPT_FILES, PROTOCOL, SCALE, keep_small_files
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORT = ROOT / "reports" / "cpu_study" / "convergence"
@@ -556,6 +556,21 @@ def plot_budget_curve(runs: Path, path: Path) -> bool:
     return True
 
 
+def host_cell(run: Path) -> str:
+    """The CPU a run trained on (``host.json``): ``AMD EPYC, AVX-512, AVX2 kernels``."""
+    path = run / HOST_FILE
+    if not path.is_file():
+        return "not recorded"
+    kinds = dict.fromkeys(_host_kind(start) for start in json.loads(path.read_text()))
+    return " then ".join(kinds)
+
+
+def _host_kind(start: dict) -> str:
+    cpu = f"{start['cpu_model']}, {'AVX-512' if start['avx512f'] else 'no AVX-512'}"
+    pinned = start.get("job_kernels", {}).get("ATEN_CPU_CAPABILITY")
+    return f"{cpu}, {pinned.upper()} kernels" if pinned else cpu
+
+
 def write_report(runs: Path = REPORT_RUNS, out: Path = REPORT) -> Path:
     """Writes ``report.md`` (and ``budget_curve.png``) from the finished runs; returns it."""
     lines = [
@@ -583,17 +598,19 @@ def write_report(runs: Path = REPORT_RUNS, out: Path = REPORT) -> Path:
         "## Runs and their code",
         "",
         "Each run's provenance commit, and whether `PROTOCOL.md` at that commit is the one here "
-        "(the same text before its amendments, which are only appended).",
+        "(the same text before its amendments, which are only appended), and the CPU it "
+        "trained on (training repeats bit for bit on one instruction set, not across them; "
+        "the column shows whether both arms of a seed trained on the same kind).",
         "",
-        "| run | commit | protocol unchanged |",
-        "|---|---|---|",
+        "| run | commit | protocol unchanged | CPU |",
+        "|---|---|---|---|",
     ]
     for run in sorted(p for p in runs.iterdir() if (p / "results.json").is_file()):
         commit = provenance_commit(run)
         same = (
             "yes" if same_protocol(protocol_at(commit.split()[0]), protocol_text(out)) else "**no**"
         )
-        lines.append(f"| {run.name} | {commit} | {same} |")
+        lines.append(f"| {run.name} | {commit} | {same} | {host_cell(run)} |")
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
@@ -646,13 +663,47 @@ def pin_config_tree(code: Path) -> None:
         link.symlink_to(Path("..") / "conf", target_is_directory=True)
 
 
+#: The machine a job trained on, written into its run folder when it starts and kept.
+HOST_FILE = "host.json"
+#: Every job trains with torch's and oneDNN's AVX2 kernels (PROTOCOL.md, amendment 2), so a
+#: run repeats bit for bit on any x86-64 CPU of the study, AVX-512 or not.
+KERNELS = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
+
+
+def host_record() -> dict[str, object]:
+    """The CPU a job trains on: model, cores, AVX-512 or not, and torch's kernel level.
+
+    Training is bit-for-bit repeatable on one instruction set, not across them, so the report
+    names each run's.
+    """
+    import torch
+
+    from yoloz.host import cpu_model
+
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        flags = []
+    return {
+        "cpu_model": cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "avx512f": "avx512f" in flags,
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "job_kernels": dict(KERNELS),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
 def start_job(job: Job, work: Path, code: Path) -> subprocess.Popen:
     """Starts one job (one torch thread) with the code of ``code``; its console goes to a log."""
     run_dir = work / job.name
     run_dir.mkdir(parents=True, exist_ok=True)
+    host = run_dir / HOST_FILE  # one record per start: a resumed job may change machines
+    starts = json.loads(host.read_text()) if host.is_file() else []
+    host.write_text(json.dumps([*starts, host_record()], indent=2) + "\n")
     pin_config_tree(code)
     command = job_command(job, work, code)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **KERNELS}
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(code), env.get("PYTHONPATH")]))
     log = (run_dir / "console.log").open("a")
     log.write(f"\n$ (cd {code} && python {' '.join(command)})\n")
@@ -683,7 +734,7 @@ def run_jobs(
             run_dir = work / job.name
             ok = proc.returncode == 0 and (run_dir / "results.json").is_file()
             if ok:
-                keep_small_files(run_dir, job, runs)
+                keep_small_files(run_dir, job, runs, (*KEPT_FILES, HOST_FILE))
             else:
                 failed.add(job)
             print(

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+from convergence_study import HOST_FILE, KERNELS, host_record
 from cpu_study import keep_small_files
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +58,7 @@ SYNTHETIC = {"num_images": 800, "width": 640, "height": 384, "seed": 0}
 CONF = 0.001
 MAX_DET = 300
 SUBSET = ("yellow", "blue")
-KEPT_FILES = ("results.json", "results.csv", "args.yaml")
+KEPT_FILES = ("results.json", "results.csv", "args.yaml", HOST_FILE)
 
 
 @dataclass(frozen=True)
@@ -348,7 +349,10 @@ def require_ultralytics() -> None:
 def start_job(job: UltraJob, work: Path) -> subprocess.Popen:
     """One job as a child process with one torch thread; its console goes to a log."""
     (work / job.name).mkdir(parents=True, exist_ok=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **KERNELS}
+    host = work / job.name / HOST_FILE  # one record per start, as the convergence driver's
+    starts = json.loads(host.read_text()) if host.is_file() else []
+    host.write_text(json.dumps([*starts, host_record()], indent=2) + "\n")
     log = (work / f"{job.name}.console.log").open("a")
     command = [sys.executable, str(Path(__file__).resolve()), "one", job.name, "--work", str(work)]
     log.write(f"\n$ {' '.join(command)}\n")

@@ -120,7 +120,7 @@ def test_the_report_lists_stage_a_and_the_runs_commit(study, tmp_path):
     assert "| yolov5 | 0.004 | 0.600 | 2 |  |" in report
     assert "| yoloz | 0.004 | (to run) | | |" in report
     assert "Waits for stage A" in report
-    assert "| conv_yolov5-e50-lr0.004-seed0 | abc | **no** |" in report
+    assert "| conv_yolov5-e50-lr0.004-seed0 | abc | **no** | not recorded |" in report
     assert not math.isnan(study.welch([1, 2, 3], [2, 3, 5]).p)
 
 
@@ -218,3 +218,30 @@ def test_latency_lines_name_the_machine(study, tmp_path):
         "- `a.json`: ultralytics yolo26n-p2 x1.91 yolov5_n (batch 1, 256 px, 1 thread(s), "
         "60 rounds; Some CPU, 2 cores, AVX2, other processes using 51% of the cores)"
     ]
+
+
+def test_each_start_of_a_job_records_its_cpu_and_pins_the_avx2_kernels(
+    study, tmp_path, monkeypatch
+):
+    import subprocess
+
+    launched = []
+    monkeypatch.setattr(subprocess, "Popen", lambda *args, **kwargs: launched.append(kwargs))
+    job = study.Job("yolov5", 20, 0.016, 0)
+    code = tmp_path / "code"
+    (code / "conf").mkdir(parents=True)
+    (code / "conf" / "train.yaml").write_text("latency: {}\n")
+    (code / "yoloz").mkdir()
+    study.start_job(job, tmp_path, code)
+    study.start_job(job, tmp_path, code)  # resumed
+    assert [kwargs["env"]["ATEN_CPU_CAPABILITY"] for kwargs in launched] == ["avx2", "avx2"]
+    assert {kwargs["env"]["ONEDNN_MAX_CPU_ISA"] for kwargs in launched} == {"AVX2"}
+    starts = json.loads((tmp_path / job.name / "host.json").read_text())
+    assert len(starts) == 2 and starts[0]["cpu_model"] == study.host_record()["cpu_model"]
+    keys = {"cpu_model", "cpu_count", "avx512f", "torch_cpu_capability", "job_kernels", "started"}
+    assert set(starts[0]) == keys and starts[0]["job_kernels"] == study.KERNELS
+    here = study.host_cell(tmp_path / job.name)
+    assert here.endswith(", AVX2 kernels") and " then " not in here
+    starts[1] |= {"cpu_model": "Other CPU", "avx512f": True, "job_kernels": {}}
+    (tmp_path / job.name / "host.json").write_text(json.dumps(starts))
+    assert study.host_cell(tmp_path / job.name) == here + " then Other CPU, AVX-512"

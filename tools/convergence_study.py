@@ -353,6 +353,22 @@ def budget_rows(runs: Path) -> list[dict[str, object]]:
     return rows
 
 
+def extension_lines(rows: Sequence[dict[str, object]], runs: Path = REPORT_RUNS) -> list[str]:
+    """The extension rule on the two longest budgets (validation), as `budgets` applied it."""
+    if len(rows) < 2:
+        return []
+    lrs = rows[-1]["lrs"]
+    last, before = (gain_and_se(row["budget"], lrs, runs) for row in rows[-2:][::-1])
+    if last is None or before is None:
+        return [f"Extension rule: waits for the seeds of {rows[-1]['budget']} epochs."]
+    change, threshold = last[0] - before[0], math.hypot(last[1], before[1])
+    verdict = "a longer budget follows" if abs(change) > threshold else "no longer budget"
+    return [
+        f"Extension rule (validation): g({rows[-1]['budget']}) − g({rows[-2]['budget']}) = "
+        f"{change:+.4f} against sqrt(se² + se²) = {threshold:.4f}: {verdict}."
+    ]
+
+
 def stage_b_lines(runs: Path) -> list[str]:
     rows = budget_rows(runs)
     if not rows:
@@ -378,6 +394,7 @@ def stage_b_lines(runs: Path) -> list[str]:
                 f"| {row['budget']} | {label} | {_mean_sd(values['yolov5'])} | "
                 f"{_mean_sd(values['yoloz'])} | {_comparison_cells(found)} | {share} |"
             )
+    lines += ["", *extension_lines(rows, runs)]
     lines += [
         "",
         "| budget | arm | lr0 | seeds | plateau gain | state |",
@@ -439,7 +456,7 @@ def beside_the_pair_lines(
 
 
 BESIDE_HEADER = [
-    "| budget | model | figure | model | − yolov5 | t | df | p | verdict "
+    "| budget | model | figure | value | − yolov5 | t | df | p | verdict "
     "| − yoloz | t | df | p | verdict |",
     "|---:|---|---|---:|---:|---:|---:|---:|---|---:|---:|---:|---:|---|",
 ]

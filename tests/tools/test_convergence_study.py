@@ -245,3 +245,15 @@ def test_each_start_of_a_job_records_its_cpu_and_pins_the_avx2_kernels(
     starts[1] |= {"cpu_model": "Other CPU", "avx512f": True, "job_kernels": {}}
     (tmp_path / job.name / "host.json").write_text(json.dumps(starts))
     assert study.host_cell(tmp_path / job.name) == here + " then Other CPU, AVX-512"
+
+
+def test_the_report_states_the_extension_rule_on_the_two_longest_budgets(study, monkeypatch):
+    gains = {50: (0.087, 0.008), 125: (0.079, 0.004), 312: None}
+    monkeypatch.setattr(study, "gain_and_se", lambda budget, lrs, runs: gains[budget])
+    rows = [{"budget": b, "lrs": {}} for b in (20, 50, 125)]
+    (line,) = study.extension_lines(rows)
+    assert line.endswith("= -0.0080 against sqrt(se² + se²) = 0.0089: no longer budget.")
+    gains[125] = (0.060, 0.004)
+    assert study.extension_lines(rows)[0].endswith(": a longer budget follows.")
+    rows.append({"budget": 312, "lrs": {}})
+    assert study.extension_lines(rows) == ["Extension rule: waits for the seeds of 312 epochs."]

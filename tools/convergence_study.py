@@ -711,13 +711,21 @@ def host_record() -> dict[str, object]:
     }
 
 
+def record_start(run_dir: Path) -> None:
+    """Appends this machine's `host_record` to ``run_dir``'s `HOST_FILE`.
+
+    One record per start: a resumed job may have changed machines.
+    """
+    host = run_dir / HOST_FILE
+    starts = json.loads(host.read_text()) if host.is_file() else []
+    host.write_text(json.dumps([*starts, host_record()], indent=2) + "\n")
+
+
 def start_job(job: Job, work: Path, code: Path) -> subprocess.Popen:
     """Starts one job (one torch thread) with the code of ``code``; its console goes to a log."""
     run_dir = work / job.name
     run_dir.mkdir(parents=True, exist_ok=True)
-    host = run_dir / HOST_FILE  # one record per start: a resumed job may change machines
-    starts = json.loads(host.read_text()) if host.is_file() else []
-    host.write_text(json.dumps([*starts, host_record()], indent=2) + "\n")
+    record_start(run_dir)
     pin_config_tree(code)
     command = job_command(job, work, code)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **KERNELS}

@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from convergence_study import HOST_FILE, KERNELS, host_record
+from convergence_study import HOST_FILE, KERNELS, record_start
 from cpu_study import keep_small_files
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -350,9 +350,7 @@ def start_job(job: UltraJob, work: Path) -> subprocess.Popen:
     """One job as a child process with one torch thread; its console goes to a log."""
     (work / job.name).mkdir(parents=True, exist_ok=True)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", **KERNELS}
-    host = work / job.name / HOST_FILE  # one record per start, as the convergence driver's
-    starts = json.loads(host.read_text()) if host.is_file() else []
-    host.write_text(json.dumps([*starts, host_record()], indent=2) + "\n")
+    record_start(work / job.name)
     log = (work / f"{job.name}.console.log").open("a")
     command = [sys.executable, str(Path(__file__).resolve()), "one", job.name, "--work", str(work)]
     log.write(f"\n$ {' '.join(command)}\n")

@@ -369,8 +369,8 @@ def extension_lines(rows: Sequence[dict[str, object]], runs: Path = REPORT_RUNS)
     ]
 
 
-def stage_b_lines(runs: Path) -> list[str]:
-    rows = budget_rows(runs)
+def stage_b_lines(rows: Sequence[dict[str, object]], runs: Path) -> list[str]:
+    """Stage B's tables from ``budget_rows(runs)``."""
     if not rows:
         return ["Waits for stage A: each arm's lr0 is chosen first."]
     lines = [
@@ -462,8 +462,8 @@ BESIDE_HEADER = [
 ]
 
 
-def stage_d_lines(runs: Path) -> list[str]:
-    rows = budget_rows(runs)
+def stage_d_lines(rows: Sequence[dict[str, object]], runs: Path) -> list[str]:
+    """Stage D's table from ``budget_rows(runs)``."""
     if not rows:
         return ["Waits for stage B."]
     longest = rows[-1]
@@ -506,8 +506,8 @@ def latency_lines(folder: Path) -> list[str]:
     return lines
 
 
-def stage_f_lines(runs: Path, report: Path) -> list[str]:
-    rows = {row["budget"]: row for row in budget_rows(runs)}
+def stage_f_lines(rows: Sequence[dict[str, object]], runs: Path, report: Path) -> list[str]:
+    """Stage F's table (from ``budget_rows(runs)``) and its latency runs."""
     lines = [
         "Ultralytics' model trained by its own recipe (amendment 1), its `best.pt` scored by "
         "yoloz's evaluator; model − arm, Welch over seeds (two seeds: not settled by the rule).",
@@ -515,8 +515,8 @@ def stage_f_lines(runs: Path, report: Path) -> list[str]:
         *BESIDE_HEADER,
     ]
     found = False
-    for budget, row in rows.items():
-        others = stage_f_runs(runs, budget)
+    for row in rows:
+        others = stage_f_runs(runs, row["budget"])
         found |= bool(others)
         lines += beside_the_pair_lines(others, row)
     if not found:
@@ -527,13 +527,13 @@ def stage_f_lines(runs: Path, report: Path) -> list[str]:
     return lines
 
 
-def plot_budget_curve(runs: Path, path: Path) -> bool:
+def plot_budget_curve(rows: Sequence[dict[str, object]], path: Path) -> bool:
     """Plots the test gain (y+b mAP@0.5) and the share of the miss removed against the budget.
 
     Welch error bars, the paper's figures beside them; False without data.
     """
     points = []
-    for row in budget_rows(runs):
+    for row in rows:
         values = {arm: [outcome(r, "map50_subset") for r in row["runs"][arm]] for arm in PAIR}
         found = welch(values["yolov5"], values["yoloz"])
         if found is not None:
@@ -590,6 +590,7 @@ def _host_kind(start: dict) -> str:
 
 def write_report(runs: Path = REPORT_RUNS, out: Path = REPORT) -> Path:
     """Writes ``report.md`` (and ``budget_curve.png``) from the finished runs; returns it."""
+    rows = budget_rows(runs)
     lines = [
         "# Convergence study: the report",
         "",
@@ -603,13 +604,18 @@ def write_report(runs: Path = REPORT_RUNS, out: Path = REPORT) -> Path:
         "",
         "## Stage B: the pair against the budget",
         "",
-        *stage_b_lines(runs),
+        *stage_b_lines(rows, runs),
     ]
-    if plot_budget_curve(runs, out / "budget_curve.png"):
+    if plot_budget_curve(rows, out / "budget_curve.png"):
         lines += ["", "![gain against budget](budget_curve.png)"]
-    lines += ["", "## Stage D: the P2 map alone at the longest budget", "", *stage_d_lines(runs)]
+    lines += [
+        "",
+        "## Stage D: the P2 map alone at the longest budget",
+        "",
+        *stage_d_lines(rows, runs),
+    ]
     lines += ["", "## Stage F: Ultralytics' P2 model beside the pair", ""]
-    lines += stage_f_lines(runs, out)
+    lines += stage_f_lines(rows, runs, out)
     lines += [
         "",
         "## Runs and their code",

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import yaml
 from cpu_study import IMG_SIZE, KEPT_FILES, PROTOCOL, SCALE, keep_small_files
+from study_host import HOST_FILE, KERNELS, record_start
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORT = ROOT / "reports" / "cpu_study" / "convergence"
@@ -684,47 +685,6 @@ def pin_config_tree(code: Path) -> None:
     link = code / "yoloz" / "conf"
     if code.resolve() != ROOT.resolve() and not link.exists():
         link.symlink_to(Path("..") / "conf", target_is_directory=True)
-
-
-#: The machine a job trained on, written into its run folder when it starts and kept.
-HOST_FILE = "host.json"
-#: Every job trains with torch's and oneDNN's AVX2 kernels (PROTOCOL.md, amendment 2), so a
-#: run repeats bit for bit on any x86-64 CPU of the study, AVX-512 or not.
-KERNELS = {"ATEN_CPU_CAPABILITY": "avx2", "ONEDNN_MAX_CPU_ISA": "AVX2"}
-
-
-def host_record() -> dict[str, object]:
-    """The CPU a job trains on: model, cores, AVX-512 or not, and torch's kernel level.
-
-    Training is bit-for-bit repeatable on one instruction set, not across them, so the report
-    names each run's.
-    """
-    import torch
-
-    from yoloz.host import cpu_model
-
-    try:
-        flags = Path("/proc/cpuinfo").read_text().split()
-    except OSError:
-        flags = []
-    return {
-        "cpu_model": cpu_model(),
-        "cpu_count": os.cpu_count(),
-        "avx512f": "avx512f" in flags,
-        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "job_kernels": dict(KERNELS),
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-    }
-
-
-def record_start(run_dir: Path) -> None:
-    """Appends this machine's `host_record` to ``run_dir``'s `HOST_FILE`.
-
-    One record per start: a resumed job may have changed machines.
-    """
-    host = run_dir / HOST_FILE
-    starts = json.loads(host.read_text()) if host.is_file() else []
-    host.write_text(json.dumps([*starts, host_record()], indent=2) + "\n")
 
 
 def start_job(job: Job, work: Path, code: Path) -> subprocess.Popen:

@@ -33,6 +33,7 @@ that it has the job's training fingerprint and seed.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import subprocess
 import sys
@@ -43,6 +44,7 @@ from pathlib import Path
 
 from parity_yolov5 import BATCH, DATA_SEED, EPOCHS, NUM_IMAGES, PROTOCOLS
 from parity_yolov5 import IMG_SIZE as PARITY_IMG_SIZE
+from study_host import HOST_FILE, KERNELS, record_start
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORT_RUNS = ROOT / "reports" / "cpu_study" / "runs"
@@ -267,7 +269,11 @@ def is_done(job: Job) -> bool:
 
 
 def run_job(job: Job, work: Path) -> int:
-    """Trains (or resumes) one job and copies its small files into the report folder."""
+    """Trains (or resumes) one job and copies its small files into the report folder.
+
+    Every start trains with `KERNELS` and appends its machine to the run's `HOST_FILE`
+    (the convergence protocol's amendment 2, which stage E's runs follow).
+    """
     run_dir = work / job.name
     last = run_dir / "last.ckpt"
     if last.is_file():
@@ -275,13 +281,17 @@ def run_job(job: Job, work: Path) -> int:
     else:
         command = ["-m", "yoloz.cli.train", *job.overrides(), f"hydra.run.dir={run_dir}"]
     run_dir.mkdir(parents=True, exist_ok=True)
+    record_start(run_dir)
+    env = {**os.environ, **KERNELS}
     # the command's console; Hydra's own train.log beside it already holds the log records
     with (run_dir / "console.log").open("a") as log:
         log.write(f"\n$ python {' '.join(command)}\n")
         log.flush()
-        code = subprocess.call([sys.executable, *command], stdout=log, stderr=log, cwd=ROOT)
+        code = subprocess.call(
+            [sys.executable, *command], stdout=log, stderr=log, cwd=ROOT, env=env
+        )
     if code == 0 and (run_dir / "results.json").is_file():
-        keep_small_files(run_dir, job)
+        keep_small_files(run_dir, job, names=(*KEPT_FILES, HOST_FILE))
     return code
 
 

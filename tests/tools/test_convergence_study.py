@@ -221,7 +221,7 @@ def test_latency_lines_name_the_machine(study, tmp_path):
 
 
 def test_each_start_of_a_job_records_its_cpu_and_pins_the_avx2_kernels(
-    study, tmp_path, monkeypatch
+    study, load_tool, tmp_path, monkeypatch
 ):
     import subprocess
 
@@ -237,7 +237,10 @@ def test_each_start_of_a_job_records_its_cpu_and_pins_the_avx2_kernels(
     assert [kwargs["env"]["ATEN_CPU_CAPABILITY"] for kwargs in launched] == ["avx2", "avx2"]
     assert {kwargs["env"]["ONEDNN_MAX_CPU_ISA"] for kwargs in launched} == {"AVX2"}
     starts = json.loads((tmp_path / job.name / "host.json").read_text())
-    assert len(starts) == 2 and starts[0]["cpu_model"] == study.host_record()["cpu_model"]
+    assert (
+        len(starts) == 2
+        and starts[0]["cpu_model"] == load_tool("study_host").host_record()["cpu_model"]
+    )
     keys = {"cpu_model", "cpu_count", "avx512f", "torch_cpu_capability", "job_kernels", "started"}
     assert set(starts[0]) == keys and starts[0]["job_kernels"] == study.KERNELS
     here = study.host_cell(tmp_path / job.name)

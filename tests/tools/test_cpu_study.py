@@ -1,4 +1,6 @@
 import json
+from functools import partial
+from pathlib import Path
 
 import pytest
 import yaml
@@ -196,3 +198,30 @@ def test_a_variant_that_trains_the_baseline_runs_at_seed_0_only(cpu_study, monke
     jobs = cpu_study.plan()
     assert {j.seed for j in jobs if j.variant == "anchors3"} == {0}
     assert {j.seed for j in jobs if j.variant == "anchors5"} == {0, 1, 2}
+
+
+def test_each_start_of_a_job_pins_the_avx2_kernels_and_keeps_its_host_record(
+    cpu_study, tmp_path, monkeypatch
+):
+    import subprocess
+
+    calls = []
+
+    def train(command, **kwargs):
+        calls.append(kwargs["env"])
+        run_dir = Path(command[-1].split("=", 1)[1])
+        (run_dir / "results.json").write_text("{}")
+        return 0
+
+    monkeypatch.setattr(subprocess, "call", train)
+    job = cpu_study.Job("yolov5", 1, img_size=640)
+    monkeypatch.setattr(
+        cpu_study, "keep_small_files", partial(cpu_study.keep_small_files, runs=tmp_path / "report")
+    )
+    assert cpu_study.run_job(job, tmp_path / "work") == 0
+    assert calls[0]["ATEN_CPU_CAPABILITY"] == "avx2" and calls[0]["ONEDNN_MAX_CPU_ISA"] == "AVX2"
+    kept = json.loads((tmp_path / "report" / job.name / "host.json").read_text())
+    assert len(kept) == 1 and kept[0]["job_kernels"] == {
+        "ATEN_CPU_CAPABILITY": "avx2",
+        "ONEDNN_MAX_CPU_ISA": "AVX2",
+    }

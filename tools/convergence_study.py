@@ -33,6 +33,7 @@ from pathlib import Path
 
 import yaml
 from cpu_study import IMG_SIZE, KEPT_FILES, PROTOCOL, SCALE, keep_small_files
+from parity_yolov5 import BATCH, NUM_IMAGES
 from study_host import HOST_FILE, KERNELS, record_start
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,6 +56,9 @@ SELECTION_KEYS = ("val/ap50_yellow", "val/ap50_blue")
 #: An arm has plateaued when its seed-mean plateau gain is below this.
 PLATEAU_THRESHOLD = 0.01
 PLATEAU_SHARE = 0.2
+#: Stage G (amendment 3): the data size, its seeds.
+DATA_SIZE_IMAGES = 4000
+DATA_SIZE_SEEDS = (0, 1)
 
 
 @dataclass(frozen=True)
@@ -65,15 +69,26 @@ class Job:
     epochs: int
     lr0: float
     seed: int
+    images: int = NUM_IMAGES
 
     @property
     def name(self) -> str:
-        """``conv_<arm>-e<epochs>-lr<lr0>-seed<seed>``, e.g. ``conv_yoloz-e50-lr0.004-seed0``."""
-        return f"conv_{self.arm}-e{self.epochs}-lr{self.lr0:g}-seed{self.seed}"
+        """``conv_<arm>-e<epochs>-lr<lr0>[-i<images>]-seed<seed>``.
+
+        E.g. ``conv_yoloz-e50-lr0.004-seed0``; ``-i4000`` names stage G's data size.
+        """
+        images = "" if self.images == NUM_IMAGES else f"-i{self.images}"
+        return f"conv_{self.arm}-e{self.epochs}-lr{self.lr0:g}{images}-seed{self.seed}"
 
     def overrides(self) -> list[str]:
         """The ``yoloz-train`` overrides: the 20-epoch study's protocol, this budget and lr0."""
-        protocol = [o for o in PROTOCOL if not o.startswith("trainer.max_epochs=")]
+        protocol = [
+            f"data.synthetic.num_images={self.images}"
+            if o.startswith("data.synthetic.num_images=")
+            else o
+            for o in PROTOCOL
+            if not o.startswith("trainer.max_epochs=")
+        ]
         return [
             f"experiment={ARMS[self.arm]}",
             f"scale={SCALE}",
@@ -198,7 +213,28 @@ def plan(runs: Path = REPORT_RUNS) -> list[Job]:
             jobs += [Job(arm, budget, lrs[arm], s) for s in SEEDS for arm in PAIR]
         longest = budgets(lrs, runs)[-1]
         jobs += [Job("xs_exclusive", longest, lrs["yolov5"], s) for s in SEEDS]
+        jobs += data_size_jobs(longest, lrs)
     return list(dict.fromkeys(jobs))
+
+
+def steps_per_epoch(images: int) -> int:
+    """Optimiser steps per epoch on the synthetic set of ``images`` (its train split, `BATCH`)."""
+    from yoloz.data.synthetic import split_assignment
+
+    return math.ceil(split_assignment(images, 0).count("train") / BATCH)
+
+
+def data_size_epochs(longest: int, images: int = DATA_SIZE_IMAGES) -> int:
+    """Stage G's epochs: stage B's longest budget in optimiser steps, in whole epochs."""
+    return round(longest * steps_per_epoch(NUM_IMAGES) / steps_per_epoch(images))
+
+
+def data_size_jobs(longest: int, lrs: dict[str, float]) -> list[Job]:
+    """Stage G (amendment 3): the pair on `DATA_SIZE_IMAGES` at stage B's longest step count."""
+    epochs = data_size_epochs(longest)
+    return [
+        Job(arm, epochs, lrs[arm], s, DATA_SIZE_IMAGES) for s in DATA_SIZE_SEEDS for arm in PAIR
+    ]
 
 
 # ------------------------------------------------------------------ the report (outcome: test)
@@ -387,32 +423,91 @@ def stage_b_lines(rows: Sequence[dict[str, object]], runs: Path) -> list[str]:
         figures = {"val y+b mAP@0.5 (best epoch)": selection_metric}
         figures |= {f"test {label}": _reader(key) for key, label in OUTCOMES.items()}
         for label, read in figures.items():
-            values = {arm: [read(r) for r in done[arm]] for arm in PAIR}
-            found = welch(values["yolov5"], values["yoloz"])
-            base = values["yolov5"]
-            share = f"{found.diff / (1 - sum(base) / len(base)):+.2f}" if found and base else "-"
+            lines.append(f"| {row['budget']} | {label} | {pair_cells(done, read)[0]} |")
+    lines += ["", *extension_lines(rows, runs), "", *PLATEAU_HEADER]
+    for row in rows:
+        lines += plateau_lines(str(row["budget"]), row["runs"], row["lrs"])
+    return lines
+
+
+def pair_cells(
+    done: dict[str, list[Path]], read: Callable[[Path], float]
+) -> tuple[str, Comparison | None]:
+    """One figure of the pair: its table cells (arms, Welch, share of the miss) and Welch."""
+    values = {arm: [read(r) for r in done[arm]] for arm in PAIR}
+    found = welch(values["yolov5"], values["yoloz"])
+    base = values["yolov5"]
+    share = f"{found.diff / (1 - sum(base) / len(base)):+.2f}" if found and base else "-"
+    cells = (
+        f"{_mean_sd(values['yolov5'])} | {_mean_sd(values['yoloz'])} | "
+        f"{_comparison_cells(found)} | {share}"
+    )
+    return cells, found
+
+
+PLATEAU_HEADER = [
+    "| budget | arm | lr0 | seeds | plateau gain | state |",
+    "|---:|---|---:|---:|---:|---|",
+]
+
+
+def plateau_lines(budget: str, done: dict[str, list[Path]], lrs: dict[str, float]) -> list[str]:
+    """Each arm's seed-mean plateau gain at one budget, and whether it has plateaued."""
+    lines = []
+    for arm in PAIR:
+        gains = [plateau_gain(r) for r in done[arm]]
+        if not gains:
+            lines.append(f"| {budget} | {arm} | {lrs[arm]:g} | 0 | - | - |")
+            continue
+        mean = sum(gains) / len(gains)
+        state = "plateaued" if mean < PLATEAU_THRESHOLD else "still learning"
+        lines.append(f"| {budget} | {arm} | {lrs[arm]:g} | {len(gains)} | {mean:+.3f} | {state} |")
+    return lines
+
+
+def stage_g_lines(rows: Sequence[dict[str, object]], runs: Path) -> list[str]:
+    """Stage G (amendment 3): the pair on 4,000 images at stage B's longest step count."""
+    if not rows:
+        return ["Waits for stage B."]
+    longest = rows[-1]
+    lrs, epochs = longest["lrs"], data_size_epochs(longest["budget"])
+    jobs = data_size_jobs(longest["budget"], lrs)
+    done = {arm: [r for j in jobs if j.arm == arm and (r := finished(j, runs))] for arm in PAIR}
+    if not any(done.values()):
+        return [f"The pair on {DATA_SIZE_IMAGES:,} images, {epochs} epochs: to run."]
+    sets = [(NUM_IMAGES, longest["budget"], longest["runs"]), (DATA_SIZE_IMAGES, epochs, done)]
+    lines = [
+        f"The pair on {DATA_SIZE_IMAGES:,} images (its own val and test splits) at stage B's "
+        f"longest step count, beside stage B's longest budget on {NUM_IMAGES:,} images; each "
+        "on its own test split.",
+        "",
+        "| data | steps | figure | yolov5 | yoloz | gain | t | df | p | verdict | share |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---|---:|",
+    ]
+    gains = []
+    for images, budget, arm_runs in sets:
+        steps = budget * steps_per_epoch(images)
+        for key, label in OUTCOMES.items():
+            cells, found = pair_cells(arm_runs, _reader(key))
             lines.append(
-                f"| {row['budget']} | {label} | {_mean_sd(values['yolov5'])} | "
-                f"{_mean_sd(values['yoloz'])} | {_comparison_cells(found)} | {share} |"
+                f"| {images:,} images, {budget} epochs | {steps:,} | test {label} | {cells} |"
             )
-    lines += ["", *extension_lines(rows, runs)]
+            if key == "map50_subset":
+                gains.append(found)
+    small, large = gains
+    if small is not None and large is not None:
+        diff, se = large.diff - small.diff, math.hypot(large.se, small.se)
+        lines += [
+            "",
+            f"Gain on {DATA_SIZE_IMAGES:,} images − gain on {NUM_IMAGES:,} (test yellow+blue "
+            f"mAP@0.5): {diff:+.3f} ± {se:.3f} (not settled: two seeds a side on "
+            f"{DATA_SIZE_IMAGES:,} images).",
+        ]
     lines += [
         "",
-        "| budget | arm | lr0 | seeds | plateau gain | state |",
-        "|---:|---|---:|---:|---:|---|",
+        *PLATEAU_HEADER,
+        *plateau_lines(f"{epochs} ({DATA_SIZE_IMAGES:,} images)", done, lrs),
     ]
-    for row in rows:
-        for arm in PAIR:
-            gains = [plateau_gain(r) for r in row["runs"][arm]]
-            if not gains:
-                lines.append(f"| {row['budget']} | {arm} | {row['lrs'][arm]:g} | 0 | - | - |")
-                continue
-            mean = sum(gains) / len(gains)
-            state = "plateaued" if mean < PLATEAU_THRESHOLD else "still learning"
-            lines.append(
-                f"| {row['budget']} | {arm} | {row['lrs'][arm]:g} | {len(gains)} | "
-                f"{mean:+.3f} | {state} |"
-            )
     return lines
 
 
@@ -617,6 +712,7 @@ def write_report(runs: Path = REPORT_RUNS, out: Path = REPORT) -> Path:
     ]
     lines += ["", "## Stage F: Ultralytics' P2 model beside the pair", ""]
     lines += stage_f_lines(rows, runs, out)
+    lines += ["", "## Stage G: the data size", "", *stage_g_lines(rows, runs)]
     lines += [
         "",
         "## Runs and their code",

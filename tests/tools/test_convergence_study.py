@@ -67,7 +67,12 @@ def test_each_arm_takes_its_best_lr0_ties_to_the_lower_and_a_winning_edge_widens
         for a, lr in (("yolov5", "0.004"), ("yoloz", "0.008"))
     ]
     assert "conv_yoloz-e50-lr0.008-seed0" not in todo  # stage A's run is seed 0 of stage B
-    assert todo[-3:] == [f"conv_xs_exclusive-e125-lr0.004-seed{s}" for s in (0, 1, 2)]
+    assert todo[-7:-4] == [f"conv_xs_exclusive-e125-lr0.004-seed{s}" for s in (0, 1, 2)]
+    assert todo[-4:] == [  # stage G last: 4,000 images, 125 epochs' steps in 25 epochs
+        f"conv_{a}-e25-lr{lr}-i4000-seed{s}"
+        for s in (0, 1)
+        for a, lr in (("yolov5", "0.004"), ("yoloz", "0.008"))
+    ]
 
 
 def test_the_budget_grows_while_the_validation_gain_changes_by_more_than_its_error(study, tmp_path):
@@ -260,3 +265,50 @@ def test_the_report_states_the_extension_rule_on_the_two_longest_budgets(study, 
     assert study.extension_lines(rows)[0].endswith(": a longer budget follows.")
     rows.append({"budget": 312, "lrs": {}})
     assert study.extension_lines(rows) == ["Extension rule: waits for the seeds of 312 epochs."]
+
+
+def test_stage_g_trains_stage_bs_longest_step_count_on_4000_images(study):
+    from yoloz.data.synthetic import split_assignment
+
+    assert split_assignment(4000, 0).count("train") == 2600  # 65 % of the images
+    assert (study.steps_per_epoch(800), study.steps_per_epoch(4000)) == (33, 163)  # batch 16
+    assert study.data_size_epochs(125) == 25  # 4,125 steps: 25.3 epochs of 163
+    assert study.data_size_epochs(312) == round(312 * 33 / 163) == 63
+    job = study.data_size_jobs(125, {"yolov5": 0.016, "yoloz": 0.032})[1]
+    assert job.name == "conv_yoloz-e25-lr0.032-i4000-seed0"
+    overrides = job.overrides()
+    assert "data.synthetic.num_images=4000" in overrides
+    assert not any(o == "data.synthetic.num_images=800" for o in overrides)
+    assert "trainer.max_epochs=25" in overrides and "hyp.lr0=0.032" in overrides
+    stage_b = study.Job("yoloz", 125, 0.032, 0)
+    assert stage_b.name == "conv_yoloz-e125-lr0.032-seed0"  # stage B's names are unchanged
+    assert "data.synthetic.num_images=800" in stage_b.overrides()
+
+
+def test_stage_g_reports_the_gain_on_each_data_size_and_their_difference(study, tmp_path):
+    runs = tmp_path / "runs"
+    lrs = {"yolov5": 0.016, "yoloz": 0.032}
+    longest = {"budget": 125, "lrs": lrs, "runs": {}}
+    assert study.stage_g_lines([longest], runs) == ["The pair on 4,000 images, 25 epochs: to run."]
+    small = {"yolov5": (0.70, 0.72, 0.74), "yoloz": (0.80, 0.83, 0.83)}
+    longest["runs"] = {
+        arm: [write_run(runs, f"{arm}{s}", [0.5], test=v) for s, v in enumerate(values)]
+        for arm, values in small.items()
+    }
+    large = {"yolov5": (0.85, 0.87), "yoloz": (0.90, 0.91)}
+    for arm, values in large.items():
+        for seed, value in enumerate(values):
+            job = study.Job(arm, 25, lrs[arm], seed, 4000)
+            write_run(runs, job.name, [0.5, 0.6, 0.6, 0.6, 0.6], test=value)
+    lines = study.stage_g_lines([longest], runs)
+    gain_800 = study.welch(small["yolov5"], small["yoloz"])
+    gain_4000 = study.welch(large["yolov5"], large["yoloz"])
+    row_800 = next(line for line in lines if line.startswith("| 800 images, 125 epochs | 4,125 |"))
+    assert f"| {gain_800.diff:+.3f} ± {gain_800.se:.3f} |" in row_800
+    row_4000 = next(line for line in lines if line.startswith("| 4,000 images, 25 epochs |"))
+    assert "| 4,075 | test yellow+blue mAP@0.5 | 0.860 ± 0.014 | 0.905 ± 0.007 |" in row_4000
+    assert row_4000.endswith("not settled | +0.32 |")  # two seeds; 0.045 / (1 - 0.86)
+    diff = gain_4000.diff - gain_800.diff
+    se = math.hypot(gain_4000.se, gain_800.se)
+    assert f"(test yellow+blue mAP@0.5): {diff:+.3f} ± {se:.3f} (not settled" in "\n".join(lines)
+    assert "| 25 (4,000 images) | yoloz | 0.032 | 2 | +0.000 | plateaued |" in lines

@@ -602,6 +602,25 @@ def latency_lines(folder: Path) -> list[str]:
     return lines
 
 
+def stage_f_command_lines(runs: Path) -> list[str]:
+    """Exactly what each finished stage-F run trained and how it was tested (``results.json``)."""
+    lines = [
+        "What was run (each run's `results.json`; Ultralytics' `train` in its own virtualenv):",
+        "",
+    ]
+    for run in sorted(runs.glob(f"{STAGE_F_PREFIX}*")):
+        if not (run / "results.json").is_file():
+            continue
+        record = json.loads((run / "results.json").read_text())
+        evaluation = record["evaluation"]
+        lines.append(
+            f"- `{run.name}`: `{record['provenance']['command']}`; tested: "
+            f"`{evaluation['weights']}` predicts at conf {evaluation['conf']:g}, at most "
+            f"{evaluation['max_det']} boxes, scored by `yoloz.metrics.SizeBinnedMAP`"
+        )
+    return lines
+
+
 def stage_f_lines(rows: Sequence[dict[str, object]], runs: Path, report: Path) -> list[str]:
     """Stage F's table (from ``budget_rows(runs)``) and its latency runs."""
     lines = [
@@ -617,6 +636,8 @@ def stage_f_lines(rows: Sequence[dict[str, object]], runs: Path, report: Path) -
         lines += beside_the_pair_lines(others, row)
     if not found:
         lines = ["No stage-F run has finished yet."]
+    else:
+        lines += ["", *stage_f_command_lines(runs)]
     latency = latency_lines(report / LATENCY_FOLDER)
     if latency:
         lines += ["", "Latency (median over rounds of the paired ratio):", "", *latency]

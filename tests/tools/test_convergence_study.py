@@ -312,3 +312,18 @@ def test_stage_g_reports_the_gain_on_each_data_size_and_their_difference(study, 
     se = math.hypot(gain_4000.se, gain_800.se)
     assert f"(test yellow+blue mAP@0.5): {diff:+.3f} ± {se:.3f} (not settled" in "\n".join(lines)
     assert "| 25 (4,000 images) | yoloz | 0.032 | 2 | +0.000 | plateaued |" in lines
+
+
+def test_stage_f_names_exactly_what_each_run_trained_and_how_it_was_tested(study, tmp_path):
+    run = write_run(tmp_path, "ultra_yolo26n-p2-e20-seed0", [0.0], test=0.5)
+    record = json.loads((run / "results.json").read_text())
+    record["provenance"]["command"] = "YOLO('yolo26n-p2.yaml').train(epochs=20, seed=0)"
+    record["evaluation"] = {"conf": 0.001, "max_det": 300, "weights": "weights/best.pt"}
+    (run / "results.json").write_text(json.dumps(record))
+    write_run(tmp_path, "conv_yolov5-e20-lr0.016-seed0", [0.5])  # not stage F
+    heading, blank, line = study.stage_f_command_lines(tmp_path)
+    assert line == (
+        "- `ultra_yolo26n-p2-e20-seed0`: `YOLO('yolo26n-p2.yaml').train(epochs=20, seed=0)`; "
+        "tested: `weights/best.pt` predicts at conf 0.001, at most 300 boxes, scored by "
+        "`yoloz.metrics.SizeBinnedMAP`"
+    )

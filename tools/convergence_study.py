@@ -470,8 +470,9 @@ def stage_g_lines(rows: Sequence[dict[str, object]], runs: Path) -> list[str]:
     if not rows:
         return ["Waits for stage B."]
     longest = rows[-1]
-    lrs, epochs = longest["lrs"], data_size_epochs(longest["budget"])
+    lrs = longest["lrs"]
     jobs = data_size_jobs(longest["budget"], lrs)
+    epochs = jobs[0].epochs
     done = {arm: [r for j in jobs if j.arm == arm and (r := finished(j, runs))] for arm in PAIR}
     if not any(done.values()):
         return [f"The pair on {DATA_SIZE_IMAGES:,} images, {epochs} epochs: to run."]

@@ -40,8 +40,8 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from convergence_study import HOST_FILE, KERNELS, record_start
 from cpu_study import keep_small_files
+from study_host import HOST_FILE, KERNELS, record_start
 
 ROOT = Path(__file__).resolve().parents[1]
 REPORT_RUNS = ROOT / "reports" / "cpu_study" / "convergence" / "runs"

@@ -405,15 +405,24 @@ def interrupt_mid_epoch(
     """
     waiting = dict(victims)
     seen: dict[Path, list[tuple[int, bool]]] = {last: [] for last in victims}
+    stamps: dict[Path, tuple[int, int]] = {}
     deadline = time.time() + 400
     while waiting and time.time() < deadline:
         for last, (victim, sig, group, steps) in list(waiting.items()):
             if victim.poll() is not None:
                 raise AssertionError(f"{last.parent.name} ended unsignalled; saw {seen[last]}")
             try:
-                step, _, mid_epoch = steps_in(last) if last.is_file() else (0, 0, False)
+                stat = last.stat()
+            except FileNotFoundError:
+                continue
+            stamp = (stat.st_mtime_ns, stat.st_size)
+            if stamps.get(last) == stamp:  # read only a checkpoint not read before
+                continue
+            try:
+                step, _, mid_epoch = steps_in(last)
             except Exception:  # being written
                 continue
+            stamps[last] = stamp
             if not seen[last] or seen[last][-1] != (step, mid_epoch):
                 seen[last].append((step, mid_epoch))
             if step in steps and mid_epoch:
@@ -459,13 +468,14 @@ def test_sigkill_or_sigint_mid_epoch_then_resume_is_bit_identical_to_no_interrup
         for f, sig in folders.items()
         if sig
     }
-    # in the second epoch (13 steps an epoch), with its loader workers running, and early
-    # enough that the batch the signal lands in is not the fit's last one
+    # in the second epoch (13 steps an epoch: steps 14-26), with its loader workers running,
+    # early enough that the batch the signal lands in is not the fit's last one, and over five
+    # checkpoints (14-22) so that a watcher slowed by a loaded machine still sees one
     victims[tmp_path / "ctrl_c" / "last.ckpt"] = (
         procs["ctrl_c"],
         signal.SIGINT,
         True,
-        range(15, 19),
+        range(14, 23),
     )
     interrupt_mid_epoch(victims)
     outputs = {folder: proc.communicate(timeout=400) for folder, proc in procs.items()}
